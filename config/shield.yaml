@@ -1,0 +1,12 @@
+# MPC safety shield (paper §3.2). DynamicShield takes R0 and ω_j from the supervisor each call.
+shield:
+  horizon: 10             # T (2 s at dt 0.2)
+  r_diag: [0.01, 0.01]    # R on a_1..a_{T-1}
+  dist_eps_m: 0.05        # dist = max(|p - o| - radius, eps)
+  r0_min: 0.01            # supervisor action -> R0 entries, log scale
+  r0_max: 100.0
+  w_max: 1.0              # supervisor action -> ω_j in [0, w_max], linear
+  tuned_r0: [1.0, 1.0]    # tuned (hard-constraint) shield
+  tuned_clearance_m: 0.1  # δ: centre distance >= radius + δ
+  default_weights: [1.0, 1.0, 0.2, 0.2, 0.2, 0.2]
+  time_budget_s: 0.05

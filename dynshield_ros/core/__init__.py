@@ -1,0 +1,1 @@
+"""Everything that computes. Pure Python + numpy/casadi/torch/pybullet; never imports ROS."""

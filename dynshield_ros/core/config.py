@@ -1,0 +1,238 @@
+"""Configuration dataclasses: the one place that holds every default number.
+
+`config/*.yaml` mirrors these sections; `load_config` overlays a YAML file on the defaults and
+rejects unknown keys or wrongly typed values with an error naming the key and what was expected.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import yaml
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    radius_m: float = 0.22
+    """Footprint radius used for collision checks and the shield's distance."""
+    v_min_mps: float = 0.0
+    """Lowest linear velocity the agents and shield may command."""
+    v_max_mps: float = 0.5
+    """Highest linear velocity the agents and shield may command."""
+    omega_max_radps: float = 1.0
+    """Angular velocity bound, symmetric: ω ∈ [−omega_max, omega_max]."""
+    dt_s: float = 0.2
+    """Control period (5 Hz)."""
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    n_beams: int = 100
+    """Beams of the adapted scan over 360° (DESIGN §4)."""
+    range_min_m: float = 0.1
+    """Returns closer than this are 'no return' in the simulator's lidar."""
+    range_max_m: float = 5.0
+    """Maximum range; the adapted scan is divided by it."""
+    n_sectors: int = 4
+    """M: sectors of the adapted scan, one obstacle point each."""
+    noise_std_m: float = 0.0
+    """Gaussian range noise of the simulated lidar."""
+    dropout_prob: float = 0.0
+    """Probability that a simulated beam reports no return (NaN)."""
+    height_m: float = 0.2
+    """Height of the simulated lidar's rays above the floor."""
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    env: str = "env1"
+    """Environment id: env1 (5 pillars), env2 (6 pillars + 6 L walls), env3 (8 + 8)."""
+    arena_size_m: float = 9.0
+    """Side of the walled square arena."""
+    goal_tolerance_m: float = 0.3
+    """A goal counts as reached when the robot centre is this close."""
+    max_steps: int = 500
+    """Episode time limit (truncation)."""
+    stuck_steps: int = 30
+    """Consecutive steps without moving that end an episode as stuck."""
+    stuck_motion_m: float = 0.01
+    """Moving less than this in one step counts as 'not moving'."""
+    pillar_radius_m: tuple = (0.15, 0.35)
+    """Range of pillar radii, sampled per pillar."""
+    wall_length_m: tuple = (0.8, 1.6)
+    """Range of L-wall leg lengths, sampled per leg."""
+    wall_thickness_m: float = 0.1
+    """Thickness of L-walls and of the arena walls."""
+    obstacle_height_m: float = 0.5
+    """Height of all obstacles."""
+    clearance_m: float = 0.3
+    """Minimum free space between obstacles and robot start or goal."""
+    min_goal_distance_m: float = 1.5
+    """Goals are sampled at least this far from the robot."""
+
+
+@dataclass(frozen=True)
+class ShieldConfig:
+    horizon: int = 10
+    """T: prediction steps (T·dt = 2 s)."""
+    r_diag: tuple = (0.01, 0.01)
+    """R = diag(r_v, r_ω): weight on a_1..a_{T-1}."""
+    dist_eps_m: float = 0.05
+    """Floor of the obstacle distance dist = max(‖p − o‖ − radius, eps) in the 1/dist term."""
+    r0_min: float = 0.01
+    """Lower end of the supervisor's log-scale map to R0 entries."""
+    r0_max: float = 100.0
+    """Upper end of the supervisor's log-scale map to R0 entries."""
+    w_max: float = 1.0
+    """Upper end of the supervisor's linear map to obstacle weights ω_j ∈ [0, w_max]."""
+    tuned_r0: tuple = (1.0, 1.0)
+    """Fixed R0 of the tuned (hard-constraint) shield."""
+    tuned_clearance_m: float = 0.1
+    """δ of the tuned shield: obstacle centre distance ≥ radius + δ."""
+    default_weights: tuple = (1.0, 1.0, 0.2, 0.2, 0.2, 0.2)
+    """Fallback weights (r_v, r_ω, ω_1..ω_M) when the supervisor's are missing or invalid."""
+    time_budget_s: float = 0.05
+    """A solve slower than this is treated as a failure and falls back."""
+
+
+@dataclass(frozen=True)
+class Config:
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    shield: ShieldConfig = field(default_factory=ShieldConfig)
+    extra: Mapping[str, Any] = field(default_factory=dict)
+    """Sections this module does not type (e.g. `train`), kept verbatim for their owners."""
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+ENVIRONMENTS = ("env1", "env2", "env3")
+
+
+def _coerce(section: str, key: str, default: Any, value: Any) -> Any:
+    where = f"{section}.{key}"
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ValueError(f"config {where}={value!r}: expected true or false")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"config {where}={value!r}: expected an integer")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ValueError(f"config {where}={value!r}: expected a finite number")
+        return float(value)
+    if isinstance(default, tuple):
+        if not isinstance(value, (list, tuple)) or len(value) != len(default):
+            raise ValueError(f"config {where}={value!r}: expected a list of {len(default)} numbers")
+        return tuple(_coerce(section, key, d, v) for d, v in zip(default, value))
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ValueError(f"config {where}={value!r}: expected a string")
+        return value
+    return value
+
+
+def _overlay(section: str, obj: Any, values: Mapping[str, Any]) -> Any:
+    known = {f.name: f for f in dataclasses.fields(obj)}
+    changes = {}
+    for key, value in values.items():
+        if key not in known:
+            raise ValueError(
+                f"config {section}.{key}: unknown key; expected one of {sorted(known)}")
+        changes[key] = _coerce(section, key, getattr(obj, key), value)
+    return dataclasses.replace(obj, **changes)
+
+
+def validate(cfg: Config) -> Config:
+    """Range checks that span fields. Raises ValueError naming the bad value."""
+    r, l, w, s = cfg.robot, cfg.lidar, cfg.world, cfg.shield
+    checks = [
+        (r.radius_m > 0, f"robot.radius_m={r.radius_m}: expected > 0"),
+        (r.v_max_mps > r.v_min_mps, f"robot.v_max_mps={r.v_max_mps}: expected > v_min_mps={r.v_min_mps}"),
+        (r.omega_max_radps > 0, f"robot.omega_max_radps={r.omega_max_radps}: expected > 0"),
+        (r.dt_s > 0, f"robot.dt_s={r.dt_s}: expected > 0"),
+        (l.n_beams >= l.n_sectors >= 1, f"lidar.n_beams={l.n_beams}, n_sectors={l.n_sectors}: expected n_beams >= n_sectors >= 1"),
+        (l.n_beams % l.n_sectors == 0, f"lidar.n_beams={l.n_beams}: expected a multiple of n_sectors={l.n_sectors}"),
+        (0 <= l.range_min_m < l.range_max_m, f"lidar.range_min_m={l.range_min_m}, range_max_m={l.range_max_m}: expected 0 <= min < max"),
+        (l.noise_std_m >= 0, f"lidar.noise_std_m={l.noise_std_m}: expected >= 0"),
+        (0 <= l.dropout_prob < 1, f"lidar.dropout_prob={l.dropout_prob}: expected in [0, 1)"),
+        (w.env in ENVIRONMENTS, f"world.env={w.env!r}: expected one of {list(ENVIRONMENTS)}"),
+        (w.arena_size_m > 2, f"world.arena_size_m={w.arena_size_m}: expected > 2"),
+        (w.max_steps >= 1, f"world.max_steps={w.max_steps}: expected >= 1"),
+        (w.stuck_steps >= 1, f"world.stuck_steps={w.stuck_steps}: expected >= 1"),
+        (s.horizon >= 2, f"shield.horizon={s.horizon}: expected >= 2"),
+        (min(s.r_diag) >= 0, f"shield.r_diag={s.r_diag}: expected >= 0"),
+        (s.dist_eps_m > 0, f"shield.dist_eps_m={s.dist_eps_m}: expected > 0"),
+        (0 < s.r0_min < s.r0_max, f"shield.r0_min={s.r0_min}, r0_max={s.r0_max}: expected 0 < min < max"),
+        (s.w_max >= 0, f"shield.w_max={s.w_max}: expected >= 0"),
+        (len(s.default_weights) == 2 + l.n_sectors, f"shield.default_weights has {len(s.default_weights)} values: expected 2 + n_sectors = {2 + l.n_sectors}"),
+        (s.time_budget_s > 0, f"shield.time_budget_s={s.time_budget_s}: expected > 0"),
+    ]
+    for ok, msg in checks:
+        if not ok:
+            raise ValueError(f"invalid config: {msg}")
+    return cfg
+
+
+def from_dict(data: Mapping[str, Any] | None, base: Config | None = None) -> Config:
+    """Overlay a nested mapping {section: {key: value}} on `base` (defaults if None)."""
+    cfg = base or Config()
+    data = dict(data or {})
+    typed = {}
+    extra = dict(cfg.extra)
+    for section, values in data.items():
+        if section in ("robot", "lidar", "world", "shield"):
+            if not isinstance(values, Mapping):
+                raise ValueError(f"config {section}: expected a mapping, got {values!r}")
+            typed[section] = _overlay(section, getattr(cfg, section), values)
+        else:
+            extra[section] = values
+    return validate(dataclasses.replace(cfg, **typed, extra=extra))
+
+
+def share_dir() -> str:
+    """The installed share/dynshield_ros (colcon/pip) or the source tree root."""
+    try:
+        from ament_index_python.packages import get_package_share_directory  # noqa: PLC0415
+
+        return get_package_share_directory("dynshield_ros")
+    except Exception:  # not installed through ament: use the source checkout
+        return os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def config_path(name: str) -> str:
+    """Path of config/<name> in the source tree if present, else in the installed share dir."""
+    src = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "config", name)
+    if os.path.exists(src):
+        return src
+    return os.path.join(share_dir(), "config", name)
+
+
+def load_config(*paths: str, overrides: Mapping[str, Any] | None = None) -> Config:
+    """Defaults, then each YAML file in order, then `overrides`; validated."""
+    cfg = Config()
+    for path in paths:
+        with open(path, encoding="utf-8") as f:
+            data = yaml.safe_load(f) or {}
+        if not isinstance(data, Mapping):
+            raise ValueError(f"config file {path}: expected a mapping at top level")
+        cfg = from_dict(data, cfg)
+    if overrides:
+        cfg = from_dict(overrides, cfg)
+    return cfg
+
+
+def default_config(env: str | None = None) -> Config:
+    """config/sim.yaml + config/shield.yaml (+ train.yaml if present), optionally for `env`."""
+    paths = [config_path(n) for n in ("sim.yaml", "shield.yaml", "train.yaml")]
+    cfg = load_config(*[p for p in paths if os.path.exists(p)])
+    if env is not None:
+        cfg = from_dict({"world": {"env": env}}, cfg)
+    return cfg
