@@ -1,0 +1,51 @@
+"""`dynshield`: the user CLI (demo, train, replay, plot, bench, ...).
+
+Each subcommand lives in its own module and is imported only when used, so `dynshield --help`
+stays fast and a missing optional dependency only affects its own command.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# subcommand -> (module, help). Each module has main(argv: list[str]) -> int.
+COMMANDS = {
+    "demo": ("dynshield_ros.demo", "run the simulated ROSbot with the shielded policies"),
+    "train": ("dynshield_ros.train_cli", "train one method on one environment"),
+    "experiment": ("dynshield_ros.experiment", "run a sweep of training runs"),
+    "evaluate": ("dynshield_ros.evaluate", "evaluate a policy deterministically"),
+    "replay": ("dynshield_ros.replay", "replay / inspect / re-shield an MCAP recording"),
+    "plot": ("dynshield_ros.plot", "plot training metrics like the paper's figure"),
+    "preflight": ("dynshield_ros.preflight", "check topics and policy files before the robot moves"),
+}
+BENCHES = ("sim", "shield", "sac", "pendulum", "train", "loop")
+
+
+def _bench(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="dynshield bench", description="benchmarks; last line is one JSON object")
+    p.add_argument("name", choices=BENCHES)
+    args, rest = p.parse_known_args(argv)
+    return int(importlib.import_module(f"dynshield_ros.bench.{args.name}").main(rest) or 0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    p = argparse.ArgumentParser(prog="dynshield", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="cmd", metavar="COMMAND")
+    for name, (_mod, text) in COMMANDS.items():
+        sub.add_parser(name, help=text, add_help=False)
+    sub.add_parser("bench", help=f"benchmarks: {', '.join(BENCHES)}", add_help=False)
+    if not argv or argv[0] in ("-h", "--help"):
+        p.print_help()
+        return 0
+    cmd, rest = argv[0], argv[1:]
+    if cmd == "bench":
+        return _bench(rest)
+    if cmd not in COMMANDS:
+        p.error(f"unknown command {cmd!r}; expected one of {sorted([*COMMANDS, 'bench'])}")
+    return int(importlib.import_module(COMMANDS[cmd][0]).main(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

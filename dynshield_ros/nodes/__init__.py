@@ -1,0 +1,1 @@
+"""The rclpy nodes: thin glue around dynshield_ros.core."""
