@@ -1,0 +1,74 @@
+"""The one scan adapter (DESIGN §4): any LaserScan geometry → N beams over 360° in base_link.
+
+Beam i of the output looks at angle −π + i·2π/N in `base_link` and holds the minimum of the raw
+beams whose angle (after the lidar's mounting yaw) falls in its bin [θ_i − Δ/2, θ_i + Δ/2).
+Raw values: NaN or below the message's range_min → no return (range_max); −inf → 0 (REP 117:
+too close to measure); +inf → range_max. The result is clipped to [0, range_max_m] and divided by
+range_max_m (the configured lidar range, not the message's). Bins that no raw beam covers (a
+partial field of view) read as no return.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .config import Config
+
+
+def beam_angles(n_beams: int) -> np.ndarray:
+    """Angles [rad] of the adapted beams in base_link: −π + i·2π/N."""
+    return -math.pi + np.arange(n_beams) * (2.0 * math.pi / n_beams)
+
+
+def adapt_scan(ranges, angle_min: float, angle_increment: float, range_min: float,
+               range_max: float, cfg: Config, yaw_offset_rad: float = 0.0) -> np.ndarray:
+    """Raw LaserScan fields → (N,) float64 in [0, 1], N = cfg.lidar.n_beams.
+
+    `angle_increment` may be negative (a lidar scanning clockwise); `yaw_offset_rad` is the
+    lidar's mounting yaw in base_link. Raises ValueError for a geometry that cannot be a scan.
+    """
+    n_out = cfg.lidar.n_beams
+    r_max = cfg.lidar.range_max_m
+    raw = np.asarray(ranges, dtype=np.float64).reshape(-1)
+    if raw.size == 0:
+        raise ValueError("scan has 0 ranges: expected at least 1")
+    for name, value in (("angle_min", angle_min), ("angle_increment", angle_increment),
+                        ("yaw_offset_rad", yaw_offset_rad)):
+        if not math.isfinite(value):
+            raise ValueError(f"scan {name}={value!r}: expected a finite number")
+    if raw.size > 1 and angle_increment == 0.0:
+        raise ValueError(f"scan angle_increment=0 with {raw.size} ranges: expected non-zero")
+    r_lo = range_min if math.isfinite(range_min) and range_min > 0 else 0.0
+
+    vals = raw.copy()
+    neg_inf = np.isneginf(vals)
+    no_return = np.isnan(vals) | (vals < r_lo)
+    vals[no_return] = r_max
+    vals[neg_inf] = 0.0
+    vals = np.clip(vals, 0.0, r_max)  # +inf → r_max
+
+    step = 2.0 * math.pi / n_out
+    angles = angle_min + yaw_offset_rad + np.arange(raw.size) * angle_increment
+    idx = np.floor((angles + math.pi) / step + 0.5).astype(np.int64) % n_out
+    out = np.full(n_out, r_max)
+    np.minimum.at(out, idx, vals)
+    return out / r_max
+
+
+def sector_points(scan01: np.ndarray, cfg: Config) -> np.ndarray:
+    """(M, 2) obstacle points (x, y) [m] in base_link: the nearest beam of each of M sectors.
+
+    Sector j covers adapted beams [j·N/M, (j+1)·N/M), i.e. starts behind the robot at −π.
+    """
+    n, m = cfg.lidar.n_beams, cfg.lidar.n_sectors
+    scan01 = np.asarray(scan01, dtype=np.float64)
+    if scan01.shape != (n,):
+        raise ValueError(f"scan shape {scan01.shape}: expected ({n},)")
+    per = n // m
+    blocks = scan01.reshape(m, per)
+    j = np.argmin(blocks, axis=1)
+    idx = np.arange(m) * per + j
+    d = blocks[np.arange(m), j] * cfg.lidar.range_max_m
+    theta = beam_angles(n)[idx]
+    return np.stack([d * np.cos(theta), d * np.sin(theta)], axis=-1)

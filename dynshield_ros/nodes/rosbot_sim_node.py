@@ -1,0 +1,154 @@
+"""rosbot_sim_node: the PyBullet world standing in for the ROSbot XL, its lidar and its tracker.
+
+Publishes /scan (SensorDataQoS, frame `laser`), /odom (odom → base_link), /goal_pose (transient
+local), /clock (sim time) and /episode/events; obeys /cmd_vel (Twist or TwistStamped).
+
+Modes:
+- `realtime`: one world step per dt of wall time with the latest command (zero if older than
+  `cmd_timeout_s`).
+- `lockstep`: one step as soon as a command arrives after the latest scan was published, or after
+  `lockstep_timeout_s` of wall time with zero velocity. Sim time advances exactly dt per step, so a
+  run is deterministic and as fast as the nodes in the loop.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import numpy as np
+import rclpy
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
+from sensor_msgs.msg import LaserScan
+from std_msgs.msg import String
+
+from .. import ros_io
+from ..core.world import StepResult, World
+
+
+class RosbotSimNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("rosbot_sim", **kwargs)
+        self.cfg = ros_io.declare_config(self, ("robot", "lidar", "world"))
+        d = ros_io.describe
+        self.mode = self.declare_parameter("mode", "realtime", d("mode", "realtime (5 Hz wall clock) or lockstep")).value
+        if self.mode not in ("realtime", "lockstep"):
+            raise ValueError(f"parameter mode={self.mode!r}: expected 'realtime' or 'lockstep'")
+        self.seed = int(self.declare_parameter("seed", 0, d("seed", "seed of the first episode; -1 = random", -1, 2**31 - 1)).value)
+        self.lockstep_timeout_s = float(self.declare_parameter(
+            "lockstep_timeout_s", 2.0, d("lockstep_timeout_s", "lockstep: wall time to wait for a command before stepping with zero velocity", 0.001, 60.0)).value)
+        self.cmd_timeout_s = float(self.declare_parameter(
+            "cmd_timeout_s", 0.5, d("cmd_timeout_s", "realtime: a command older than this is treated as zero", 0.01, 10.0)).value)
+        self.stamped = bool(self.declare_parameter("cmd_vel_stamped", False, d("cmd_vel_stamped", "subscribe TwistStamped instead of Twist")).value)
+        self.max_episodes = int(self.declare_parameter("max_episodes", 0, d("max_episodes", "stop stepping after this many episodes; 0 = never", 0, 10**9)).value)
+        topic = lambda name, default: self.declare_parameter(f"topics.{name}", default, d(f"topics.{name}", f"topic for {name}")).value  # noqa: E731
+        frame = lambda name, default: self.declare_parameter(f"frames.{name}", default, d(f"frames.{name}", f"frame id of {name}")).value  # noqa: E731
+        self.frames = {k: frame(k, v) for k, v in (("odom", "odom"), ("base", "base_link"), ("laser", "laser"))}
+
+        self.pub_scan = self.create_publisher(LaserScan, topic("scan", "/scan"), ros_io.SENSOR_QOS)
+        self.pub_odom = self.create_publisher(Odometry, topic("odom", "/odom"), ros_io.ODOM_QOS)
+        self.pub_goal = self.create_publisher(PoseStamped, topic("goal", "/goal_pose"), ros_io.GOAL_QOS)
+        self.pub_clock = self.create_publisher(Clock, topic("clock", "/clock"), 10)
+        self.pub_events = self.create_publisher(String, topic("events", "/episode/events"), ros_io.EVENTS_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(ros_io.twist_type(self.stamped), topic("cmd_vel", "/cmd_vel"), self._on_cmd, ros_io.CMD_QOS)
+
+        self.world = World(self.cfg)
+        self.dt_ns = int(round(self.cfg.robot.dt_s * 1e9))
+        self.sim_steps = 0
+        self.episodes = 0
+        self.counts = {"goal_reached": 0, "collision": 0, "stuck": 0, "time_limit": 0, "rejected_cmd": 0}
+        self.cmd = np.zeros(2)
+        self.cmd_wall = -math.inf
+        self.waiting_since = None  # lockstep: wall time the latest scan was published
+        self._last_goal = None
+        self._publish(self.world.reset(None if self.seed < 0 else self.seed))
+        self.episodes = 1
+        if self.mode == "realtime":
+            self.create_timer(self.cfg.robot.dt_s, self._on_realtime_tick)
+        else:
+            self.create_timer(min(0.01, self.lockstep_timeout_s / 4), self._on_lockstep_timer)
+        self.create_timer(1.0, self._publish_diagnostics)
+
+    # ----- time ---------------------------------------------------------------------------------
+    def close(self) -> None:
+        self.world.close()
+
+    def sim_time_ns(self) -> int:
+        return self.sim_steps * self.dt_ns
+
+    # ----- inputs -------------------------------------------------------------------------------
+    def _on_cmd(self, msg) -> None:
+        vel = ros_io.twist_to_vel(msg)
+        if not np.all(np.isfinite(vel)):
+            self.counts["rejected_cmd"] += 1
+            self.get_logger().warn(f"rejected non-finite /cmd_vel {vel.tolist()}: treated as zero",
+                                   throttle_duration_sec=1.0)
+            vel = np.zeros(2)
+        self.cmd = self.world.clip_command(float(vel[0]), float(vel[1]))
+        self.cmd_wall = time.monotonic()
+        if self.mode == "lockstep" and self.waiting_since is not None:
+            self._advance(self.cmd)
+
+    def _on_realtime_tick(self) -> None:
+        fresh = time.monotonic() - self.cmd_wall <= self.cmd_timeout_s
+        self._advance(self.cmd if fresh else np.zeros(2))
+
+    def _on_lockstep_timer(self) -> None:
+        if self.waiting_since is not None and time.monotonic() - self.waiting_since > self.lockstep_timeout_s:
+            self._advance(np.zeros(2))
+
+    # ----- stepping -----------------------------------------------------------------------------
+    def _advance(self, cmd: np.ndarray) -> None:
+        if self.max_episodes and self.episodes > self.max_episodes:
+            return
+        self.waiting_since = None
+        res = self.world.step(float(cmd[0]), float(cmd[1]))
+        self.sim_steps += 1
+        for e in res.events:
+            if e in self.counts:
+                self.counts[e] += 1
+        if res.terminated or res.truncated:
+            self._publish(res)
+            self.episodes += 1
+            if self.max_episodes and self.episodes > self.max_episodes:
+                return
+            self._publish(self.world.reset())
+        else:
+            self._publish(res)
+
+    def _publish(self, res: StepResult) -> None:
+        ns = self.sim_time_ns()
+        stamp = ros_io.ns_to_stamp(ns)
+        self.pub_clock.publish(Clock(clock=stamp))
+        for e in res.events:
+            self.pub_events.publish(ros_io.event_msg(e, sim_time_s=ns * 1e-9, step=res.step,
+                                                     episode=self.world.episode,
+                                                     pose=[round(float(x), 4) for x in res.pose],
+                                                     goal=[round(float(x), 4) for x in res.goal]))
+        goal = tuple(np.round(res.goal, 9))
+        if goal != self._last_goal:
+            self.pub_goal.publish(ros_io.make_goal_msg(res.goal, stamp, self.frames["odom"]))
+            self._last_goal = goal
+        self.pub_odom.publish(ros_io.make_odom_msg(res.pose, res.velocity, stamp, self.frames["odom"], self.frames["base"]))
+        self.pub_scan.publish(ros_io.make_scan_msg(res.ranges, stamp, self.frames["laser"], self.cfg))
+        if self.mode == "lockstep":
+            self.waiting_since = time.monotonic()
+
+    def _publish_diagnostics(self) -> None:
+        st = ros_io.diagnostic("rosbot_sim", ros_io.OK, f"{self.mode}, episode {self.world.episode}",
+                               {"sim_time_s": self.sim_time_ns() * 1e-9, "steps": self.sim_steps,
+                                "env": self.cfg.world.env, **self.counts})
+        self.pub_diag.publish(ros_io.diagnostic_array(self.get_clock().now().to_msg(), [st]))
+
+
+def main(args=None) -> int:
+    return ros_io.run_node(RosbotSimNode, __doc__, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

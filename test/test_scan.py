@@ -1,0 +1,111 @@
+"""Scan adapter properties (DESIGN §4)."""
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dynshield_ros.core.config import default_config
+from dynshield_ros.core.scan import adapt_scan, beam_angles, sector_points
+
+CFG = default_config()
+N, RMAX = CFG.lidar.n_beams, CFG.lidar.range_max_m
+
+raw_value = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32),
+                      st.floats(min_value=-1.0, max_value=50.0))
+
+
+@st.composite
+def geometries(draw):
+    n = draw(st.integers(1, 4000))
+    inc_mag = draw(st.floats(1e-4, 2 * math.pi / max(n - 1, 1) + 1e-6))
+    inc = inc_mag * draw(st.sampled_from([1.0, -1.0]))
+    angle_min = draw(st.floats(-2 * math.pi, 2 * math.pi))
+    yaw = draw(st.floats(-math.pi, math.pi))
+    return n, angle_min, inc, yaw
+
+
+@settings(max_examples=300, deadline=None)
+@given(geometries(), st.data())
+def test_output_always_100_finite_in_unit_interval(geom, data):
+    n, angle_min, inc, yaw = geom
+    ranges = data.draw(st.lists(raw_value, min_size=n, max_size=n)) if n <= 200 else \
+        np.random.default_rng(n).choice([np.nan, np.inf, -np.inf, -1.0, 0.05, 3.0, 40.0], size=n)
+    out = adapt_scan(ranges, angle_min, inc, 0.1, 40.0, CFG, yaw_offset_rad=yaw)
+    assert out.shape == (N,)
+    assert np.all(np.isfinite(out))
+    assert np.all((out >= 0.0) & (out <= 1.0))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, N - 1), st.floats(0.2, 4.9), st.integers(1, 4000), st.booleans(),
+       st.floats(-math.pi, math.pi))
+def test_single_obstacle_lands_in_right_beam_and_sector(beam, dist, n_raw, clockwise, yaw):
+    """A lidar with any resolution and mounting yaw sees one return at the bearing of `beam`."""
+    target = beam_angles(N)[beam]
+    inc = (2 * math.pi / n_raw) * (-1.0 if clockwise else 1.0)
+    laser_angles = np.arange(n_raw) * inc
+    # the raw beam closest to the target bearing (in base_link) carries the return
+    base_angles = laser_angles + yaw
+    err = np.angle(np.exp(1j * (base_angles - target)))
+    k = int(np.argmin(np.abs(err)))
+    if abs(err[k]) > math.pi / N * 0.999:  # coarse lidar: no raw beam inside this bin
+        return
+    ranges = np.full(n_raw, np.inf)
+    ranges[k] = dist
+    out = adapt_scan(ranges, 0.0, inc, 0.1, 10.0, CFG, yaw_offset_rad=yaw)
+    assert int(np.argmin(out)) == beam
+    assert out[beam] == pytest.approx(dist / RMAX)
+    pts = sector_points(out, CFG)
+    sector = beam // (N // CFG.lidar.n_sectors)
+    assert np.hypot(*pts[sector]) == pytest.approx(dist)
+    bearing = math.atan2(pts[sector][1], pts[sector][0])
+    assert abs(np.angle(np.exp(1j * (bearing - target)))) < 1e-9
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.floats(0.0, 30.0), min_size=1, max_size=1000), st.data())
+def test_min_pooling_never_hides_a_closer_return(values, data):
+    n = len(values)
+    inc = 2 * math.pi / n
+    ranges = np.array(values)
+    out = adapt_scan(ranges, -math.pi, inc, 0.0, 30.0, CFG)
+    i = data.draw(st.integers(0, n - 1))
+    b = int(np.floor((-math.pi + i * inc + math.pi) / (2 * math.pi / N) + 0.5)) % N
+    assert out[b] * RMAX <= min(ranges[i], RMAX) + 1e-9
+    # and making one return closer never makes any output beam farther
+    closer = ranges.copy()
+    closer[i] *= 0.5
+    out2 = adapt_scan(closer, -math.pi, inc, 0.0, 30.0, CFG)
+    assert np.all(out2 <= out + 1e-12)
+
+
+def test_special_values():
+    n = 100
+    inc = 2 * math.pi / n
+    r = np.full(n, 2.5)
+    r[0], r[1], r[2], r[3] = np.nan, np.inf, -np.inf, 0.05  # below range_min 0.1
+    out = adapt_scan(r, -math.pi, inc, 0.1, 5.0, CFG)
+    assert out[0] == 1.0 and out[1] == 1.0 and out[3] == 1.0
+    assert out[2] == 0.0
+    assert out[50] == pytest.approx(0.5)
+
+
+def test_partial_field_of_view_reads_no_return_outside():
+    # 180° front lidar, 2 m everywhere it looks
+    n = 360
+    out = adapt_scan(np.full(n, 2.0), -math.pi / 2, math.pi / n, 0.1, 10.0, CFG)
+    ang = beam_angles(N)
+    front = np.abs(ang) < math.pi / 2 - 0.05
+    back = np.abs(ang) > math.pi / 2 + 0.05
+    assert np.allclose(out[front], 0.4)
+    assert np.allclose(out[back], 1.0)
+
+
+@pytest.mark.parametrize("bad", [dict(ranges=[]), dict(angle_increment=0.0), dict(angle_min=math.nan)])
+def test_bad_geometry_is_a_clear_error(bad):
+    kw = dict(ranges=[1.0, 2.0], angle_min=0.0, angle_increment=0.1)
+    kw.update(bad)
+    with pytest.raises(ValueError, match="expected"):
+        adapt_scan(kw["ranges"], kw["angle_min"], kw["angle_increment"], 0.1, 5.0, CFG)
