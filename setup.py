@@ -28,22 +28,22 @@ def _tree(src: str) -> list:
     return out
 
 
-setup(
-    name=PACKAGE,
-    version="0.1.0",
-    packages=find_packages(exclude=["test"]),
-    data_files=[
-        ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
-        ("share/" + PACKAGE, ["package.xml"]),
-        *_tree("config"),
-        *_tree("policies"),
-    ],
-    install_requires=["setuptools"],
-    zip_safe=True,
-    maintainer="dynshield_ros maintainers",
-    maintainer_email="maintainers@dynshield.invalid",
-    description="Dynamic MPC safety shield for safe RL navigation (ROS 2 Jazzy).",
-    license="Apache-2.0",
-    tests_require=["pytest"],
-    entry_points={"console_scripts": [f"{k} = {v}" for k, v in EXECUTABLES.items()]},
-)
+if __name__ == "__main__":  # importable by the layout test without building
+    setup(
+        name=PACKAGE,
+        version="0.1.0",
+        packages=find_packages(exclude=["test"]),
+        data_files=[
+            ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
+            ("share/" + PACKAGE, ["package.xml"]),
+            *_tree("config"),
+            *_tree("policies"),
+        ],
+        install_requires=["setuptools"],
+        zip_safe=True,
+        maintainer="dynshield_ros maintainers",
+        maintainer_email="maintainers@dynshield.invalid",
+        description="Dynamic MPC safety shield for safe RL navigation (ROS 2 Jazzy).",
+        license="Apache-2.0",
+        entry_points={"console_scripts": [f"{k} = {v}" for k, v in EXECUTABLES.items()]},
+    )

@@ -1,0 +1,60 @@
+"""`colcon build` into a temp workspace gives the layout `ros2 run dynshield_ros <exe>` uses."""
+import importlib.util
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from setup import EXECUTABLES  # noqa: E402
+
+pytestmark = pytest.mark.skipif(shutil.which("colcon") is None and not (Path(sys.prefix) / "bin" / "colcon").exists(),
+                                reason="colcon not installed")
+
+
+def _module_exists(target: str) -> bool:
+    return importlib.util.find_spec(target.split(":")[0]) is not None
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    ws = tmp_path_factory.mktemp("ws")
+    src = ws / "src" / "dynshield_ros"
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT, check=True,
+                           capture_output=True, text=True).stdout.split()
+    for f in files:
+        if (ROOT / f).is_file():
+            (src / f).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / f, src / f)
+    env = dict(os.environ, AMENT_PREFIX_PATH=sys.prefix)
+    colcon = str(Path(sys.prefix) / "bin" / "colcon")
+    r = subprocess.run([colcon, "build", "--base-paths", "src"], cwd=ws, env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return ws / "install" / "dynshield_ros"
+
+
+def test_ament_index_and_share_files(workspace):
+    assert (workspace / "share" / "ament_index" / "resource_index" / "packages" / "dynshield_ros").is_file()
+    assert (workspace / "share" / "dynshield_ros" / "package.xml").is_file()
+    for name in ("sim.yaml", "shield.yaml"):
+        assert (workspace / "share" / "dynshield_ros" / "config" / name).is_file()
+    assert (workspace / "share" / "dynshield_ros" / "policies").is_dir()
+
+
+@pytest.mark.parametrize("exe", sorted(EXECUTABLES))
+def test_executable_installed_and_starts(workspace, exe):
+    if not _module_exists(EXECUTABLES[exe]):
+        pytest.skip(f"{exe}: module not in this tree")
+    path = workspace / "lib" / "dynshield_ros" / exe
+    assert path.is_file() and os.access(path, os.X_OK)
+    site = next((workspace / "lib").glob("python3*/site-packages"))
+    env = dict(os.environ, PYTHONPATH=str(site), AMENT_PREFIX_PATH=f"{workspace}:{sys.prefix}")
+    # run from elsewhere so the source checkout is not what gets imported
+    r = subprocess.run([str(path), "--help"], cwd=workspace, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.strip()

@@ -1,0 +1,121 @@
+"""rosbot_sim_node in plain pytest with an rclpy executor (lockstep mode)."""
+import json
+import math
+
+import numpy as np
+import pytest
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from geometry_msgs.msg import Twist
+from nav_msgs.msg import Odometry
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import LaserScan
+from std_msgs.msg import String
+
+from dynshield_ros import ros_io
+from dynshield_ros.nodes.rosbot_sim_node import RosbotSimNode
+from rosutil import Collector, spin_until
+
+
+@pytest.fixture
+def sim(ros_context):
+    def make(**params):
+        overrides = [Parameter(k, value=v) for k, v in {"mode": "lockstep", "seed": 3, **params}.items()]
+        node = RosbotSimNode(context=ros_context, parameter_overrides=overrides)
+        probe = Node("probe", context=ros_context)
+        ex = SingleThreadedExecutor(context=ros_context)
+        ex.add_node(node)
+        ex.add_node(probe)
+        col = {
+            "scan": Collector(probe, LaserScan, "/scan", ros_io.SENSOR_QOS),
+            "odom": Collector(probe, Odometry, "/odom", ros_io.ODOM_QOS),
+            "clock": Collector(probe, Clock, "/clock", 10),
+            "events": Collector(probe, String, "/episode/events", ros_io.EVENTS_QOS),
+        }
+        pub = probe.create_publisher(Twist, "/cmd_vel", ros_io.CMD_QOS)
+        made.append((node, probe, ex))
+        # wait until the probe is matched so no command is lost
+        assert spin_until(ex, lambda: pub.get_subscription_count() > 0 and node.pub_scan.get_subscription_count() > 0)
+        return node, ex, col, pub
+
+    made = []
+    yield make
+    for node, probe, ex in made:
+        ex.shutdown()
+        node.close()
+        node.destroy_node()
+        probe.destroy_node()
+
+
+def drive(node, ex, col, pub, v, w, steps):
+    """Send one command per new scan, as a controller in lockstep would."""
+    start = node.sim_steps
+    while node.sim_steps < start + steps:
+        n = node.sim_steps
+        pub.publish(ros_io.make_twist(v, w))
+        assert spin_until(ex, lambda: node.sim_steps > n, timeout_s=5.0)
+    spin_until(ex, lambda: len(col["odom"].msgs) > 0 and ros_io.stamp_to_ns(col["odom"].msgs[-1].header.stamp)
+               == node.sim_time_ns(), timeout_s=2.0)
+
+
+def test_drive_forward_0p3_for_10_steps_moves_0p6(sim):
+    node, ex, col, pub = sim()
+    node.world.circles = np.zeros((0, 3))  # open floor in front of the robot
+    node.world._box_array = node.world._box_array[:0]
+    start = node.world.pose.copy()
+    drive(node, ex, col, pub, 0.3, 0.0, 10)
+    p = ros_io.odom_to_pose(col["odom"].msgs[-1])
+    assert math.dist(p[:2], start[:2]) == pytest.approx(0.6, abs=1e-6)
+    assert col["odom"].msgs[-1].twist.twist.linear.x == pytest.approx(0.3)
+
+
+def test_lockstep_sim_time_advances_exactly_dt(sim):
+    node, ex, col, pub = sim()
+    drive(node, ex, col, pub, 0.0, 0.5, 5)
+    stamps = [ros_io.stamp_to_ns(m.header.stamp) for m in col["scan"].msgs]
+    diffs = np.diff(stamps)
+    assert len(diffs) >= 4 and np.all(diffs == int(0.2e9)) and stamps[-1] == 5 * int(0.2e9)
+    assert spin_until(ex, lambda: ros_io.stamp_to_ns(col["clock"].msgs[-1].clock) == 5 * int(0.2e9), 3.0)
+
+
+def test_nan_command_does_not_move_the_robot(sim):
+    node, ex, col, pub = sim()
+    start = node.world.pose.copy()
+    drive(node, ex, col, pub, float("nan"), float("inf"), 3)
+    np.testing.assert_allclose(node.world.pose, start)
+    assert node.counts["rejected_cmd"] == 3
+
+
+def test_collision_gives_event_and_reset(sim):
+    node, ex, col, pub = sim()
+    w = node.world
+    px, py, pr = w.circles[0]
+    w.pose = np.array([px - pr - 0.4, py, 0.0])
+    for _ in range(20):
+        drive(node, ex, col, pub, 0.5, 0.0, 1)
+        if node.counts["collision"]:
+            break
+    spin_until(ex, lambda: sum('"reset"' in m.data for m in col["events"].msgs) >= 1, timeout_s=3)
+    kinds = [json.loads(m.data)["event"] for m in col["events"].msgs]
+    assert "collision" in kinds
+    assert kinds[kinds.index("collision") + 1:].count("reset") == 1
+    assert node.world.episode == 2
+
+
+def test_reach_goal_gives_new_goal(sim):
+    node, ex, col, pub = sim()
+    w = node.world
+    w.pose = np.array([w.goal[0] - 0.4, w.goal[1], 0.0])
+    w.circles = np.zeros((0, 3))
+    w._box_array = w._box_array[:0]
+    old = w.goal.copy()
+    drive(node, ex, col, pub, 0.5, 0.0, 2)
+    spin_until(ex, lambda: any('"goal_reached"' in m.data for m in col["events"].msgs), timeout_s=3)
+    assert any(json.loads(m.data)["event"] == "goal_reached" for m in col["events"].msgs)
+    assert not np.allclose(w.goal, old)
+
+
+def test_bad_parameter_is_a_clear_error(ros_context):
+    with pytest.raises(ValueError, match="mode"):
+        RosbotSimNode(context=ros_context, parameter_overrides=[Parameter("mode", value="fast")])
