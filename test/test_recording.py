@@ -1,0 +1,343 @@
+"""MCAP episode recordings: round trip, rosbag2 layout (checked with readers other than the writer),
+the .tmp-then-rename protocol and recovery from truncated or corrupt files."""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import warnings
+
+import pytest
+
+pytest.importorskip("rclpy")
+pytest.importorskip("mcap")
+
+from builtin_interfaces.msg import Time  # noqa: E402
+from rclpy.serialization import serialize_message  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from geometry_msgs.msg import PoseStamped, Twist, TwistStamped  # noqa: E402
+from nav_msgs.msg import Odometry  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
+from sensor_msgs.msg import LaserScan  # noqa: E402
+from std_msgs.msg import Float32MultiArray, String  # noqa: E402
+
+from dynshield_ros import recording as rec_mod  # noqa: E402
+from dynshield_ros.recording import (  # noqa: E402
+    EpisodeRecorder,
+    RecordingDamagedWarning,
+    RecordingError,
+    iter_raw,
+    message_definition,
+    qos_from_yaml,
+    read_info,
+    read_messages,
+)
+
+DT_NS = 200_000_000
+RUN = {"method": "ours", "env": "env1", "seed": 3, "episode": 7, "step_start": 1400,
+       "config": {"robot": {"dt_s": 0.2}, "shield": {"horizon": 10}}}
+
+
+def stamp(t_ns: int) -> Time:
+    return Time(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
+
+
+def step_messages(i: int) -> list[tuple[str, object]]:
+    """One control tick of every DESIGN §3 topic, with values that identify the tick."""
+    t = i * DT_NS
+    scan = LaserScan()
+    scan.header.stamp, scan.header.frame_id = stamp(t), "laser"
+    scan.angle_min, scan.angle_increment = -math.pi, 2 * math.pi / 100
+    scan.range_min, scan.range_max = 0.1, 5.0
+    scan.ranges = [1.0 + 0.01 * i + 0.001 * k for k in range(100)]
+    odom = Odometry()
+    odom.header.stamp, odom.header.frame_id, odom.child_frame_id = stamp(t), "odom", "base_link"
+    odom.pose.pose.position.x = 0.1 * i
+    odom.pose.covariance[0] = 0.5
+    goal = PoseStamped()
+    goal.header.stamp = stamp(t)
+    goal.pose.position.x, goal.pose.position.y = 3.0, -2.0
+    task = Twist()
+    task.linear.x, task.angular.z = 0.4, 0.01 * i
+    weights = Float32MultiArray(data=[1.0, 2.0, 0.1, 0.2, 0.3, float(i)])
+    cmd = Twist()
+    cmd.linear.x, cmd.angular.z = 0.3, -0.01 * i
+    return [("/scan", scan), ("/odom", odom), ("/goal_pose", goal), ("/task/cmd_vel", task),
+            ("/shield/weights", weights), ("/cmd_vel", cmd),
+            ("/clock", Clock(clock=stamp(t)))]
+
+
+def write_episode(path, n_steps: int = 20, **kwargs) -> list[tuple[str, object, int]]:
+    written = []
+    rec = EpisodeRecorder(**kwargs)
+    rec.begin_episode(path, RUN)
+    for i in range(n_steps):
+        for topic, msg in step_messages(i):
+            rec.write(topic, msg, i * DT_NS)
+            written.append((topic, msg, i * DT_NS))
+        if i == n_steps // 2:
+            ev = String(data=json.dumps({"event": "goal_reached", "step": i}))
+            rec.write("/episode/events", ev, i * DT_NS)
+            written.append(("/episode/events", ev, i * DT_NS))
+    final = rec.end_episode([{"event": "collision", "step": n_steps - 1}], step_end=1400 + n_steps)
+    assert final == str(path)
+    return written
+
+
+def test_round_trip_every_topic_type_and_timestamp(tmp_path):
+    path = tmp_path / "ep.mcap"
+    written = write_episode(path)
+    read = list(read_messages(path))
+    assert len(read) == len(written)
+    for (topic, msg, t), (rtopic, rmsg, rt) in zip(written, read):
+        assert (rtopic, rt) == (topic, t)
+        assert type(rmsg) is type(msg)
+        # float32 fields hold float64 values until serialised; compare what went on the wire
+        assert serialize_message(rmsg) == serialize_message(msg)
+    odom = [m for t, m, _ in read if t == "/odom"]
+    assert odom[3].pose.pose.position.x == pytest.approx(0.3) and odom[3].header.stamp.nanosec == 600_000_000
+    only = list(read_messages(path, topics=["/cmd_vel", "/scan"]))
+    assert [x[0] for x in only] == [w[0] for w in written if w[0] in ("/cmd_vel", "/scan")]
+
+
+def test_info_lists_topics_counts_duration_metadata_and_events(tmp_path):
+    path = tmp_path / "ep.mcap"
+    write_episode(path, n_steps=11)
+    info = read_info(path)
+    assert info.complete and info.problem is None
+    assert info.topics["/scan"].type == "sensor_msgs/msg/LaserScan"
+    assert info.topics["/shield/weights"].type == "std_msgs/msg/Float32MultiArray"
+    assert info.topics["/odom"].count == 11 and info.topics["/episode/events"].count == 1
+    assert info.message_count == 11 * 7 + 1
+    assert info.duration_s == pytest.approx(2.0)
+    assert info.run["method"] == "ours" and info.run["seed"] == 3
+    assert info.run["config"] == RUN["config"]
+    assert info.episode["step_end"] == 1411
+    assert info.episode["events"] == [{"event": "collision", "step": 10}]
+    assert info.events == [{"event": "goal_reached", "step": 5, "t_ns": 5 * DT_NS}]
+    assert info.metadata["rosbag2"]["ROS_DISTRO"] == "jazzy"
+
+
+def test_unknown_topics_take_any_type_but_one_type_per_topic(tmp_path):
+    path = tmp_path / "any.mcap"
+    rec = EpisodeRecorder()
+    rec.begin_episode(path)
+    diag = DiagnosticArray(status=[DiagnosticStatus(name="shield", message="ok")])
+    rec.write("/my/diagnostics", diag, 5)
+    stamped = TwistStamped()
+    stamped.twist.linear.x = 0.25
+    rec.write("/cmd_vel", stamped, 6)  # DESIGN: TwistStamped by parameter
+    with pytest.raises(TypeError, match="recorded as geometry_msgs/msg/TwistStamped"):
+        rec.write("/cmd_vel", Twist(), 7)
+    with pytest.raises(TypeError, match="not a ROS message"):
+        rec.write("/x", object(), 8)
+    rec.end_episode()
+    info = read_info(path)
+    assert info.topics["/my/diagnostics"].type == "diagnostic_msgs/msg/DiagnosticArray"
+    assert info.topics["/cmd_vel"].type == "geometry_msgs/msg/TwistStamped"
+    got = {t: m for t, m, _ in read_messages(path)}
+    assert got["/my/diagnostics"] == diag and got["/cmd_vel"] == stamped
+
+
+def test_schema_text_is_rosbag2_full_definition():
+    text = message_definition("nav_msgs/msg/Odometry")
+    sections = text.split("\n" + "=" * 80 + "\n")
+    share = os.path.join(os.path.dirname(rec_mod._interface_file("nav_msgs", "msg", "Odometry", ".msg")))
+    with open(os.path.join(share, "Odometry.msg"), encoding="utf-8") as f:
+        assert sections[0] == f.read()
+    names = [s.split("\n", 1)[0] for s in sections[1:]]
+    assert all(n.startswith("MSG: ") for n in names)
+    names = [n[5:] for n in names]
+    assert len(names) == len(set(names))  # each dependency once
+    assert set(names) == {"std_msgs/Header", "builtin_interfaces/Time", "geometry_msgs/PoseWithCovariance",
+                          "geometry_msgs/Pose", "geometry_msgs/Point", "geometry_msgs/Quaternion",
+                          "geometry_msgs/TwistWithCovariance", "geometry_msgs/Twist",
+                          "geometry_msgs/Vector3"}
+    assert "MSG:" not in message_definition("std_msgs/msg/String")
+
+
+def test_layout_with_mcap_ros2_reader(tmp_path):
+    """Summary/index-based reading by the mcap library and CDR decoding by mcap_ros2 from the
+    schema text alone (no rclpy), as Foxglove does."""
+    pytest.importorskip("mcap_ros2")
+    import yaml
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    path = tmp_path / "ep.mcap"
+    written = write_episode(path)
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        assert reader.get_header().profile == "ros2"
+        summary = reader.get_summary()
+        assert summary.statistics.message_count == len(written)
+        assert summary.chunk_indexes and all(ci.message_index_length > 0 for ci in summary.chunk_indexes)
+        assert {s.encoding for s in summary.schemas.values()} == {"ros2msg"}
+        assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
+        schemas = {s.name: s.data.decode() for s in summary.schemas.values()}
+        odom = schemas["nav_msgs/msg/Odometry"]
+        for dep in ("geometry_msgs/PoseWithCovariance", "std_msgs/Header", "builtin_interfaces/Time"):
+            assert f"\n{'=' * 80}\nMSG: {dep}\n" in odom
+        channels = {c.topic: c for c in summary.channels.values()}
+        scan_qos = yaml.safe_load(channels["/scan"].metadata["offered_qos_profiles"])
+        assert scan_qos[0]["reliability"] == "best_effort" and scan_qos[0]["history"] == "keep_last"
+        goal_qos = yaml.safe_load(channels["/goal_pose"].metadata["offered_qos_profiles"])
+        assert goal_qos[0]["durability"] == "transient_local"
+        assert channels["/odom"].metadata["topic_type_hash"].startswith("RIHS01_")
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert json.loads(meta["dynshield"]["config"]) == RUN["config"]
+        bag = yaml.safe_load(meta["rosbag2"]["serialized_metadata"])
+        assert bag["version"] == 9 and bag["ros_distro"] == "jazzy" and bag["storage_identifier"] == "mcap"
+        assert bag["message_count"] == len(written)
+        assert {t["topic_metadata"]["name"]: t["message_count"] for t in bag["topics_with_message_count"]}["/scan"] == 20
+        decoded = [(c.topic, m.log_time, d) for _s, c, m, d in reader.iter_decoded_messages(log_time_order=False)]
+    assert [(t, lt) for t, lt, _ in decoded] == [(t, lt) for t, _, lt in written]
+    by_topic = {}
+    for t, _, d in decoded:
+        by_topic.setdefault(t, []).append(d)
+    assert by_topic["/odom"][4].pose.pose.position.x == pytest.approx(0.4)
+    assert by_topic["/odom"][4].header.stamp.nanosec == 800_000_000
+    assert list(by_topic["/shield/weights"][3].data) == pytest.approx([1, 2, 0.1, 0.2, 0.3, 3])
+    assert by_topic["/scan"][2].ranges[5] == pytest.approx(1.025, abs=1e-6)
+
+
+def test_layout_with_rosbags_reader(tmp_path):
+    """rosbags: an independent pure-Python rosbag2 implementation (own MCAP parser, .msg parser
+    and CDR decoder) that opens the file as a rosbag2 storage file."""
+    pytest.importorskip("rosbags")
+    from pathlib import Path
+
+    from rosbags.highlevel import AnyReader
+
+    path = tmp_path / "ep.mcap"
+    written = write_episode(path)
+    with AnyReader([Path(path)]) as reader:
+        conns = {c.topic: c for c in reader.connections}
+        assert conns["/odom"].msgtype == "nav_msgs/msg/Odometry" and conns["/odom"].msgcount == 20
+        assert conns["/scan"].ext.offered_qos_profiles[0].reliability.name == "BEST_EFFORT"
+        assert reader.message_count == len(written)
+        got = [(c.topic, t, reader.deserialize(raw, c.msgtype)) for c, t, raw in reader.messages()]
+    assert [(t, ts) for t, ts, _ in got] == [(t, ts) for t, _, ts in written]
+    cmd = [m for t, _, m in got if t == "/cmd_vel"]
+    assert cmd[7].angular.z == pytest.approx(-0.07)
+
+
+def test_tmp_then_rename_and_a_crash_leaves_finished_episodes_untouched(tmp_path):
+    first = tmp_path / "ep_000.mcap"
+    write_episode(first, n_steps=5)
+    digest = hashlib.sha256(first.read_bytes()).hexdigest()
+
+    second = tmp_path / "ep_001.mcap"
+    rec = EpisodeRecorder(chunk_size=4096)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        with rec:
+            rec.begin_episode(second, RUN)
+            assert rec.path == str(second) and os.path.exists(str(second) + ".tmp")
+            assert not second.exists()
+            for i in range(50):
+                for topic, msg in step_messages(i):
+                    rec.write(topic, msg, i * DT_NS)
+            raise RuntimeError("simulated crash")
+    assert not second.exists()
+    tmp = str(second) + ".tmp"
+    assert os.path.exists(tmp)
+    assert hashlib.sha256(first.read_bytes()).hexdigest() == digest
+    assert read_info(first).complete
+
+    problems = []
+    got = list(iter_raw(tmp, on_problem=problems.append))
+    assert len(problems) == 1 and "without a footer" in problems[0]
+    assert 0 < len(got) < 50 * 7  # all chunks flushed before the crash; the open one is lost
+    expected = [(topic, i * DT_NS) for i in range(50) for topic, _ in step_messages(i)]
+    assert [(m.topic, m.t_ns) for m in got] == expected[:len(got)]
+
+
+def test_truncated_file_yields_every_complete_message_before_the_cut(tmp_path):
+    path = tmp_path / "ep.mcap"
+    write_episode(path, n_steps=40, chunk_size=8192)
+    data = path.read_bytes()
+    full = [(m.topic, m.t_ns, m.data) for m in iter_raw(path)]
+    cut_path = tmp_path / "cut.mcap"
+    counts = []
+    for cut in range(9, len(data), max(1, len(data) // 400)):
+        cut_path.write_bytes(data[:cut])
+        problems = []
+        got = [(m.topic, m.t_ns, m.data) for m in iter_raw(cut_path, on_problem=problems.append)]
+        assert got == full[:len(got)]
+        assert len(problems) == 1 and str(cut_path) in problems[0]
+        counts.append(len(got))
+    assert counts == sorted(counts)
+    assert counts[-1] == len(full)  # a cut in the summary section loses no message
+    assert len(set(counts)) > len(full) // 4  # recovery works message by message, not chunk by chunk
+
+    cut_path.write_bytes(data[: len(data) // 2])
+    with pytest.warns(RecordingDamagedWarning, match="cut off"):
+        msgs = list(read_messages(cut_path))
+    assert 0 < len(msgs) < len(full)
+    info = read_info(cut_path)
+    assert not info.complete and "cut off" in info.problem
+    assert info.message_count == len(msgs)
+
+
+def test_corrupt_chunk_stops_with_a_clear_error(tmp_path):
+    path = tmp_path / "ep.mcap"
+    write_episode(path, n_steps=40, chunk_size=8192)
+    data = bytearray(path.read_bytes())
+    full = list(iter_raw(path))
+    data[len(data) // 2] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    problems = []
+    got = list(iter_raw(bad, on_problem=problems.append))
+    assert len(problems) == 1 and ("corrupt" in problems[0] or "unknown" in problems[0])
+    assert 0 < len(got) < len(full)
+    assert [(m.topic, m.t_ns) for m in got] == [(m.topic, m.t_ns) for m in full[:len(got)]]
+
+
+def test_not_an_mcap_file_or_missing_is_a_clear_error(tmp_path):
+    other = tmp_path / "x.mcap"
+    other.write_bytes(b"hello, this is not a recording")
+    with pytest.raises(RecordingError, match="not an MCAP file"):
+        list(read_messages(other))
+    with pytest.raises(RecordingError, match="cannot read recording"):
+        read_info(tmp_path / "missing.mcap")
+
+
+def test_recorder_misuse_and_options(tmp_path):
+    rec = EpisodeRecorder(record_clock=True, compression="zstd")
+    with pytest.raises(RecordingError, match="begin_episode"):
+        rec.write("/cmd_vel", Twist(), 0)
+    rec.begin_episode(tmp_path / "a")  # .mcap is appended
+    with pytest.raises(RecordingError, match="still open"):
+        rec.begin_episode(tmp_path / "b.mcap")
+    with pytest.raises(ValueError, match="t_ns=-1"):
+        rec.write("/cmd_vel", Twist(), -1)
+    for i in range(3):
+        rec.write("/cmd_vel", Twist(), i * DT_NS)
+        rec.write("/task/cmd_vel", Twist(), i * DT_NS)
+    assert rec.end_episode() == str(tmp_path / "a.mcap")
+    got = [(t, ns) for t, _m, ns in read_messages(tmp_path / "a.mcap")]
+    assert got[:3] == [("/clock", 0), ("/cmd_vel", 0), ("/task/cmd_vel", 0)]
+    assert sum(t == "/clock" for t, _ in got) == 3
+    with pytest.raises(ValueError, match="compression='lz5'"):
+        EpisodeRecorder(compression="lz5")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert read_info(tmp_path / "a.mcap").complete
+
+
+def test_qos_from_recorded_profiles():
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+    from dynshield_ros.recording import TOPIC_QOS, qos_to_yaml
+
+    goal = qos_from_yaml(qos_to_yaml([TOPIC_QOS["/goal_pose"]]))
+    assert goal.durability == DurabilityPolicy.TRANSIENT_LOCAL and goal.depth == 1
+    scan = qos_from_yaml(qos_to_yaml([TOPIC_QOS["/scan"]]))
+    assert scan.reliability == ReliabilityPolicy.BEST_EFFORT
+    # rosbag2 before metadata version 9 (Humble, Iron) wrote numbers; discovery reports depth 0
+    old = qos_from_yaml("- history: 3\n  depth: 0\n  reliability: 2\n  durability: 1\n")
+    assert old.reliability == ReliabilityPolicy.BEST_EFFORT and old.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    assert old.depth == 10
+    assert qos_from_yaml("").reliability == ReliabilityPolicy.RELIABLE
