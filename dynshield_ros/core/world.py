@@ -294,6 +294,24 @@ class World:
             ranges[self.noise_rng.random(ranges.shape) < l.dropout_prob] = np.nan
         return ranges
 
+    def state_dict(self) -> dict:
+        """Everything that determines the future of this world (for exact resume)."""
+        return {"circles": self.circles.tolist(), "boxes": self._box_array.tolist(),
+                "pose": self.pose.tolist(), "goal": self.goal.tolist(), "steps": self.steps,
+                "still_steps": self.still_steps, "episode": self.episode, "sim_time_s": self.sim_time_s,
+                "rng": self.rng.bit_generator.state, "noise_rng": self.noise_rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.circles = np.array(state["circles"], dtype=np.float64).reshape(-1, 3)
+        self._box_array = np.array(state["boxes"], dtype=np.float64).reshape(-1, 5)
+        self.boxes = [Box(*row) for row in self._box_array.tolist()]
+        self._build_bodies()
+        self.pose, self.goal = np.array(state["pose"]), np.array(state["goal"])
+        self.steps, self.still_steps = int(state["steps"]), int(state["still_steps"])
+        self.episode, self.sim_time_s = int(state["episode"]), float(state["sim_time_s"])
+        self.rng.bit_generator.state = state["rng"]
+        self.noise_rng.bit_generator.state = state["noise_rng"]
+
     def obstacles(self) -> dict:
         """Geometry for plots and markers: circles (x, y, r) and boxes (cx, cy, hx, hy, yaw)."""
         return {"circles": self.circles.tolist(),

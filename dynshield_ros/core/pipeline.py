@@ -1,0 +1,106 @@
+"""One control tick of DESIGN §1, as the functions that both the trainer and the nodes call.
+
+    scan, odom, goal ──► task_step        ──► a_RL
+    scan, a_RL, a_prev, sectors ──► supervisor_step ──► weights
+    a_RL, sectors, weights ──► shield_step ──► a_MPC
+
+All velocities here are physical (v [m/s], ω [rad/s]); agent actions are in [-1, 1].
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import spaces
+from .config import Config
+
+METHODS = ("ours", "ours_goal", "sac", "sac_lag", "sac_pid", "mpc_tuned")
+# method -> (shield mode, has supervisor, supervisor sees the goal, task variant)
+METHOD_SPEC = {
+    "ours": ("dynamic", True, False, "sac"),
+    "ours_goal": ("dynamic", True, True, "sac"),
+    "sac": ("passthrough", False, False, "sac"),
+    "sac_lag": ("passthrough", False, False, "sac_lag"),
+    "sac_pid": ("passthrough", False, False, "sac_pid"),
+    "mpc_tuned": ("tuned", False, False, "sac"),
+}
+
+
+def check_method(method: str) -> str:
+    if method not in METHOD_SPEC:
+        raise ValueError(f"method={method!r}: expected one of {list(METHODS)}")
+    return method
+
+
+@dataclass
+class PassthroughResult:
+    """What a shield returns, for the methods without one: a_RL clipped to the bounds."""
+    action: np.ndarray
+    status: str = "passthrough"
+    reason: str = ""
+    cost: float = 0.0
+    iterations: int = 0
+    solve_time_s: float = 0.0
+    trajectory: np.ndarray | None = None
+
+
+def make_shield(mode: str, cfg: Config):
+    """'dynamic' → DynamicShield, 'tuned' → TunedShield, 'passthrough' → None."""
+    if mode == "passthrough":
+        return None
+    from .shield import DynamicShield, TunedShield  # noqa: PLC0415 (casadi only when needed)
+
+    if mode == "dynamic":
+        return DynamicShield(cfg)
+    if mode == "tuned":
+        return TunedShield(cfg)
+    raise ValueError(f"shield mode={mode!r}: expected 'dynamic', 'tuned' or 'passthrough'")
+
+
+def task_step(policy, scan01: np.ndarray, a_prev_vel: np.ndarray, pose: np.ndarray, goal: np.ndarray,
+              cfg: Config, deterministic: bool = True, action: np.ndarray | None = None):
+    """Task agent: obs (104,) → (obs, action in [-1, 1]^2, a_RL (v, ω)). `action` overrides the
+    policy (random warm-up during training)."""
+    obs = spaces.task_obs(scan01, a_prev_vel, pose, goal, cfg)
+    a = policy.act(obs, deterministic=deterministic) if action is None else np.asarray(action)
+    return obs, a, spaces.action_to_velocity(a, cfg)
+
+
+def supervisor_step(policy, scan01: np.ndarray, a_rl_vel: np.ndarray, a_prev_vel: np.ndarray,
+                    sectors: np.ndarray, cfg: Config, goal_feat: np.ndarray | None = None,
+                    deterministic: bool = True, action: np.ndarray | None = None):
+    """Supervisor: obs (112, or 114 with the goal) → (obs, action in [-1, 1]^(2+M), weights)."""
+    obs = spaces.supervisor_obs(scan01, a_rl_vel, a_prev_vel, sectors, cfg, goal_feat)
+    a = policy.act(obs, deterministic=deterministic) if action is None else np.asarray(action)
+    return obs, a, spaces.supervisor_action_to_weights(a, cfg)
+
+
+def shield_step(shield, a_rl_vel: np.ndarray, sectors: np.ndarray, weights: np.ndarray | None, cfg: Config):
+    """The shield's safe action; without a shield, a_RL clipped to the bounds."""
+    if shield is None:
+        r = cfg.robot
+        a = np.array([np.clip(a_rl_vel[0], r.v_min_mps, r.v_max_mps),
+                      np.clip(a_rl_vel[1], -r.omega_max_radps, r.omega_max_radps)])
+        return PassthroughResult(action=a)
+    if weights is None:
+        return shield.solve(a_rl_vel, sectors)
+    return shield.solve(a_rl_vel, sectors, weights)
+
+
+def task_reward(goal_reached: bool, dist_before: float, dist_after: float, r_goal: float) -> float:
+    """Paper §3.4: r_goal when the goal is reached, else the progress d_{t−1} − d_t."""
+    return float(r_goal) if goal_reached else float(dist_before - dist_after)
+
+
+def supervisor_reward(collided_or_stuck: bool, min_dist_m: float, a_rl: np.ndarray, a_mpc: np.ndarray,
+                      r_collision: float) -> float:
+    """Paper §3.3: −r_collision on collision or stuck, else −min_dist · ‖a_RL − a_MPC‖².
+
+    The actions are the scaled [-1, 1] ones so that v and ω weigh alike; min_dist is the nearest
+    lidar return [m].
+    """
+    if collided_or_stuck:
+        return -float(r_collision)
+    d = np.asarray(a_rl, dtype=np.float64) - np.asarray(a_mpc, dtype=np.float64)
+    return -float(min_dist_m) * float(d @ d)

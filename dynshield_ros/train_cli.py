@@ -1,0 +1,97 @@
+"""`dynshield train`: train one method on one environment, with checkpoints, resume and recording.
+
+    dynshield train --method ours --env env1 --seed 0 --steps 200000 --out runs/env1/ours/0
+    dynshield train ... --resume          # continue a killed run from its last checkpoint
+    dynshield train ... --record          # also write MCAP episodes to <out>/recordings
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .core.config import ENVIRONMENTS
+from .core.pipeline import METHODS
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dynshield train", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--method", required=True, help=f"one of {', '.join(METHODS)}")
+    p.add_argument("--env", required=True, help=f"one of {', '.join(ENVIRONMENTS)}")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=None, help="total env steps (default: config)")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
+    p.add_argument("--config", action="append", default=None, help="YAML config file(s) instead of config/*.yaml")
+    p.add_argument("--record", action="store_true", help="record MCAP episodes to <out>/recordings")
+    p.add_argument("--record-every", type=int, default=50, help="record every k-th episode (plus every collision)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a train.* value, e.g. --set start_steps=500")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def parse_sets(items: list[str]) -> dict:
+    import yaml  # noqa: PLC0415
+
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
+        k, v = item.split("=", 1)
+        out[k.strip()] = yaml.safe_load(v)
+    return out
+
+
+def validate_names(parser: argparse.ArgumentParser, method: str, env: str) -> None:
+    if method not in METHODS:
+        parser.error(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
+    if env not in ENVIRONMENTS:
+        parser.error(f"unknown environment {env!r}; valid environments: {', '.join(ENVIRONMENTS)}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    validate_names(parser, args.method, args.env)
+    from .core.train import make_trainer  # noqa: PLC0415 (torch import only when training)
+
+    sink = None
+    if args.record:
+        from .train_record import TrainingRecorder  # noqa: PLC0415
+
+        sink = TrainingRecorder(f"{args.out}/recordings", every_k=args.record_every)
+    trainer = make_trainer(args.method, args.env, args.seed, args.steps, args.out, args.config, sink,
+                           **parse_sets(args.set))
+    if sink is not None:
+        sink.set_run_metadata(trainer.run_info())
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm  # noqa: PLC0415
+
+        bar = tqdm(total=trainer.tcfg.total_steps, unit="step", dynamic_ncols=True, file=sys.stderr)
+
+    def progress(row: dict) -> None:
+        if bar is not None:
+            bar.n = row["step"]
+            bar.set_postfix(goals=row["goals"], collisions=row["collisions"],
+                            ratio=f"{row['goals_to_collisions']:.2f}", refresh=False)
+            bar.refresh()
+
+    try:
+        row = trainer.run(resume=args.resume, progress=progress)
+    except FileExistsError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\ninterrupted: resume with --resume (continues from the last checkpoint)", file=sys.stderr)
+        return 130
+    finally:
+        if bar is not None:
+            bar.close()
+        if sink is not None:
+            sink.close()
+        trainer.close()
+    print(json.dumps({"method": args.method, "env": args.env, "seed": args.seed, **row}))
+    return 0

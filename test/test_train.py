@@ -1,0 +1,105 @@
+"""The one training loop: every method trains briefly; kill-and-resume continues exactly."""
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from dynshield_ros.core.pipeline import METHODS
+from dynshield_ros.core.sac import load_policy
+from dynshield_ros.core.train import make_trainer
+from dynshield_ros.core import spaces
+
+SMALL = dict(start_steps=60, update_after=60, metrics_every=50, checkpoint_every=100, buffer_size=2000,
+             sac_common={"hidden": [32, 32], "batch_size": 32})
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_each_method_trains_and_writes_metrics_and_checkpoint(tmp_path, method):
+    t = make_trainer(method, "env1", seed=1, steps=200, out_dir=str(tmp_path), **SMALL)
+    row = t.run()
+    t.close()
+    assert row["step"] == 200
+    rows = _rows(tmp_path / "metrics.csv")
+    assert [int(r["step"]) for r in rows] == [50, 100, 150, 200]
+    assert int(rows[-1]["episodes"]) >= 1 or int(rows[-1]["collisions"]) >= 0
+    ck = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert ck["step"] == 200
+    pol = load_policy(str(tmp_path / "task.pt"), spaces.layout(t.cfg, "task"))
+    assert pol.act(torch.zeros(104).numpy()).shape == (2,)
+    has_sup = method in ("ours", "ours_goal")
+    assert os.path.exists(tmp_path / "supervisor.pt") == has_sup
+    if has_sup:
+        assert t.sup_buf is not None and len(t.sup_buf) >= 200  # collision samples stored 3x
+        if method == "ours":
+            assert t.totals["collision"] + t.totals["stuck"] == 0 or len(t.sup_buf) > 200
+
+
+def test_sigkill_then_resume_keeps_counters_and_continues(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "dynshield_ros.cli", "train", "--method", "sac_lag", "--env", "env1",
+           "--steps", "100000", "--out", str(out), "--no-progress"] + \
+        [f"--set={k}={v}" for k, v in dict(SMALL, checkpoint_every=50, metrics_every=25).items() if k != "sac_common"] + \
+        ["--set=sac_common={hidden: [32, 32], batch_size: 32}"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            if (out / "checkpoint.pt").exists() and torch.load(out / "checkpoint.pt", weights_only=True)["step"] >= 100:
+                break
+            time.sleep(0.2)
+        else:
+            pytest.fail("no checkpoint at step 100: " + proc.stderr.read().decode()[-2000:])
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    killed_at = torch.load(out / "checkpoint.pt", weights_only=True)  # never a torn file
+    t = make_trainer("sac_lag", "env1", seed=0, steps=killed_at["step"] + 50, out_dir=str(out),
+                     **dict(SMALL, checkpoint_every=50, metrics_every=25))
+    t.load_checkpoint(str(out / "checkpoint.pt"))
+    assert t.step == killed_at["step"] and t.totals == killed_at["totals"]
+    t2 = make_trainer("sac_lag", "env1", seed=0, steps=killed_at["step"] + 50, out_dir=str(out),
+                      **dict(SMALL, checkpoint_every=50, metrics_every=25))
+    row = t2.run(resume=True)
+    t.close()
+    t2.close()
+    assert row["step"] == killed_at["step"] + 50
+    steps = [int(r["step"]) for r in _rows(out / "metrics.csv")]
+    assert steps == sorted(set(steps)) and steps[-1] == row["step"]
+    assert row["collisions"] >= killed_at["totals"]["collision"]
+
+
+def test_resume_from_checkpoint_matches_uninterrupted(tmp_path):
+    a = make_trainer("ours", "env1", seed=4, steps=220, out_dir=str(tmp_path / "a"), **SMALL)
+    ra = a.run()
+    a.close()
+    c = make_trainer("ours", "env1", seed=4, steps=220, out_dir=str(tmp_path / "c"), **SMALL)
+    c.run(stop_at=100)
+    c.close()
+    c2 = make_trainer("ours", "env1", seed=4, steps=220, out_dir=str(tmp_path / "c"), **SMALL)
+    rc = c2.run(resume=True)
+    c2.close()
+    assert rc["step"] == ra["step"] == 220
+    for key in ("episodes", "goals", "collisions", "stuck"):
+        assert rc[key] == ra[key], key
+    ra_rows, rc_rows = _rows(tmp_path / "a" / "metrics.csv"), _rows(tmp_path / "c" / "metrics.csv")
+    assert [r["step"] for r in rc_rows] == [r["step"] for r in ra_rows]
+    for x, y in zip(ra_rows, rc_rows):
+        for key in ("goals", "collisions", "task_return", "supervisor_return", "task_alpha"):
+            assert x[key] == y[key], (x["step"], key)
+
+
+def test_unknown_names_are_clear_errors():
+    with pytest.raises(ValueError, match="ours_goal"):
+        make_trainer("oops", "env1")
+    with pytest.raises(ValueError, match="env3"):
+        make_trainer("sac", "env7")
