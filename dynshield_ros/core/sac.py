@@ -1,0 +1,501 @@
+"""Soft actor-critic and its two constrained variants, in one update you can read top to bottom.
+
+- `sac`: Haarnoja et al. 2018 ("Soft Actor-Critic Algorithms and Applications"): twin critics with
+  Polyak-averaged targets, tanh-squashed Gaussian actor, automatic entropy tuning (target −|A|).
+- `sac_lag`: Ray et al. 2019 as in OmniSafe's SACLag: a cost critic Q_c (with target), a multiplier
+  λ ≥ 0 learned by gradient on (J_c − cost_limit), actor loss (α·log π − Q + λ·Q_c) / (1 + λ).
+- `sac_pid`: Stooke et al. 2020 as in OmniSafe's SACPID: the same actor loss, λ from a PID controller
+  on the episode cost (integral with anti-windup, derivative with delay).
+
+The variants differ from SAC only in the lines marked `# [variant]`. J_c is the episode cost given
+to `Agent.end_episode`; λ never changes inside `update`.
+
+Speed (DESIGN: the gradient updates bound how much we can train on 2 cores): the critics are one
+ensemble evaluated with batched matmuls, the optimisers are fused Adam, the Polyak update is one
+foreach call, and `update` syncs with the host once per call, not per gradient step. The maths is
+that of the plain update; `test/test_sac.py` checks losses, gradients and parameters against a
+straightforward CleanRL-style implementation (`dynshield_ros.bench.sac.PlainSAC`).
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .spaces import check_layout
+
+VARIANTS = ("sac", "sac_lag", "sac_pid")
+LR_SCHEDULES = ("constant", "linear", "cosine")
+POLICY_FORMAT = "dynshield_policy"
+POLICY_FORMAT_VERSION = 1
+
+
+@dataclass
+class SACConfig:
+    hidden: tuple = (256, 256)
+    """Hidden layer sizes of actor and critics (ReLU)."""
+    batch_size: int = 256
+    """Transitions per gradient step."""
+    lr: float = 3e-4
+    """Adam learning rate of the actor and of α (and of the critics unless critic_lr is set)."""
+    critic_lr: float | None = None
+    """Adam learning rate of the critics; None: same as lr."""
+    gamma: float = 0.99
+    """Discount factor of rewards and costs."""
+    tau: float = 0.005
+    """Polyak factor of the target critics: θ' ← (1 − τ)·θ' + τ·θ every gradient step."""
+    init_alpha: float = 1.0
+    """Initial entropy coefficient α."""
+    autotune: bool = True
+    """Learn α so that the policy entropy tracks target_entropy; False: α stays init_alpha."""
+    target_entropy: float | None = None
+    """Entropy target of the α loss; None: −|A| (Haarnoja et al. 2018)."""
+    log_std_min: float = -5.0
+    """Lower bound of the actor's log standard deviation (before tanh squashing)."""
+    log_std_max: float = 2.0
+    """Upper bound of the actor's log standard deviation."""
+    lr_schedule: str = "constant"
+    """Learning-rate annealing of all optimisers: constant, linear or cosine."""
+    lr_final_fraction: float = 0.1
+    """The annealed learning rate ends at this fraction of the initial one."""
+    total_updates: int = 0
+    """Gradient steps over which the schedule anneals (then stays at the final fraction)."""
+    variant: str = "sac"
+    """sac, sac_lag (Lagrangian, λ by gradient) or sac_pid (PID-Lagrangian)."""
+    cost_limit: float = 0.1
+    """d: the episode-cost limit that J_c is held to (same units as the costs summed per episode)."""
+    lambda_init: float = 0.0
+    """Initial λ (Lagrangian) / initial integral term (PID)."""
+    lambda_max: float = 100.0
+    """Upper bound of λ (both variants) and of the PID integral (anti-windup)."""
+    lambda_lr: float = 0.01
+    """Adam learning rate of λ in sac_lag (one step per λ update)."""
+    lambda_update_episodes: int = 1
+    """λ is updated every this many episodes with the mean of their costs (OmniSafe: one epoch)."""
+    lambda_warmup_episodes: int = 0
+    """λ stays at lambda_init for this many episodes."""
+    pid_kp: float = 0.05
+    """Proportional gain on the (EMA-smoothed) cost excess J_c − d."""
+    pid_ki: float = 0.01
+    """Integral gain: I ← clip(I + ki·(J_c − d), 0, lambda_max) per λ update."""
+    pid_kd: float = 0.05
+    """Derivative gain on the rise of the smoothed episode cost over pid_d_delay updates."""
+    pid_d_delay: int = 10
+    """Delay (in λ updates) of the derivative term's comparison value."""
+    pid_delta_p_ema_alpha: float = 0.95
+    """EMA factor of the proportional term's cost excess (OmniSafe: 0.95)."""
+    pid_delta_d_ema_alpha: float = 0.95
+    """EMA factor of the derivative term's episode cost (OmniSafe: 0.95)."""
+    compile: bool = False
+    """torch.compile the loss functions (faster updates after a compile of tens of seconds)."""
+
+    def __post_init__(self):
+        checks = [
+            (self.variant in VARIANTS, f"variant={self.variant!r}: expected one of {list(VARIANTS)}"),
+            (self.lr_schedule in LR_SCHEDULES, f"lr_schedule={self.lr_schedule!r}: expected one of {list(LR_SCHEDULES)}"),
+            (self.lr_schedule == "constant" or self.total_updates > 0,
+             f"total_updates={self.total_updates}: expected > 0 with lr_schedule={self.lr_schedule!r}"),
+            (0.0 <= self.lr_final_fraction <= 1.0, f"lr_final_fraction={self.lr_final_fraction}: expected in [0, 1]"),
+            (0.0 <= self.gamma < 1.0, f"gamma={self.gamma}: expected in [0, 1)"),
+            (0.0 < self.tau <= 1.0, f"tau={self.tau}: expected in (0, 1]"),
+            (self.init_alpha > 0.0, f"init_alpha={self.init_alpha}: expected > 0"),
+            (self.batch_size >= 1, f"batch_size={self.batch_size}: expected >= 1"),
+            (len(self.hidden) >= 1 and min(self.hidden) >= 1, f"hidden={self.hidden}: expected >= 1 layer of >= 1 unit"),
+            (self.lambda_update_episodes >= 1, f"lambda_update_episodes={self.lambda_update_episodes}: expected >= 1"),
+            (self.pid_d_delay >= 1, f"pid_d_delay={self.pid_d_delay}: expected >= 1"),
+            (0.0 <= self.lambda_init <= self.lambda_max, f"lambda_init={self.lambda_init}: expected in [0, lambda_max={self.lambda_max}]"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(f"SACConfig: {msg}")
+        self.hidden = tuple(int(h) for h in self.hidden)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "SACConfig":
+        """Build from a mapping (e.g. a YAML section); unknown keys are an error naming the key."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        for key in values:
+            if key not in known:
+                raise ValueError(f"SACConfig: unknown key {key!r}; expected one of {sorted(known)}")
+        return cls(**values)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+class Actor(nn.Module):
+    """Tanh-squashed Gaussian policy: obs → hidden (ReLU) → (mean ‖ log std) → a = tanh(mean + std·ε)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple, log_std_min: float, log_std_max: float):
+        super().__init__()
+        sizes = (obs_dim, *hidden)
+        self.trunk = nn.Sequential(*[m for i, o in zip(sizes[:-1], sizes[1:]) for m in (nn.Linear(i, o), nn.ReLU())])
+        self.head = nn.Linear(sizes[-1], 2 * act_dim)
+        self.act_dim = act_dim
+        self.log_std_min, self.log_std_max = log_std_min, log_std_max
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.head(self.trunk(obs)).chunk(2, dim=-1)
+        # Soft bounds on log std (CleanRL / SpinningUp): tanh onto [log_std_min, log_std_max].
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(log_std) + 1.0)
+        return mean, log_std
+
+    def sample(self, obs: torch.Tensor, eps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterised action a = tanh(u), u = mean + std·ε, and log π(a|s) (B,)."""
+        mean, log_std = self(obs)
+        u = mean + log_std.exp() * eps
+        # log N(u; mean, std) with (u − mean)/std = ε, minus log|det da/du| = Σ log(1 − tanh²u),
+        # written as 2·(log 2 − u − softplus(−2u)) which is exact and finite for large |u|.
+        log_prob = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2.0 * math.pi)).sum(-1)
+        log_prob = log_prob - (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)
+        return torch.tanh(u), log_prob
+
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self(obs)[0])
+
+
+class EnsembleCritic(nn.Module):
+    """n independent Q-networks [obs ‖ act] → hidden (ReLU) → 1, evaluated together.
+
+    Member k's layer l is weight[l][k] (in, out) and bias[l][k] (1, out), initialised as nn.Linear.
+    The input is shared by all members, so the forward is a few batched matmuls instead of n
+    times as many small ones. Members 0, 1 are the twin reward critics; member 2 (variants) is Q_c.
+    """
+
+    def __init__(self, n: int, in_dim: int, hidden: tuple):
+        super().__init__()
+        sizes = (in_dim, *hidden, 1)
+        self.n = n
+        self.weight = nn.ParameterList()
+        self.bias = nn.ParameterList()
+        for i, o in zip(sizes[:-1], sizes[1:]):
+            bound = 1.0 / math.sqrt(i)
+            self.weight.append(nn.Parameter(torch.empty(n, i, o).uniform_(-bound, bound)))
+            self.bias.append(nn.Parameter(torch.empty(n, 1, o).uniform_(-bound, bound)))
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """(B, obs_dim), (B, act_dim) → Q values (n, B)."""
+        x = torch.cat([obs, act], dim=-1).expand(self.n, -1, -1)
+        last = len(self.weight) - 1
+        for l, (w, b) in enumerate(zip(self.weight, self.bias)):
+            x = torch.baddbmm(b, x, w)
+            if l < last:
+                x = torch.relu(x)
+        return x.squeeze(-1)
+
+
+def lr_factor(cfg: SACConfig, updates_done: int) -> float:
+    """Learning-rate multiplier after `updates_done` gradient steps (1.0 for constant)."""
+    if cfg.lr_schedule == "constant":
+        return 1.0
+    t = min(updates_done / cfg.total_updates, 1.0)
+    f = cfg.lr_final_fraction
+    if cfg.lr_schedule == "linear":
+        return 1.0 - (1.0 - f) * t
+    return f + (1.0 - f) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
+def _as_batch(obs) -> tuple[torch.Tensor, bool]:
+    x = torch.as_tensor(np.asarray(obs, dtype=np.float32))
+    return (x.unsqueeze(0), True) if x.dim() == 1 else (x, False)
+
+
+class Agent:
+    """A SAC-family agent: actor, ensemble critics with targets, α, and for the variants Q_c and λ."""
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig | None = None, seed: int = 0):
+        self.cfg = cfg = cfg or SACConfig()
+        self.obs_dim, self.act_dim, self.seed = int(obs_dim), int(act_dim), int(seed)
+        self.constrained = cfg.variant != "sac"
+        n_critics = 3 if self.constrained else 2  # [variant] the cost critic Q_c is member 2
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.actor = Actor(obs_dim, act_dim, cfg.hidden, cfg.log_std_min, cfg.log_std_max)
+            self.critic = EnsembleCritic(n_critics, obs_dim + act_dim, cfg.hidden)
+        self.critic_target = EnsembleCritic(n_critics, obs_dim + act_dim, cfg.hidden)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.target_entropy = float(-act_dim if cfg.target_entropy is None else cfg.target_entropy)
+        self.log_alpha = torch.tensor(math.log(cfg.init_alpha), requires_grad=cfg.autotune)
+        self.actor_params = list(self.actor.parameters())
+        self.critic_params = list(self.critic.parameters())
+        self.target_params = list(self.critic_target.parameters())
+        critic_lr = cfg.lr if cfg.critic_lr is None else cfg.critic_lr
+        self.critic_opt = torch.optim.Adam(self.critic_params, lr=critic_lr, fused=True)
+        self.actor_opt = torch.optim.Adam(self.actor_params, lr=cfg.lr, fused=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr, fused=True)
+        self._base_lrs = [(self.critic_opt, critic_lr), (self.actor_opt, cfg.lr), (self.alpha_opt, cfg.lr)]
+        # λ: a tensor so the actor loss reads it without a host sync.
+        self.lagrange = torch.tensor(float(cfg.lambda_init), requires_grad=cfg.variant == "sac_lag")
+        self.lambda_opt = torch.optim.Adam([self.lagrange], lr=cfg.lambda_lr) if cfg.variant == "sac_lag" else None
+        self.pid = {"integral": float(cfg.lambda_init), "delta_p": 0.0, "cost_d": 0.0,
+                    "cost_ds": [0.0]}  # cost_ds: the last pid_d_delay smoothed costs, oldest first
+        self.updates = 0
+        self.episodes = 0
+        self._pending_costs: list[float] = []
+        self.gen = torch.Generator().manual_seed(seed)
+        self._critic_loss = torch.compile(self._critic_loss_eager) if cfg.compile else self._critic_loss_eager
+        self._actor_loss = torch.compile(self._actor_loss_eager) if cfg.compile else self._actor_loss_eager
+
+    # ---------------------------------------------------------------- acting
+    def act(self, obs, deterministic: bool = False) -> np.ndarray:
+        """obs (obs_dim,) or (B, obs_dim) → action in [-1, 1], (act_dim,) or (B, act_dim)."""
+        x, single = _as_batch(obs)
+        with torch.inference_mode():
+            if deterministic:
+                a = self.actor.deterministic(x)
+            else:
+                eps = torch.randn(x.shape[0], self.act_dim, generator=self.gen)
+                a = self.actor.sample(x, eps)[0]
+        a = a.numpy()
+        return a[0] if single else a
+
+    @property
+    def alpha(self) -> float:
+        return float(self.log_alpha.detach().exp())
+
+    @property
+    def lambda_(self) -> float:
+        return float(self.lagrange.detach())
+
+    # ---------------------------------------------------------------- learning
+    def _critic_loss_eager(self, b: dict, eps: torch.Tensor, alpha: torch.Tensor):
+        """Σ_k E[(Q_k(s,a) − y_k)²] with the soft TD target y (Haarnoja et al. 2018, eqs. 5, 3)."""
+        with torch.no_grad():
+            next_a, next_log_prob = self.actor.sample(b["next_obs"], eps)
+            q_next = self.critic_target(b["next_obs"], next_a)
+            v_next = torch.min(q_next[0], q_next[1]) - alpha * next_log_prob
+            bootstrap = self.cfg.gamma * (1.0 - b["terminated"])  # terminations stop bootstrapping
+            y = (b["reward"] + bootstrap * v_next).expand(2, -1)
+            if self.constrained:  # [variant] cost target, no entropy term
+                y_c = b["cost"] + bootstrap * q_next[2]
+                y = torch.cat([y, y_c.unsqueeze(0)])
+        q = self.critic(b["obs"], b["act"])
+        return (q - y).pow(2).mean(dim=1).sum(), q
+
+    def _actor_loss_eager(self, obs: torch.Tensor, eps: torch.Tensor, alpha: torch.Tensor,
+                          lagrange: torch.Tensor):
+        """E[α·log π(a|s) − min_k Q_k(s,a)], a ~ π (Haarnoja et al. 2018, eq. 7)."""
+        a, log_prob = self.actor.sample(obs, eps)
+        q = self.critic(obs, a)
+        loss = alpha * log_prob - torch.min(q[0], q[1])
+        if self.constrained:  # [variant] OmniSafe SACLag/SACPID: (α·log π − Q + λ·Q_c) / (1 + λ)
+            loss = (loss + lagrange * q[2]) / (1.0 + lagrange)
+        return loss.mean(), log_prob, q
+
+    def _gradient_step(self, b: dict, eps: torch.Tensor) -> torch.Tensor:
+        """One update of critics, actor, α and targets on batch b with noise eps (2, B, act_dim).
+
+        Returns the metrics as one tensor (see METRICS) so that no value leaves the graph here.
+        """
+        alpha = self.log_alpha.detach().exp()
+
+        critic_loss, q_data = self._critic_loss(b, eps[0], alpha)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        # The actor loss sees the updated critics; only actor gradients are computed.
+        actor_loss, log_prob, q_pi = self._actor_loss(b["obs"], eps[1], alpha, self.lagrange.detach())
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward(inputs=self.actor_params)
+        self.actor_opt.step()
+
+        # α loss J(α) = E[−α·(log π + H̄)] (Haarnoja et al. 2018, eq. 18).
+        alpha_loss = -(self.log_alpha.exp() * (log_prob.detach() + self.target_entropy)).mean()
+        if self.cfg.autotune:
+            self.alpha_opt.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            self.alpha_opt.step()
+
+        with torch.no_grad():
+            torch._foreach_lerp_(self.target_params, self.critic_params, self.cfg.tau)
+            cost_q = q_pi[2].mean() if self.constrained else alpha.new_zeros(())
+            return torch.stack([critic_loss.detach(), actor_loss.detach(), alpha, alpha_loss.detach(),
+                                -log_prob.mean().detach(), q_data[:2].mean().detach(), cost_q])
+
+    METRICS = ("critic_loss", "actor_loss", "alpha", "alpha_loss", "entropy", "q", "cost_q")
+
+    def set_lr(self) -> float:
+        """Apply the schedule for the current update count; returns the multiplier."""
+        f = lr_factor(self.cfg, self.updates)
+        for opt, base in self._base_lrs:
+            for group in opt.param_groups:
+                group["lr"] = base * f
+        return f
+
+    def update(self, buffer, gradient_steps: int = 1) -> dict[str, float]:
+        """`gradient_steps` updates on uniform batches of `buffer`; metrics averaged over them."""
+        total = None
+        for _ in range(int(gradient_steps)):
+            self.set_lr()
+            batch = buffer.sample(self.cfg.batch_size)
+            eps = torch.randn(2, self.cfg.batch_size, self.act_dim, generator=self.gen)
+            m = self._gradient_step(batch, eps)
+            total = m if total is None else total + m
+            self.updates += 1
+        if total is None:
+            return {}
+        out = dict(zip(self.METRICS, (total / gradient_steps).tolist()))
+        if not self.constrained:
+            del out["cost_q"]
+        else:
+            out["lambda"] = self.lambda_
+        out["lr"] = self.cfg.lr * lr_factor(self.cfg, self.updates - 1)
+        return out
+
+    # ---------------------------------------------------------------- λ (variants only)
+    def end_episode(self, episode_cost: float) -> None:
+        """Record one episode's cost J_c; every lambda_update_episodes episodes update λ (no-op for sac)."""
+        self.episodes += 1
+        if not self.constrained or self.episodes <= self.cfg.lambda_warmup_episodes:
+            return
+        self._pending_costs.append(float(episode_cost))
+        if len(self._pending_costs) < self.cfg.lambda_update_episodes:
+            return
+        j_c = sum(self._pending_costs) / len(self._pending_costs)
+        self._pending_costs.clear()
+        cfg = self.cfg
+        if cfg.variant == "sac_lag":  # [variant] Ray et al. 2019: λ ← λ + lr·(J_c − d), kept in [0, λ_max]
+            self.lambda_opt.zero_grad()
+            (-self.lagrange * (j_c - cfg.cost_limit)).backward()
+            self.lambda_opt.step()
+            with torch.no_grad():
+                self.lagrange.clamp_(0.0, cfg.lambda_max)
+        else:  # [variant] Stooke et al. 2020, OmniSafe PIDLagrangian.pid_update
+            p = self.pid
+            delta = j_c - cfg.cost_limit
+            p["integral"] = min(max(0.0, p["integral"] + cfg.pid_ki * delta), cfg.lambda_max)  # anti-windup
+            p["delta_p"] = cfg.pid_delta_p_ema_alpha * p["delta_p"] + (1 - cfg.pid_delta_p_ema_alpha) * delta
+            p["cost_d"] = cfg.pid_delta_d_ema_alpha * p["cost_d"] + (1 - cfg.pid_delta_d_ema_alpha) * j_c
+            derivative = max(0.0, p["cost_d"] - p["cost_ds"][0])  # rise over the last pid_d_delay updates
+            lam = cfg.pid_kp * p["delta_p"] + p["integral"] + cfg.pid_kd * derivative
+            p["cost_ds"] = (p["cost_ds"] + [p["cost_d"]])[-cfg.pid_d_delay:]
+            with torch.no_grad():
+                self.lagrange.fill_(min(max(0.0, lam), cfg.lambda_max))
+
+    # ---------------------------------------------------------------- checkpoints and policy files
+    def state_dict(self) -> dict:
+        """Everything needed to continue training bit-for-bit (loadable with weights_only=True)."""
+        return {
+            "config": self.cfg.to_dict(), "obs_dim": self.obs_dim, "act_dim": self.act_dim, "seed": self.seed,
+            "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(), "log_alpha": self.log_alpha.detach().clone(),
+            "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+            "alpha_opt": self.alpha_opt.state_dict(), "lagrange": self.lagrange.detach().clone(),
+            "lambda_opt": self.lambda_opt.state_dict() if self.lambda_opt else None,
+            "pid": {k: (list(v) if isinstance(v, list) else v) for k, v in self.pid.items()},
+            "updates": self.updates, "episodes": self.episodes, "pending_costs": list(self._pending_costs),
+            "rng": self.gen.get_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for key in ("obs_dim", "act_dim"):
+            if state[key] != getattr(self, key):
+                raise ValueError(f"Agent.load_state_dict: {key} is {state[key]}; this agent has {getattr(self, key)}")
+        if state["config"]["variant"] != self.cfg.variant:
+            raise ValueError(f"Agent.load_state_dict: variant is {state['config']['variant']!r}; "
+                             f"this agent is {self.cfg.variant!r}")
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+            self.lagrange.copy_(state["lagrange"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.alpha_opt.load_state_dict(state["alpha_opt"])
+        if self.lambda_opt is not None:
+            self.lambda_opt.load_state_dict(state["lambda_opt"])
+        self.pid = {k: (list(v) if isinstance(v, list) else v) for k, v in state["pid"].items()}
+        self.updates, self.episodes = int(state["updates"]), int(state["episodes"])
+        self._pending_costs = list(state["pending_costs"])
+        self.gen.set_state(state["rng"])
+
+    def save_policy(self, path: str, metadata: dict) -> None:
+        """Write the policy file of DESIGN §7: actor weights + metadata, atomically.
+
+        `metadata` should hold `layout` (spaces.layout(...)), method, env, seed, steps and the
+        training config; values must be plain Python / tensors (checked by reloading before the
+        file replaces any previous one).
+        """
+        save_policy_file(path, self.actor, self.obs_dim, self.act_dim, self.cfg, metadata)
+
+
+def save_policy_file(path: str, actor: Actor, obs_dim: int, act_dim: int, cfg: SACConfig, metadata: dict) -> None:
+    payload = {
+        "format": POLICY_FORMAT, "format_version": POLICY_FORMAT_VERSION,
+        "obs_dim": obs_dim, "act_dim": act_dim, "sac": cfg.to_dict(),
+        "actor": {k: v.detach().clone() for k, v in actor.state_dict().items()},
+        "metadata": dict(metadata),
+    }
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".policy-", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        torch.load(tmp, weights_only=True)  # a value weights_only cannot read fails here, not at load
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+class Policy:
+    """A loaded policy file: the actor only, for inference (no autograd)."""
+
+    def __init__(self, actor: Actor, obs_dim: int, act_dim: int, metadata: dict, sac: dict, seed: int = 0):
+        self.actor = actor.eval().requires_grad_(False)
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.metadata, self.sac = metadata, sac
+        self.gen = torch.Generator().manual_seed(seed)
+
+    @property
+    def layout(self) -> dict | None:
+        return self.metadata.get("layout")
+
+    def act(self, obs, deterministic: bool = True) -> np.ndarray:
+        """obs (obs_dim,) or (B, obs_dim) → action in [-1, 1] with the same batch shape."""
+        x, single = _as_batch(obs)
+        if x.shape[-1] != self.obs_dim:
+            raise ValueError(f"Policy.act: obs has {x.shape[-1]} values; this policy expects {self.obs_dim}")
+        with torch.inference_mode():
+            if deterministic:
+                a = self.actor.deterministic(x)
+            else:
+                a = self.actor.sample(x, torch.randn(x.shape[0], self.act_dim, generator=self.gen))[0]
+        a = a.numpy()
+        return a[0] if single else a
+
+
+def load_policy(path: str, expected_layout: dict | None = None) -> Policy:
+    """Load a policy file (torch.load weights_only=True); a layout mismatch is a ValueError naming the field."""
+    data = torch.load(path, weights_only=True, map_location="cpu")
+    if not isinstance(data, dict) or data.get("format") != POLICY_FORMAT:
+        raise ValueError(f"{path}: not a {POLICY_FORMAT} file (field 'format' is "
+                         f"{data.get('format') if isinstance(data, dict) else type(data).__name__!r})")
+    if data.get("format_version") != POLICY_FORMAT_VERSION:
+        raise ValueError(f"{path}: field 'format_version' is {data.get('format_version')!r}; "
+                         f"this code reads {POLICY_FORMAT_VERSION}")
+    metadata = data["metadata"]
+    if expected_layout is not None:
+        stored = metadata.get("layout")
+        if not isinstance(stored, dict):
+            raise ValueError(f"{path}: metadata field 'layout' missing; expected {expected_layout!r}")
+        check_layout(stored, expected_layout, source=path)
+    sac = data["sac"]
+    actor = Actor(data["obs_dim"], data["act_dim"], tuple(sac["hidden"]), sac["log_std_min"], sac["log_std_max"])
+    actor.load_state_dict(data["actor"])
+    return Policy(actor, data["obs_dim"], data["act_dim"], metadata, sac)
