@@ -431,11 +431,10 @@ class Trainer:
                 self.sink.begin_episode(self.world.episode, self.step)
 
     # ----- the run ------------------------------------------------------------------------------
-    def run(self, resume: bool = False, progress: Callable[[dict], None] | None = None,
-            stop_at: int | None = None) -> dict:
-        """Train until total_steps (or `stop_at`). With `resume`, continue from checkpoint.pt."""
+    def start(self, resume: bool = False) -> None:
+        """Open the run folder: fresh, or (with `resume`) continue from its checkpoint.pt."""
         if self.out_dir is None:
-            raise ValueError("Trainer.run needs out_dir")
+            raise ValueError("Trainer needs out_dir to run")
         os.makedirs(self.out_dir, exist_ok=True)
         ck = self._path("checkpoint.pt")
         if resume and os.path.exists(ck):
@@ -445,19 +444,36 @@ class Trainer:
             raise FileExistsError(f"{self.out_dir} already holds a run; pass resume=True (--resume) or use a new folder")
         with open(self._path("config.json"), "w", encoding="utf-8") as f:
             json.dump(self.run_info(), f, indent=2, default=str)
-        end = min(self.tcfg.total_steps, stop_at or self.tcfg.total_steps)
+
+    def advance(self, n: int, progress: Callable[[dict], None] | None = None) -> dict | None:
+        """Up to `n` env steps (never past total_steps) with metrics rows and checkpoints."""
+        end = min(self.tcfg.total_steps, self.step + n)
         row = None
         while self.step < end:
             self.train_step()
-            if self.step % self.tcfg.metrics_every == 0 or self.step == end:
+            if self.step % self.tcfg.metrics_every == 0 or self.step == self.tcfg.total_steps:
                 row = self.metrics()
                 self._append_metrics(row)
                 if progress:
                     progress(row)
             if self.tcfg.checkpoint_every and self.step % self.tcfg.checkpoint_every == 0:
                 self.save_checkpoint()
+        return row
+
+    @property
+    def done(self) -> bool:
+        return self.step >= self.tcfg.total_steps
+
+    def run(self, resume: bool = False, progress: Callable[[dict], None] | None = None,
+            stop_at: int | None = None) -> dict:
+        """Train until total_steps (or `stop_at`), then checkpoint. With `resume`, continue."""
+        self.start(resume)
+        row = self.advance((stop_at or self.tcfg.total_steps) - self.step, progress)
+        if row is None or row["step"] != self.step:
+            row = self.metrics()
+            self._append_metrics(row)
         self.save_checkpoint()
-        return row or self.metrics()
+        return row
 
     def _truncate_metrics(self, step: int) -> None:
         """Drop metric rows written after the checkpoint (they will be produced again)."""

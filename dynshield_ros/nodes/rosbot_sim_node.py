@@ -44,6 +44,7 @@ class RosbotSimNode(Node):
         self.cmd_timeout_s = float(self.declare_parameter(
             "cmd_timeout_s", 0.5, d("cmd_timeout_s", "realtime: a command older than this is treated as zero", 0.01, 10.0)).value)
         self.stamped = bool(self.declare_parameter("cmd_vel_stamped", False, d("cmd_vel_stamped", "subscribe TwistStamped instead of Twist")).value)
+        self.goal_every_tick = bool(self.declare_parameter("goal_every_tick", False, d("goal_every_tick", "publish /goal_pose every step, not only when it changes (lockstep graphs)")).value)
         self.max_episodes = int(self.declare_parameter("max_episodes", 0, d("max_episodes", "stop stepping after this many episodes; 0 = never", 0, 10**9)).value)
         topic = lambda name, default: self.declare_parameter(f"topics.{name}", default, d(f"topics.{name}", f"topic for {name}")).value  # noqa: E731
         frame = lambda name, default: self.declare_parameter(f"frames.{name}", default, d(f"frames.{name}", f"frame id of {name}")).value  # noqa: E731
@@ -131,7 +132,7 @@ class RosbotSimNode(Node):
                                                      pose=[round(float(x), 4) for x in res.pose],
                                                      goal=[round(float(x), 4) for x in res.goal]))
         goal = tuple(np.round(res.goal, 9))
-        if goal != self._last_goal:
+        if goal != self._last_goal or self.goal_every_tick:
             self.pub_goal.publish(ros_io.make_goal_msg(res.goal, stamp, self.frames["odom"]))
             self._last_goal = goal
         self.pub_odom.publish(ros_io.make_odom_msg(res.pose, res.velocity, stamp, self.frames["odom"], self.frames["base"]))

@@ -1,0 +1,229 @@
+"""task_policy_node and supervisor_node: a trained policy file between topics, once per scan.
+
+task_policy_node:  /scan, /odom, /goal_pose            → /task/cmd_vel (a_RL)
+supervisor_node:   /scan, /task/cmd_vel, /odom         → /shield/weights (r_v, r_ω, ω_1..ω_M)
+
+Both load `policy_path` (default: the shipped policy of the configured environment), check its
+recorded layout against this configuration and refuse a mismatch. They publish once per tick when
+every per-tick input has arrived anew (core.sync.TickSync) and no input is stale; otherwise they
+publish nothing and say why on /diagnostics. The previously applied action a_prev is the twist of
+/odom (`prev_action_source:=odom`, stamped with the scan it belongs to and zero after a reset) or
+the last /cmd_vel (`prev_action_source:=cmd_vel`).
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped, Twist
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+from sensor_msgs.msg import LaserScan
+from std_msgs.msg import Float32MultiArray, MultiArrayDimension
+
+from .. import ros_io
+from ..core import config as core_config
+from ..core import spaces
+from ..core.pipeline import supervisor_step, task_step
+from ..core.sac import load_policy
+from ..core.sync import TickSync
+
+
+def default_policy_path(env: str, method: str, agent: str) -> str:
+    return os.path.join(core_config.share_dir(), "policies", env, method, f"{agent}.pt")
+
+
+# input name -> (message type, topic parameter, default topic, QoS)
+INPUTS = {
+    "scan": (LaserScan, "scan", "/scan", ros_io.SENSOR_QOS),
+    "odom": (Odometry, "odom", "/odom", ros_io.ODOM_QOS),
+    "goal": (PoseStamped, "goal", "/goal_pose", ros_io.GOAL_QOS),
+    "task": (Twist, "task_cmd_vel", "/task/cmd_vel", ros_io.CMD_QOS),
+    "cmd": (None, "cmd_vel", "/cmd_vel", ros_io.CMD_QOS),  # Twist or TwistStamped by parameter
+}
+
+
+class PolicyNode(Node):
+    """What both policy nodes share: parameters, policy loading, the tick gate, diagnostics.
+
+    Subclasses define AGENT, `input_spec()` → (per-tick inputs, latest inputs), `expected_layout()`,
+    `compute(values)` and `publish(out)`.
+    """
+
+    AGENT = ""
+
+    def __init__(self, name: str, **kwargs):
+        super().__init__(name, **kwargs)
+        self.cfg = ros_io.declare_config(self, ("robot", "lidar", "world", "shield"))
+        d = ros_io.describe
+        p = lambda n, v, text, *r: self.declare_parameter(n, v, d(n, text, *r)).value  # noqa: E731
+        self.method = p("method", "ours", "method whose shipped policy is the default")
+        path = p("policy_path", "", "policy file; empty: policies/<world.env>/<method>/<agent>.pt")
+        self.policy_path = path or default_policy_path(self.cfg.world.env, self.method, self.AGENT)
+        self.deterministic = bool(p("deterministic", True, "use the policy's mean action"))
+        self.prev_source = p("prev_action_source", "odom", "odom (twist of /odom) or cmd_vel (last /cmd_vel)")
+        if self.prev_source not in ("odom", "cmd_vel"):
+            raise ValueError(f"parameter prev_action_source={self.prev_source!r}: expected 'odom' or 'cmd_vel'")
+        self.stamped = bool(p("cmd_vel_stamped", False, "/cmd_vel is TwistStamped"))
+        self.goal_per_tick = bool(p("goal_per_tick", False, "wait for a /goal_pose every tick (lockstep simulation)"))
+        self.yaw_offset = float(p("lidar_yaw_offset_rad", 0.0, "lidar mounting yaw in base_link", -3.1416, 3.1416))
+        max_age = {"scan": float(p("scan_timeout_s", 0.5, "max age of /scan", 0.01, 60.0)),
+                   "odom": float(p("odom_timeout_s", 0.5, "max age of /odom", 0.01, 60.0)),
+                   "task": float(p("task_timeout_s", 0.5, "max age of /task/cmd_vel", 0.01, 60.0)),
+                   "cmd": float(p("cmd_vel_timeout_s", 1.0, "max age of /cmd_vel (a_prev)", 0.01, 60.0))}
+        self.policy = self._load_policy()
+        per_tick, latest = self.input_spec()
+        self.sync = TickSync(per_tick, latest, max_age)
+        for name in per_tick + latest:
+            msg_type, param, default, qos = INPUTS[name]
+            topic = p(f"topics.{param}", default, f"topic of the {name} input")
+            self.create_subscription(msg_type or ros_io.twist_type(self.stamped), topic,
+                                     lambda m, n=name: self._put(n, m), qos)
+        self.topic = lambda param, default: p(f"topics.{param}", default, "output topic")  # noqa: E731
+        self.stats = {"published": 0, "stale": 0, "bad_input": 0}
+        self.infer_ms: list[float] = []
+        self.last_problem = ""
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_timer(1.0, self._publish_diagnostics)
+
+    def prev_input(self) -> str:
+        return "odom" if self.prev_source == "odom" else "cmd"
+
+    def _load_policy(self):
+        if not os.path.exists(self.policy_path):
+            raise ValueError(f"policy_path={self.policy_path!r}: no such file; train one with "
+                             f"`dynshield train` or pass -p policy_path:=FILE")
+        return load_policy(self.policy_path, self.expected_layout())
+
+    def _put(self, name: str, msg) -> None:
+        now = time.monotonic()
+        self.sync.put(name, msg, now)
+        if not self.sync.ready():
+            return
+        values = self.sync.take()
+        stale = self.sync.stale(now)
+        if stale:
+            self.stats["stale"] += 1
+            self.last_problem = f"stale or missing input: {', '.join(stale)}"
+            return
+        t0 = time.perf_counter()
+        try:
+            out = self.compute(values)
+        except ValueError as exc:  # malformed message: report, publish nothing
+            self.stats["bad_input"] += 1
+            self.last_problem = f"bad input: {exc}"
+            self.get_logger().warn(self.last_problem, throttle_duration_sec=1.0)
+            return
+        self.infer_ms.append((time.perf_counter() - t0) * 1e3)
+        self.publish(out)
+        self.stats["published"] += 1
+
+    def prev_action(self, values: dict) -> np.ndarray:
+        if self.prev_source == "odom":
+            t = values["odom"].twist.twist
+            vel = np.array([t.linear.x, t.angular.z])
+        else:
+            vel = ros_io.twist_to_vel(values["cmd"])
+        if not np.all(np.isfinite(vel)):
+            raise ValueError(f"previous action {vel.tolist()}: expected finite values")
+        return vel
+
+    def _publish_diagnostics(self) -> None:
+        now = time.monotonic()
+        ms = np.array(self.infer_ms[-500:]) if self.infer_ms else np.array([np.nan])
+        stale = self.sync.stale(now)
+        level = ros_io.OK if not stale and not self.last_problem else ros_io.WARN
+        values = {"policy": self.policy_path, "inference_ms_median": float(np.median(ms)),
+                  "inference_ms_p99": float(np.percentile(ms, 99)), **self.stats,
+                  **{f"age_{n}_s": self.sync.age(n, now) for n in self.sync.slots}}
+        msg = self.last_problem or ("stale or missing input: " + ", ".join(stale) if stale else "ok")
+        self.last_problem = ""
+        self.pub_diag.publish(ros_io.diagnostic_array(
+            self.get_clock().now().to_msg(), [ros_io.diagnostic(self.get_name(), level, msg, values)]))
+
+
+class TaskPolicyNode(PolicyNode):
+    AGENT = "task"
+
+    def __init__(self, **kwargs):
+        super().__init__("task_policy", **kwargs)
+        self.pub = self.create_publisher(Twist, self.topic("task_cmd_vel", "/task/cmd_vel"), ros_io.CMD_QOS)
+
+    def input_spec(self):
+        # the pose comes from /odom, so /odom is always per-tick (pose and scan of one tick)
+        per_tick = list(dict.fromkeys(["scan", "odom", self.prev_input()]))
+        return (per_tick + ["goal"], []) if self.goal_per_tick else (per_tick, ["goal"])
+
+    def expected_layout(self) -> dict:
+        return spaces.layout(self.cfg, "task")
+
+    def compute(self, values: dict) -> np.ndarray:
+        scan01, _sectors = ros_io.scan_msg_to_arrays(values["scan"], self.cfg, self.yaw_offset)
+        pose = ros_io.odom_to_pose(values["odom"])
+        goal = ros_io.goal_to_xy(values["goal"])
+        _obs, _a, a_vel = task_step(self.policy, scan01, self.prev_action(values), pose, goal, self.cfg,
+                                    deterministic=self.deterministic)
+        return a_vel
+
+    def publish(self, a_vel: np.ndarray) -> None:
+        self.pub.publish(ros_io.make_twist(float(a_vel[0]), float(a_vel[1])))
+
+
+class SupervisorNode(PolicyNode):
+    AGENT = "supervisor"
+
+    def __init__(self, **kwargs):
+        super().__init__("supervisor", **kwargs)
+        self.pub = self.create_publisher(Float32MultiArray, self.topic("weights", "/shield/weights"), ros_io.CMD_QOS)
+
+    @property
+    def with_goal(self) -> bool:
+        return bool(self.policy.layout.get("with_goal", False))
+
+    def input_spec(self):
+        per_tick = list(dict.fromkeys(["scan", "task", self.prev_input()]))
+        if self.with_goal:  # the ablation's supervisor also sees the goal
+            per_tick = list(dict.fromkeys(per_tick + ["odom"]))
+            return (per_tick + ["goal"], []) if self.goal_per_tick else (per_tick, ["goal"])
+        return per_tick, []
+
+    def expected_layout(self) -> dict:
+        import torch  # noqa: PLC0415
+
+        # the ablation's file says with_goal; the layout check covers every other field
+        meta = torch.load(self.policy_path, weights_only=True).get("metadata", {})
+        with_goal = bool(meta.get("layout", {}).get("with_goal", False))
+        return spaces.layout(self.cfg, "supervisor", with_goal=with_goal)
+
+    def compute(self, values: dict) -> np.ndarray:
+        scan01, sectors = ros_io.scan_msg_to_arrays(values["scan"], self.cfg, self.yaw_offset)
+        a_rl = ros_io.twist_to_vel(values["task"])
+        if not np.all(np.isfinite(a_rl)):
+            raise ValueError(f"/task/cmd_vel {a_rl.tolist()}: expected finite values")
+        goal_feat = None
+        if self.with_goal:
+            goal_feat = spaces.goal_features(ros_io.odom_to_pose(values["odom"]), ros_io.goal_to_xy(values["goal"]), self.cfg)
+        _obs, _a, weights = supervisor_step(self.policy, scan01, a_rl, self.prev_action(values), sectors, self.cfg,
+                                            goal_feat, deterministic=self.deterministic)
+        return weights
+
+    def publish(self, weights: np.ndarray) -> None:
+        msg = Float32MultiArray()
+        msg.layout.dim = [MultiArrayDimension(label="r_v,r_w,w_1..w_M", size=len(weights), stride=len(weights))]
+        msg.data = [float(x) for x in weights]
+        self.pub.publish(msg)
+
+
+def task_main(args=None) -> int:
+    return ros_io.run_node(TaskPolicyNode, __doc__, args)
+
+
+def supervisor_main(args=None) -> int:
+    return ros_io.run_node(SupervisorNode, __doc__, args)
+
+
+if __name__ == "__main__":
+    sys.exit(task_main())

@@ -1,0 +1,83 @@
+"""trainer_node: the training loop of `dynshield train` inside a ROS node.
+
+    ros2 run dynshield_ros trainer_node --ros-args -p method:=ours -p env:=env1 -p seed:=0 \\
+        -p steps:=200000 -p out:=runs/env1/ours/0 [-p resume:=true] [-p record_every:=50]
+
+Training runs in-process, faster than real time (not through topics), a chunk of steps per timer
+callback; progress goes to /diagnostics and every k-th episode plus every episode that ends in a
+collision is recorded as MCAP under <out>/recordings. The node shuts down when training ends.
+"""
+from __future__ import annotations
+
+import sys
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.node import Node
+
+from .. import ros_io
+from ..core.config import ENVIRONMENTS
+from ..core.pipeline import METHODS
+from ..core.train import make_trainer
+from ..train_record import TrainingRecorder
+
+
+class TrainerNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("trainer", **kwargs)
+        d = ros_io.describe
+        p = lambda n, v, text, *r: self.declare_parameter(n, v, d(n, text, *r)).value  # noqa: E731
+        method = p("method", "ours", f"one of {', '.join(METHODS)}")
+        env = p("env", "env1", f"one of {', '.join(ENVIRONMENTS)}")
+        if method not in METHODS:
+            raise ValueError(f"parameter method={method!r}: expected one of {list(METHODS)}")
+        if env not in ENVIRONMENTS:
+            raise ValueError(f"parameter env={env!r}: expected one of {list(ENVIRONMENTS)}")
+        seed = int(p("seed", 0, "run seed", 0, 2**31 - 1))
+        steps = int(p("steps", 200_000, "total env steps", 1, 10**9))
+        out = p("out", "", "run folder (default runs/<env>/<method>/<seed>)") or f"runs/{env}/{method}/{seed}"
+        resume = bool(p("resume", False, "continue from <out>/checkpoint.pt"))
+        record_every = int(p("record_every", 50, "record every k-th episode (0: none; collisions always when > 0)", 0, 10**9))
+        self.chunk = int(p("steps_per_callback", 50, "env steps per timer callback", 1, 100_000))
+        self.sink = TrainingRecorder(f"{out}/recordings", every_k=record_every) if record_every > 0 else None
+        self.trainer = make_trainer(method, env, seed, steps, out, sink=self.sink)
+        if self.sink is not None:
+            self.sink.set_run_metadata(self.trainer.run_info())
+        self.trainer.start(resume)
+        self.last_row: dict = {}
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_timer(0.0, self._train_chunk)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.get_logger().info(f"training {method} on {env}, seed {seed}, {steps} steps → {out}")
+
+    def _train_chunk(self) -> None:
+        if self.trainer.done:
+            return
+        row = self.trainer.advance(self.chunk, progress=lambda r: self.last_row.update(r))
+        if self.trainer.done:
+            self.trainer.save_checkpoint()
+            self._publish_diagnostics()
+            self.get_logger().info(f"training finished at step {self.trainer.step}: {self.last_row or row}")
+            raise SystemExit(0)
+
+    def _publish_diagnostics(self) -> None:
+        t = self.trainer
+        row = dict(self.last_row)
+        row.update(step=t.step, total_steps=t.tcfg.total_steps, method=t.tcfg.method, env=t.cfg.world.env)
+        st = ros_io.diagnostic("trainer", ros_io.OK, f"step {t.step}/{t.tcfg.total_steps}", row)
+        self.pub_diag.publish(ros_io.diagnostic_array(self.get_clock().now().to_msg(), [st]))
+
+    def close(self) -> None:
+        self.trainer.close()
+
+
+def main(args=None) -> int:
+    try:
+        return ros_io.run_node(TrainerNode, __doc__, args)
+    except SystemExit as exc:
+        rclpy.try_shutdown()
+        return int(exc.code or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
