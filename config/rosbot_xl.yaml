@@ -1,0 +1,39 @@
+# Real-robot profile: Husarion ROSbot XL on ROS 2 Jazzy, realtime at 5 Hz.
+# A ROS 2 parameters file for every dynshield node:
+#   ros2 run dynshield_ros shield_node --ros-args --params-file config/rosbot_xl.yaml
+# Check it with `dynshield preflight --profile config/rosbot_xl.yaml` before the robot moves.
+/**:
+  ros__parameters:
+    use_sim_time: false
+    # Jazzy's diff-drive controller takes TwistStamped on /cmd_vel
+    cmd_vel_stamped: true
+    # a_prev is what the shield last commanded (the tracker's twist is noisy)
+    prev_action_source: cmd_vel
+    topics:
+      scan: /scan                 # the ROSbot XL's lidar driver (RPLIDAR S1/S2/S3)
+      odom: /odometry/filtered    # robot_localization EKF; use the tracker's odometry topic if one is fitted
+      goal: /goal_pose            # RViz "2D Goal Pose" or any PoseStamped in the odom frame
+      cmd_vel: /cmd_vel
+    # The RPLIDAR's 0° points to the cable side, i.e. backwards on the ROSbot XL mount; the scan
+    # adapter rotates every beam by this yaw into base_link. Verify with an object in front.
+    lidar_yaw_offset_rad: 3.14159
+    # input freshness on a real robot: the lidar runs at 10 Hz, the EKF at 20+ Hz
+    scan_timeout_s: 0.3
+    odom_timeout_s: 0.3
+    robot:
+      radius_m: 0.24              # ROSbot XL footprint 332 × 325 mm, with margin
+      v_min_mps: 0.0
+      v_max_mps: 0.5              # as trained (the robot can do 0.8)
+      omega_max_radps: 1.0        # as trained (the robot can do 3.14)
+      dt_s: 0.2
+    lidar:
+      n_beams: 100                # the adapted scan, as trained; the raw scan has ~720–920 beams
+      range_min_m: 0.1
+      range_max_m: 5.0            # as trained; farther returns read as 5 m
+      n_sectors: 4
+    world:
+      arena_size_m: 9.0           # only scales the goal distance in the task observation (as trained)
+
+shield:
+  ros__parameters:
+    mode: dynamic

@@ -1,0 +1,112 @@
+"""`dynshield plot RUNS --out fig.png`: the paper's figure from the runs' metrics.csv files.
+
+RUNS holds <env>/<method>/<seed>/metrics.csv. Rows: goals-to-collisions ratio, accumulated
+collisions, accumulated goals; columns: environments; one line per method (mean ± std over seeds)
+in the paper's colours. `--ablation` writes the env1 comparison of ours and ours_goal beside it.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+from glob import glob
+
+import numpy as np
+
+COLORS = {"ours": "tab:purple", "sac": "tab:blue", "sac_lag": "tab:green", "sac_pid": "tab:orange",
+          "mpc_tuned": "tab:red", "ours_goal": "tab:brown"}
+LABELS = {"ours": "Ours", "sac": "SAC", "sac_lag": "SAC_LAG", "sac_pid": "SAC_PID", "mpc_tuned": "MPC_TUNED",
+          "ours_goal": "Ours + goal info"}
+ROWS = [("goals_to_collisions", "Acc. goals / acc. collisions"), ("collisions", "Accumulated collisions"),
+        ("goals", "Accumulated goals")]
+MAIN_METHODS = ("ours", "sac", "sac_lag", "sac_pid", "mpc_tuned")
+
+
+def read_metrics(path: str) -> dict[str, np.ndarray]:
+    with open(path, newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return {}
+    return {k: np.array([float(r[k]) if r[k] not in ("", "nan") else np.nan for r in rows]) for k in rows[0]}
+
+
+def collect(runs_dir: str) -> dict[tuple[str, str], list[dict]]:
+    """{(env, method): [metrics of each seed]}"""
+    out: dict[tuple[str, str], list[dict]] = {}
+    for path in sorted(glob(os.path.join(runs_dir, "*", "*", "*", "metrics.csv"))):
+        seed_dir = os.path.dirname(path)
+        method_dir = os.path.dirname(seed_dir)
+        env, method = os.path.basename(os.path.dirname(method_dir)), os.path.basename(method_dir)
+        m = read_metrics(path)
+        if m:
+            out.setdefault((env, method), []).append(m)
+    return out
+
+
+def mean_std(runs: list[dict], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean and std over seeds on the steps that all seeds reached."""
+    n = min(len(r["step"]) for r in runs)
+    steps = runs[0]["step"][:n]
+    vals = np.stack([r[key][:n] for r in runs])
+    return steps, vals.mean(axis=0), vals.std(axis=0)
+
+
+def _panel(ax, runs_by_method: dict[str, list[dict]], key: str) -> None:
+    for method, runs in runs_by_method.items():
+        steps, mu, sd = mean_std(runs, key)
+        c = COLORS.get(method, "gray")
+        ax.plot(steps, mu, color=c, lw=2, label=f"{LABELS.get(method, method)} (n={len(runs)})")
+        ax.fill_between(steps, mu - sd, mu + sd, color=c, alpha=0.2, lw=0)
+    ax.grid(alpha=0.3)
+
+
+def plot_main(data: dict, out: str, methods=MAIN_METHODS) -> str:
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    envs = sorted({e for e, _ in data})
+    if not envs:
+        raise ValueError("no runs found (expected <runs>/<env>/<method>/<seed>/metrics.csv)")
+    fig, axes = plt.subplots(len(ROWS), len(envs), figsize=(4.6 * len(envs), 9), squeeze=False)
+    for j, env in enumerate(envs):
+        by_method = {m: data[(env, m)] for m in methods if (env, m) in data}
+        for i, (key, title) in enumerate(ROWS):
+            ax = axes[i][j]
+            _panel(ax, by_method, key)
+            if i == 0:
+                ax.set_title(f"Environment {env[-1]}" if env.startswith("env") else env)
+            if j == 0:
+                ax.set_ylabel(title)
+            if i == len(ROWS) - 1:
+                ax.set_xlabel("training step")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    for ax in axes.flat:  # one legend with every method present anywhere
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            if lab.split(" (")[0] not in [x.split(" (")[0] for x in labels]:
+                handles.append(h)
+                labels.append(lab)
+    fig.legend(handles, [lab.split(" (")[0] for lab in labels], loc="upper center", ncol=len(labels), frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="dynshield plot", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", help="folder with <env>/<method>/<seed>/metrics.csv")
+    p.add_argument("--out", default="fig.png")
+    p.add_argument("--ablation", default=None, help="also write the ours vs ours_goal figure here")
+    args = p.parse_args(argv)
+    data = collect(args.runs)
+    written = [plot_main(data, args.out)]
+    if args.ablation:
+        abl = {k: v for k, v in data.items() if k[1] in ("ours", "ours_goal") and k[0] == "env1"}
+        written.append(plot_main(abl, args.ablation, methods=("ours", "ours_goal")))
+    print(json.dumps({"figures": written, "runs": {f"{e}/{m}": len(v) for (e, m), v in sorted(data.items())}}))
+    return 0

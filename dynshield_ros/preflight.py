@@ -1,0 +1,150 @@
+"""`dynshield preflight --profile config/rosbot_xl.yaml --policy policies/env2/ours`
+
+Checks, before the robot moves, that the profile is valid, the policy files load with a layout
+that matches it, and the robot's topics are there with the right types and fresh, sane data:
+the lidar scan adapts to the trained geometry, odometry is finite, something subscribes to
+/cmd_vel. Prints one line per check and exits non-zero if any fails. Publishes nothing.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+
+import yaml
+
+from .core import config as core_config
+from .core import spaces
+
+
+def load_profile(path: str, node_name: str = "") -> dict:
+    """ROS 2 params file → {param: value} for `node_name` (the `/**` section, then the node's)."""
+    with open(path, encoding="utf-8") as f:
+        data = yaml.safe_load(f) or {}
+    flat: dict = {}
+
+    def walk(prefix: str, d: dict) -> None:
+        for k, v in d.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, dict):
+                walk(key + ".", v)
+            else:
+                flat[key] = v
+
+    for section in ("/**", node_name):
+        params = (data.get(section) or {}).get("ros__parameters", {}) if section else {}
+        walk("", params)
+    return flat
+
+
+def profile_config(params: dict) -> core_config.Config:
+    sections: dict = {}
+    for key, value in params.items():
+        head, _, rest = key.partition(".")
+        if head in ("robot", "lidar", "world", "shield") and rest:
+            sections.setdefault(head, {})[rest] = value
+    return core_config.from_dict(sections, core_config.default_config())
+
+
+def check_policies(policy_dir: str, cfg: core_config.Config) -> list[tuple[str, bool, str]]:
+    from .core.sac import load_policy  # noqa: PLC0415
+
+    out = []
+    for agent in ("task", "supervisor"):
+        path = os.path.join(policy_dir, f"{agent}.pt")
+        if not os.path.exists(path):
+            out.append((f"policy {agent}", False, f"{path}: missing"))
+            continue
+        try:
+            import torch  # noqa: PLC0415
+
+            with_goal = bool(torch.load(path, weights_only=True)["metadata"].get("layout", {}).get("with_goal", False))
+            load_policy(path, spaces.layout(cfg, agent, with_goal=with_goal))
+            out.append((f"policy {agent}", True, path))
+        except Exception as exc:  # the reason is the message
+            out.append((f"policy {agent}", False, str(exc)))
+    return out
+
+
+def check_topics(params: dict, cfg: core_config.Config, timeout_s: float) -> list[tuple[str, bool, str]]:
+    import numpy as np  # noqa: PLC0415
+    import rclpy  # noqa: PLC0415
+    from rclpy.node import Node  # noqa: PLC0415
+
+    from . import ros_io  # noqa: PLC0415
+
+    topics = {k.split(".", 1)[1]: v for k, v in params.items() if k.startswith("topics.")}
+    scan_t, odom_t, cmd_t = topics.get("scan", "/scan"), topics.get("odom", "/odom"), topics.get("cmd_vel", "/cmd_vel")
+    stamped = bool(params.get("cmd_vel_stamped", False))
+    yaw = float(params.get("lidar_yaw_offset_rad", 0.0))
+    rclpy.init()
+    node = Node("dynshield_preflight")
+    got: dict = {"scan": [], "odom": []}
+    from nav_msgs.msg import Odometry  # noqa: PLC0415
+    from sensor_msgs.msg import LaserScan  # noqa: PLC0415
+
+    node.create_subscription(LaserScan, scan_t, lambda m: got["scan"].append((time.monotonic(), m)), ros_io.SENSOR_QOS)
+    node.create_subscription(Odometry, odom_t, lambda m: got["odom"].append((time.monotonic(), m)), ros_io.ODOM_QOS)
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and (len(got["scan"]) < 5 or len(got["odom"]) < 5):
+        rclpy.spin_once(node, timeout_sec=0.05)
+    results = []
+    if got["scan"]:
+        m = got["scan"][-1][1]
+        try:
+            scan01, sectors = ros_io.scan_msg_to_arrays(m, cfg, yaw)
+            rate = (len(got["scan"]) - 1) / max(got["scan"][-1][0] - got["scan"][0][0], 1e-9)
+            near = float(scan01.min() * cfg.lidar.range_max_m)
+            ok = rate >= 1.0 / cfg.robot.dt_s * 0.9 if len(got["scan"]) > 1 else False
+            results.append((f"scan {scan_t}", ok, f"{len(m.ranges)} raw beams, {math.degrees(m.angle_increment):.2f}° step, "
+                            f"{rate:.1f} Hz (need ≥ {0.9 / cfg.robot.dt_s:.1f}), nearest {near:.2f} m"))
+        except ValueError as exc:
+            results.append((f"scan {scan_t}", False, str(exc)))
+    else:
+        results.append((f"scan {scan_t}", False, f"no LaserScan within {timeout_s:.0f} s"))
+    if got["odom"]:
+        try:
+            pose = ros_io.odom_to_pose(got["odom"][-1][1])
+            results.append((f"odom {odom_t}", True, f"pose {np.round(pose, 3).tolist()}"))
+        except ValueError as exc:
+            results.append((f"odom {odom_t}", False, str(exc)))
+    else:
+        results.append((f"odom {odom_t}", False, f"no Odometry within {timeout_s:.0f} s"))
+    subs = node.get_subscriptions_info_by_topic(cmd_t)
+    want = "geometry_msgs/msg/TwistStamped" if stamped else "geometry_msgs/msg/Twist"
+    types = sorted({s.topic_type for s in subs})
+    results.append((f"cmd_vel {cmd_t}", bool(subs) and all(t == want for t in types),
+                    f"subscribers {len(subs)} of {types or 'none'}; profile publishes {want}"))
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="dynshield preflight", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--profile", default=core_config.config_path("rosbot_xl.yaml"))
+    p.add_argument("--policy", default=None, help="folder with task.pt / supervisor.pt (default: policies/<env>/ours)")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for topics")
+    p.add_argument("--no-topics", action="store_true", help="check only the profile and policy files")
+    args = p.parse_args(argv)
+    results: list[tuple[str, bool, str]] = []
+    try:
+        params = load_profile(args.profile, "shield")
+        cfg = profile_config(params)
+        results.append(("profile", True, args.profile))
+    except (OSError, ValueError, yaml.YAMLError) as exc:
+        results.append(("profile", False, str(exc)))
+        params, cfg = {}, None
+    if cfg is not None:
+        policy = args.policy or os.path.join(core_config.share_dir(), "policies", cfg.world.env, "ours")
+        results += check_policies(policy, cfg)
+        if not args.no_topics:
+            results += check_topics(params, cfg, args.timeout)
+    for name, ok, text in results:
+        print(f"[{'PASS' if ok else 'FAIL'}] {name}: {text}")
+    failed = [n for n, ok, _ in results if not ok]
+    print(json.dumps({"preflight": "pass" if not failed else "fail", "failed": failed}))
+    return 0 if not failed else 1
