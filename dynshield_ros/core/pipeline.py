@@ -104,3 +104,44 @@ def supervisor_reward(collided_or_stuck: bool, min_dist_m: float, a_rl: np.ndarr
         return -float(r_collision)
     d = np.asarray(a_rl, dtype=np.float64) - np.asarray(a_mpc, dtype=np.float64)
     return -float(min_dist_m) * float(d @ d)
+
+
+@dataclass
+class Tick:
+    """Everything one control tick computed."""
+    task_obs: np.ndarray
+    a_rl: np.ndarray
+    a_rl_vel: np.ndarray
+    sup_obs: np.ndarray | None
+    sup_action: np.ndarray | None
+    weights: np.ndarray | None
+    shield: object
+    applied: np.ndarray
+
+
+def control_tick(cfg: Config, shield, task_policy, sup_policy, scan01: np.ndarray, sectors: np.ndarray,
+                 a_prev_vel: np.ndarray, pose: np.ndarray, goal: np.ndarray, sup_sees_goal: bool = False,
+                 deterministic: bool = True, task_action: np.ndarray | None = None,
+                 sup_action: np.ndarray | None = None) -> Tick:
+    """task_step → supervisor_step (if any) → shield_step: the tick of the trainer, the evaluator
+    and (split over three nodes) the ROS graph."""
+    task_obs, a_rl, a_rl_vel = task_step(task_policy, scan01, a_prev_vel, pose, goal, cfg,
+                                         deterministic=deterministic, action=task_action)
+    sup_obs = sup_a = weights = None
+    if sup_policy is not None or sup_action is not None:
+        goal_feat = spaces.goal_features(pose, goal, cfg) if sup_sees_goal else None
+        sup_obs, sup_a, weights = supervisor_step(sup_policy, scan01, a_rl_vel, a_prev_vel, sectors, cfg, goal_feat,
+                                                  deterministic=deterministic, action=sup_action)
+    out = shield_step(shield, a_rl_vel, sectors, weights, cfg)
+    return Tick(task_obs, a_rl, a_rl_vel, sup_obs, sup_a, weights, out, np.asarray(out.action, dtype=np.float64))
+
+
+def observe(ranges: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """The simulator's raw ranges (beam i at −π + i·2π/N) → (scan01, sector points)."""
+    import math  # noqa: PLC0415
+
+    from .scan import adapt_scan, sector_points  # noqa: PLC0415
+
+    l = cfg.lidar
+    scan01 = adapt_scan(ranges, -math.pi, 2.0 * math.pi / l.n_beams, l.range_min_m, l.range_max_m, cfg)
+    return scan01, sector_points(scan01, cfg)

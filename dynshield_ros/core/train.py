@@ -12,7 +12,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import math
 import os
 import platform
 import subprocess
@@ -28,11 +27,10 @@ import torch
 from . import config as core_config
 from . import spaces
 from .config import Config
-from .pipeline import (METHOD_SPEC, check_method, make_shield, shield_step, supervisor_reward,
-                       supervisor_step, task_reward, task_step)
+from .pipeline import (METHOD_SPEC, check_method, control_tick, make_shield, observe, supervisor_reward,
+                       task_reward, task_step)
 from .replay import ReplayBuffer
 from .sac import Agent, SACConfig
-from .scan import adapt_scan, sector_points
 from .world import World
 
 
@@ -192,9 +190,7 @@ class Trainer:
 
     # ----- episode state ------------------------------------------------------------------------
     def _observe(self, res) -> tuple[np.ndarray, np.ndarray]:
-        l = self.cfg.lidar
-        scan01 = adapt_scan(res.ranges, -math.pi, 2.0 * math.pi / l.n_beams, l.range_min_m, l.range_max_m, self.cfg)
-        return scan01, sector_points(scan01, self.cfg)
+        return observe(res.ranges, self.cfg)
 
     def _new_episode(self) -> None:
         res = self.world.reset(self.tcfg.seed * 1_000_003 + self.episodes if self.episodes == 0 else None)
@@ -205,34 +201,24 @@ class Trainer:
         if self.sink is not None:
             self.sink.begin_episode(self.world.episode, self.step)
 
-    def _act_task(self, st: dict):
-        warm = self.step < self.tcfg.start_steps
-        action = self.rng.uniform(-1.0, 1.0, size=2) if warm else None
-        return task_step(self.task, st["scan01"], st["a_prev"], st["res"].pose, st["res"].goal, self.cfg,
-                         deterministic=False, action=action)
-
-    def _act_supervisor(self, st: dict, a_rl_vel: np.ndarray):
-        warm = self.step < self.tcfg.start_steps
-        action = self.rng.uniform(-1.0, 1.0, size=2 + self.cfg.lidar.n_sectors) if warm else None
-        goal_feat = spaces.goal_features(st["res"].pose, st["res"].goal, self.cfg) if self.sup_goal else None
-        return supervisor_step(self.sup, st["scan01"], a_rl_vel, st["a_prev"], st["sectors"], self.cfg,
-                               goal_feat, deterministic=False, action=action)
-
     # ----- one env step -------------------------------------------------------------------------
     def train_step(self) -> dict:
         """One env step with its gradient steps; returns the tick record."""
         if self._state is None:
             self._new_episode()
         st, t = self._state, self.tcfg
-        task_obs, a_rl, a_rl_vel = self._act_task(st)
-        sup_obs = sup_a = weights = None
-        if self.has_supervisor:
-            sup_obs, sup_a, weights = self._act_supervisor(st, a_rl_vel)
-            if st["pending_sup"] is not None:  # finish the previous supervisor transition with this obs
-                p = st["pending_sup"]
-                self.sup_buf.add(p["obs"], p["act"], p["reward"], sup_obs, False, False)
-                st["pending_sup"] = None
-        out = shield_step(self.shield, a_rl_vel, st["sectors"], weights, self.cfg)
+        warm = self.step < t.start_steps
+        tick = control_tick(
+            self.cfg, self.shield, self.task, self.sup, st["scan01"], st["sectors"], st["a_prev"],
+            st["res"].pose, st["res"].goal, self.sup_goal, deterministic=False,
+            task_action=self.rng.uniform(-1.0, 1.0, size=2) if warm else None,
+            sup_action=self.rng.uniform(-1.0, 1.0, size=2 + self.cfg.lidar.n_sectors) if warm and self.sup else None)
+        task_obs, a_rl, a_rl_vel = tick.task_obs, tick.a_rl, tick.a_rl_vel
+        sup_obs, sup_a, weights, out = tick.sup_obs, tick.sup_action, tick.weights, tick.shield
+        if self.has_supervisor and st["pending_sup"] is not None:
+            p = st["pending_sup"]  # finish the previous supervisor transition with this obs
+            self.sup_buf.add(p["obs"], p["act"], p["reward"], sup_obs, False, False)
+            st["pending_sup"] = None
         if out.status == "fallback":
             self.totals["fallbacks"] += 1
         if self.shield is not None:

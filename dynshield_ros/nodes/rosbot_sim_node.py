@@ -17,7 +17,6 @@ import sys
 import time
 
 import numpy as np
-import rclpy
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from diagnostic_msgs.msg import DiagnosticArray
