@@ -1,0 +1,53 @@
+"""`dynshield evaluate --policy policies/env2/ours --episodes 100 [--shield own|none|dynamic|tuned]`
+
+Deterministic evaluation on new episode seeds of any method's policy folder (task.pt, and
+supervisor.pt for ours/ours_goal), with the method's own shield by default or another one.
+Prints a table and, last, one JSON object.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from .core import config as core_config
+from .core import spaces
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="dynshield evaluate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--policy", required=True, help="folder with task.pt (and supervisor.pt)")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--env", default=None, help="environment (default: the one the policy was trained on)")
+    p.add_argument("--shield", default="own", choices=["own", "none", "dynamic", "tuned"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean")
+    args = p.parse_args(argv)
+    from .core.evaluate import evaluate, method_shield  # noqa: PLC0415
+    from .core.sac import load_policy  # noqa: PLC0415
+
+    task_path = os.path.join(args.policy, "task.pt")
+    if not os.path.exists(task_path):
+        print(f"error: {task_path}: no such file", file=sys.stderr)
+        return 2
+    cfg = core_config.default_config()
+    task = load_policy(task_path, spaces.layout(cfg, "task"))
+    method, env = task.metadata.get("method", "sac"), args.env or task.metadata.get("env", "env1")
+    cfg = core_config.from_dict({"world": {"env": env}}, cfg)
+    mode = method_shield(method) if args.shield == "own" else ("passthrough" if args.shield == "none" else args.shield)
+    sup = None
+    sup_path = os.path.join(args.policy, "supervisor.pt")
+    sup_goal = method == "ours_goal"
+    if mode == "dynamic" and os.path.exists(sup_path):
+        sup = load_policy(sup_path, spaces.layout(cfg, "supervisor", with_goal=sup_goal))
+    r = evaluate(cfg, task, sup, mode, args.episodes, args.seed, sup_sees_goal=sup_goal,
+                 deterministic=not args.stochastic)
+    r.update(policy=args.policy, method=method, env=env, supervisor="policy" if sup else
+             ("default weights" if mode == "dynamic" else "none"), trained_steps=task.metadata.get("steps"))
+    for k in ("goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "shield_fallbacks",
+              "mean_speed_mps"):
+        print(f"{k:>24}: {r[k]:.4g}")
+    print(json.dumps(r))
+    return 0
