@@ -1,0 +1,67 @@
+"""replay_node: publishes an MCAP recording's topics with their original timing (like `ros2 bag play`).
+
+    ros2 run dynshield_ros replay_node --ros-args -p path:=FILE [-p rate:=2.0] [-p loop:=true]
+        [-p topics:="['/scan', '/cmd_vel']"] [-p start_offset:=3.5] [-p clock:=false] [-p delay:=0.5]
+
+Publishes /clock with the recorded sim time unless clock is false. Shuts down when playback ends
+(never with loop). A damaged file is logged and what precedes the damage is played.
+"""
+from __future__ import annotations
+
+import threading
+
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from .. import ros_io
+from ..recording import RecordingError
+from ..replay import RecordingPlayer
+
+
+class ReplayNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("replay", **kwargs)
+        d = ros_io.describe
+        path = self.declare_parameter("path", "", d("path", "the .mcap recording to play")).value
+        rate = float(self.declare_parameter("rate", 1.0, d("rate", "playback speed factor", 0.001, 1000.0)).value)
+        loop = bool(self.declare_parameter("loop", False, d("loop", "start over at the end")).value)
+        topics = self.declare_parameter("topics", Parameter.Type.STRING_ARRAY,
+                                        d("topics", "play only these topics (unset: all)"))
+        offset = float(self.declare_parameter("start_offset", 0.0, d("start_offset", "skip the first seconds", 0.0, 1e9)).value)
+        clock = bool(self.declare_parameter("clock", True, d("clock", "publish /clock with the recorded time")).value)
+        self.delay_s = float(self.declare_parameter(
+            "delay", 0.5, d("delay", "seconds to wait before playing so subscribers are discovered", 0.0, 3600.0)).value)
+        if not path:
+            raise ValueError("parameter path is empty: expected -p path:=FILE.mcap")
+        try:
+            self.player = RecordingPlayer(self, path, rate=rate, topics=list(topics.value or []) or None,
+                                          start_offset_s=offset, loop=loop, clock=clock)
+        except RecordingError as exc:
+            raise ValueError(str(exc)) from None
+        self.get_logger().info(f"playing {len(self.player.messages)} messages of {path} on "
+                               f"{sorted(self.player.publishers)} at rate {rate:g}")
+        self.stats = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="replay", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        if self._stop.wait(self.delay_s):
+            return
+        self.stats = self.player.play(self._stop)
+        if not self._stop.is_set():
+            self.player.wait_for_acks()
+            self.get_logger().info(f"done: {self.stats.published} messages in {self.stats.wall_s:.2f} s")
+            self.context.try_shutdown()  # ends spin in main()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+
+
+def main(args=None) -> int:
+    return ros_io.run_node(ReplayNode, __doc__, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,363 @@
+"""`dynshield replay`: play an MCAP recording on its ROS topics, inspect it, or re-shield it.
+
+    dynshield replay FILE [--rate 2] [--loop] [--topics /scan /cmd_vel] [--start-offset 3.5]
+    dynshield replay --info FILE [--json]
+    dynshield replay --reshield FILE --mode tuned|dynamic [--config YAML ...]
+
+Playback is like `ros2 bag play --clock`: each message is published at its recorded (sim) time
+scaled by 1/rate, on a publisher with the recorded QoS (SensorDataQoS for /scan), and /clock
+carries the recorded time so nodes with use_sim_time follow it. A damaged file is reported and
+what precedes the damage is played.
+
+--reshield runs the shield offline on the recorded inputs: for each recorded /cmd_vel it takes the
+latest /scan (through the scan adapter), /task/cmd_vel and /shield/weights at or before that time,
+solves, and reports how its action differs from the recorded one (last line: one JSON object).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from . import ros_io
+from .recording import (
+    CLOCK_TOPIC,
+    RawMessage,
+    RecordingError,
+    RecordingInfo,
+    iter_raw,
+    message_class,
+    qos_from_yaml,
+    read_info,
+    read_messages,
+)
+
+DIFF_TOL = 1e-3
+"""An action component differing by more than this counts as a different action."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Playback
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class PlayStats:
+    published: int = 0
+    per_topic: dict[str, int] = field(default_factory=dict)
+    loops: int = 0
+    wall_s: float = 0.0
+    stopped: bool = False
+
+
+class RecordingPlayer:
+    """Publishes a recording's messages on `node` with their original timing.
+
+    rate: playback speed factor (2 = twice as fast); topics: only these (None = all);
+    start_offset_s: skip the first seconds of the recording; loop: start over at the end;
+    clock: publish /clock with the recorded time (recorded /clock messages are then not replayed).
+    Raises ValueError for bad arguments or an unknown topic, RecordingError for an unreadable file.
+    """
+
+    def __init__(self, node, path: str, *, rate: float = 1.0, topics: Sequence[str] | None = None,
+                 start_offset_s: float = 0.0, loop: bool = False, clock: bool = True,
+                 on_problem: Callable[[str], None] | None = None) -> None:
+        from rclpy.qos import QoSProfile  # noqa: PLC0415
+        from rosgraph_msgs.msg import Clock  # noqa: PLC0415
+
+        if not rate > 0:
+            raise ValueError(f"rate={rate}: expected > 0")
+        if not start_offset_s >= 0:
+            raise ValueError(f"start_offset={start_offset_s}: expected >= 0 seconds")
+        self.node, self.path, self.rate, self.loop, self.clock = node, path, float(rate), bool(loop), bool(clock)
+        self.problem: str | None = None
+
+        def problem(text: str) -> None:
+            self.problem = text
+            (on_problem or (lambda t: node.get_logger().warning(t + "; playing the messages before it")))(text)
+
+        info = read_info(path)
+        everything = list(iter_raw(path, on_problem=problem))
+        recorded = {t: i.type for t, i in info.topics.items()}
+        if topics:
+            unknown = sorted(set(topics) - set(recorded))
+            if unknown:
+                raise ValueError(f"topics {unknown} are not in {path}; it has {sorted(recorded)}")
+        wanted = set(topics) if topics else set(recorded)
+        if self.clock:
+            wanted.discard(CLOCK_TOPIC)
+        t0 = min((m.t_ns for m in everything), default=0)
+        self.start_ns = t0 + int(round(start_offset_s * 1e9))
+        # stable sort: equal times keep the order they were recorded in
+        self.messages: list[RawMessage] = sorted(
+            (m for m in everything if m.topic in wanted and m.t_ns >= self.start_ns), key=lambda m: m.t_ns)
+        self.publishers = {}
+        for topic in sorted({m.topic for m in self.messages}):
+            qos = ros_io.SENSOR_QOS if topic == "/scan" else qos_from_yaml(info.topics[topic].offered_qos_profiles)
+            self.publishers[topic] = node.create_publisher(message_class(recorded[topic]), topic, qos)
+        self._clock_type = Clock
+        self.clock_pub = node.create_publisher(Clock, CLOCK_TOPIC, QoSProfile(depth=10)) if self.clock else None
+
+    def wait_for_subscribers(self, timeout_s: float, topics: Sequence[str] | None = None) -> bool:
+        """Wait until each of `topics` (default: all played) has a matched subscriber."""
+        pubs = [self.publishers[t] for t in (topics or self.publishers)]
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if all(p.get_subscription_count() > 0 for p in pubs):
+                return True
+            time.sleep(0.01)
+        return all(p.get_subscription_count() > 0 for p in pubs)
+
+    def wait_for_acks(self, timeout_s: float = 1.0) -> bool:
+        """Wait until reliable subscribers have acknowledged everything (call before shutting
+        down, or the last messages may never arrive)."""
+        from rclpy.duration import Duration  # noqa: PLC0415
+
+        pubs = [*self.publishers.values(), *([self.clock_pub] if self.clock_pub else [])]
+        return all(p.wait_for_all_acked(Duration(seconds=timeout_s)) for p in pubs)
+
+    def play(self, stop: threading.Event | None = None) -> PlayStats:
+        """Publish everything (again and again with loop) until done or `stop` is set."""
+        stop = stop or threading.Event()
+        stats = PlayStats()
+        t_start = time.monotonic()
+        while self.messages and not stop.is_set():
+            base_wall, last_clock = time.monotonic(), None
+            for m in self.messages:
+                delay = base_wall + (m.t_ns - self.start_ns) * 1e-9 / self.rate - time.monotonic()
+                if delay > 0 and stop.wait(delay):
+                    break
+                if self.clock_pub is not None and m.t_ns != last_clock:
+                    last_clock = m.t_ns
+                    self.clock_pub.publish(self._clock_type(clock=ros_io.ns_to_stamp(m.t_ns)))
+                self.publishers[m.topic].publish(m.data)
+                stats.published += 1
+                stats.per_topic[m.topic] = stats.per_topic.get(m.topic, 0) + 1
+            else:
+                stats.loops += 1
+                if self.loop:
+                    continue
+            break
+        stats.stopped = stop.is_set()
+        stats.wall_s = time.monotonic() - t_start
+        return stats
+
+
+# ---------------------------------------------------------------------------------------------
+# --info
+# ---------------------------------------------------------------------------------------------
+
+def _qos_words(qos_yaml: str) -> str:
+    q = qos_from_yaml(qos_yaml)
+    return f"{q.reliability.short_key}, {q.durability.short_key}, depth {q.depth}"
+
+
+def format_info(info: RecordingInfo) -> str:
+    lines = [f"file:      {info.path}",
+             f"status:    {'complete' if info.complete else 'DAMAGED: ' + str(info.problem)}",
+             f"duration:  {info.duration_s:.3f} s (sim time {info.start_ns * 1e-9:.3f} .. {info.end_ns * 1e-9:.3f} s)",
+             f"messages:  {info.message_count}", "topics:"]
+    width = max((len(t) for t in info.topics), default=0)
+    for name, t in sorted(info.topics.items()):
+        lines.append(f"  {name:<{width}}  {t.count:>6}  {t.type}  [{_qos_words(t.offered_qos_profiles)}]")
+    run = {k: v for k, v in info.run.items() if k != "config"}
+    lines.append("run:       " + (", ".join(f"{k}={v}" for k, v in run.items()) or "(no dynshield metadata)"))
+    if "config" in info.run:
+        cfg = info.run["config"]
+        lines.append("config:    " + (", ".join(sorted(cfg)) if isinstance(cfg, dict) else str(cfg)[:200])
+                     + "  (--json prints it)")
+    if info.episode:
+        ep = {k: v for k, v in info.episode.items() if k != "events"}
+        lines.append("episode:   " + ", ".join(f"{k}={v}" for k, v in ep.items()))
+        for ev in info.episode.get("events") or []:
+            lines.append(f"  end event: {json.dumps(ev, sort_keys=True)}")
+    else:
+        lines.append("episode:   (not ended: no dynshield.episode record)")
+    lines.append(f"events:    {len(info.events)} on /episode/events")
+    for ev in info.events:
+        rest = {k: v for k, v in ev.items() if k != "t_ns"}
+        lines.append(f"  t={ev['t_ns'] * 1e-9:9.3f} s  {json.dumps(rest, sort_keys=True)}")
+    return "\n".join(lines)
+
+
+def info_dict(info: RecordingInfo) -> dict[str, Any]:
+    return {"path": info.path, "complete": info.complete, "problem": info.problem,
+            "duration_s": info.duration_s, "start_ns": info.start_ns, "end_ns": info.end_ns,
+            "message_count": info.message_count,
+            "topics": {n: {"type": t.type, "count": t.count} for n, t in sorted(info.topics.items())},
+            "run": info.run, "episode": info.episode, "events": info.events}
+
+
+# ---------------------------------------------------------------------------------------------
+# --reshield
+# ---------------------------------------------------------------------------------------------
+
+INPUT_TOPICS = {"scan": "/scan", "task": "/task/cmd_vel", "weights": "/shield/weights", "cmd": "/cmd_vel"}
+
+
+def recorded_config(info: RecordingInfo, config_files: Sequence[str] = ()):
+    """The Config a recording was made with (the `config` of its `dynshield` metadata), else the
+    defaults for its environment; `config_files` are overlaid on it."""
+    import yaml  # noqa: PLC0415
+
+    from .core import config as core_config  # noqa: PLC0415
+
+    cfg = None
+    recorded = info.run.get("config")
+    if isinstance(recorded, dict):
+        sections = {k: v for k, v in recorded.items() if k in ros_io.SECTIONS}
+        try:
+            cfg = core_config.from_dict(sections, core_config.Config())
+        except ValueError as exc:
+            print(f"warning: the recorded config does not load ({exc}); using the defaults", file=sys.stderr)
+    if cfg is None:
+        env = info.run.get("env")
+        cfg = core_config.default_config(env if env in core_config.ENVIRONMENTS else None)
+    for path in config_files:
+        with open(path, encoding="utf-8") as f:
+            cfg = core_config.from_dict(yaml.safe_load(f) or {}, cfg)
+    return cfg
+
+
+def reshield(path: str, mode: str, cfg=None, on_problem: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Re-run the `tuned` or `dynamic` shield on a recording's inputs; statistics of the
+    difference to the recorded /cmd_vel (see module docstring)."""
+    if mode not in ("tuned", "dynamic"):
+        raise ValueError(f"mode={mode!r}: expected 'tuned' or 'dynamic'")
+    cls_name = "DynamicShield" if mode == "dynamic" else "TunedShield"
+    try:
+        shield_cls = getattr(importlib.import_module("dynshield_ros.core.shield"), cls_name)
+    except (ImportError, AttributeError) as exc:
+        raise RecordingError(f"--reshield --mode {mode} needs dynshield_ros.core.shield.{cls_name}: {exc}") from None
+    info = read_info(path)
+    cfg = cfg if cfg is not None else recorded_config(info)
+    shield = shield_cls(cfg)
+    default_w = np.asarray(cfg.shield.default_weights, dtype=np.float64)
+
+    # inputs of a tick are used by that tick's /cmd_vel even if recorded after it
+    order = {INPUT_TOPICS["cmd"]: 1}
+    msgs = sorted(read_messages(path, topics=list(INPUT_TOPICS.values()), on_problem=on_problem),
+                  key=lambda x: (x[2], order.get(x[0], 0)))
+    obstacles = a_rl = weights = None
+    recorded, shielded, solve_s = [], [], []
+    skipped, default_weight_steps = 0, 0
+    for topic, msg, _t in msgs:
+        if topic == INPUT_TOPICS["scan"]:
+            _scan01, obstacles = ros_io.scan_msg_to_arrays(msg, cfg)
+        elif topic == INPUT_TOPICS["task"]:
+            a_rl = ros_io.twist_to_vel(msg)
+        elif topic == INPUT_TOPICS["weights"]:
+            weights = np.asarray(msg.data, dtype=np.float64)
+        elif obstacles is None or a_rl is None:
+            skipped += 1
+        else:
+            t0 = time.perf_counter()
+            if mode == "dynamic":
+                w = weights if weights is not None and weights.shape == default_w.shape else default_w
+                default_weight_steps += w is default_w
+                result = shield.solve(a_rl, obstacles, w)
+            else:
+                result = shield.solve(a_rl, obstacles)
+            solve_s.append(time.perf_counter() - t0)
+            shielded.append(np.asarray(result.action, dtype=np.float64).reshape(2))
+            recorded.append(ros_io.twist_to_vel(msg))
+    n = len(recorded)
+    d = np.abs(np.array(shielded) - np.array(recorded)) if n else np.zeros((0, 2))
+    stat = (lambda f, col: float(f(d[:, col])) if n else 0.0)
+    return {"file": path, "mode": mode, "steps": n, "skipped": skipped,
+            "mean_abs_dv": stat(np.mean, 0), "max_abs_dv": stat(np.max, 0),
+            "mean_abs_dw": stat(np.mean, 1), "max_abs_dw": stat(np.max, 1),
+            "frac_differ": float(np.mean(np.any(d > DIFF_TOL, axis=1))) if n else 0.0,
+            "default_weight_steps": int(default_weight_steps),
+            "mean_solve_ms": float(np.mean(solve_s) * 1e3) if solve_s else 0.0,
+            "complete": info.complete}
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------------------------
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dynshield replay", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="\n".join(__doc__.splitlines()[1:]))
+    p.add_argument("file", help="an .mcap recording (a .mcap.tmp left by a crash works too)")
+    what = p.add_mutually_exclusive_group()
+    what.add_argument("--info", action="store_true", help="print topics, counts, duration, run metadata, events")
+    what.add_argument("--reshield", action="store_true", help="re-run the shield offline on the recorded inputs")
+    p.add_argument("--json", action="store_true", help="--info: print one JSON object instead")
+    p.add_argument("--mode", choices=("tuned", "dynamic"), default="tuned", help="--reshield: which shield")
+    p.add_argument("--config", nargs="+", default=[], metavar="YAML",
+                   help="--reshield: config files overlaid on the recorded config")
+    p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1)")
+    p.add_argument("--loop", action="store_true", help="start over at the end")
+    p.add_argument("--topics", nargs="+", metavar="TOPIC", help="play only these topics")
+    p.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds")
+    p.add_argument("--no-clock", dest="clock", action="store_false", help="do not publish /clock")
+    p.add_argument("--delay", type=float, default=0.5, metavar="S",
+                   help="wait S seconds before playing so subscribers are discovered (default 0.5)")
+    return p
+
+
+def _stderr(text: str) -> None:
+    print(f"warning: {text}; using the messages before it", file=sys.stderr)
+
+
+def play_file(args: argparse.Namespace) -> int:
+    import rclpy  # noqa: PLC0415
+
+    rclpy.init()
+    node = rclpy.create_node("dynshield_replay")
+    try:
+        player = RecordingPlayer(node, args.file, rate=args.rate, topics=args.topics,
+                                 start_offset_s=args.start_offset, loop=args.loop, clock=args.clock,
+                                 on_problem=_stderr)
+        print(f"playing {len(player.messages)} messages on {len(player.publishers)} topics "
+              f"at rate {args.rate:g}{' (loop)' if args.loop else ''}; Ctrl-C stops", flush=True)
+        time.sleep(max(0.0, args.delay))
+        stop = threading.Event()
+        try:
+            stats = player.play(stop)
+        except KeyboardInterrupt:
+            stop.set()
+            stats = PlayStats(stopped=True)
+        player.wait_for_acks()
+        print(json.dumps({"published": stats.published, "per_topic": stats.per_topic, "loops": stats.loops,
+                          "wall_s": round(stats.wall_s, 3), "stopped": stats.stopped}, sort_keys=True))
+        return 0
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.info:
+            info = read_info(args.file)
+            print(json.dumps(info_dict(info), sort_keys=True, default=str) if args.json else format_info(info))
+            return 0
+        if args.reshield:
+            cfg = recorded_config(read_info(args.file), args.config)
+            res = reshield(args.file, args.mode, cfg, on_problem=_stderr)
+            print(f"re-shielded {res['steps']} /cmd_vel steps with the {args.mode} shield "
+                  f"({res['skipped']} skipped without inputs, {res['default_weight_steps']} with default weights)")
+            print(f"|dv|: mean {res['mean_abs_dv']:.4f} max {res['max_abs_dv']:.4f} m/s   "
+                  f"|dw|: mean {res['mean_abs_dw']:.4f} max {res['max_abs_dw']:.4f} rad/s   "
+                  f"differ > {DIFF_TOL:g}: {100 * res['frac_differ']:.1f} %")
+            print(json.dumps(res, sort_keys=True))
+            return 0
+        return play_file(args)
+    except (RecordingError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
