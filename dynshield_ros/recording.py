@@ -29,8 +29,9 @@ import struct
 import sys
 import warnings
 import zlib
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any, Self
 
 from rclpy.qos import (
     DurabilityPolicy,
@@ -471,10 +472,11 @@ class EpisodeRecorder:
         }
         return yaml.safe_dump(meta, sort_keys=False, default_flow_style=False)
 
-    def __enter__(self) -> "EpisodeRecorder":
+    def __enter__(self) -> Self:
         return self
 
-    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: object) -> None:
         if self._episode is None:
             return
         if exc_type is None:

@@ -21,8 +21,9 @@ import json
 import sys
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -93,7 +94,7 @@ class RecordingPlayer:
         if self.clock:
             wanted.discard(CLOCK_TOPIC)
         t0 = min((m.t_ns for m in everything), default=0)
-        self.start_ns = t0 + int(round(start_offset_s * 1e9))
+        self.start_ns = t0 + round(start_offset_s * 1e9)
         # stable sort: equal times keep the order they were recorded in
         self.messages: list[RawMessage] = sorted(
             (m for m in everything if m.topic in wanted and m.t_ns >= self.start_ns), key=lambda m: m.t_ns)
@@ -312,8 +313,9 @@ def _stderr(text: str) -> None:
 def play_file(args: argparse.Namespace) -> int:
     import rclpy  # noqa: PLC0415
 
-    rclpy.init()
-    node = rclpy.create_node("dynshield_replay")
+    context = rclpy.Context()  # its own, so the CLI works inside a process that uses ROS already
+    rclpy.init(context=context)
+    node = rclpy.create_node("dynshield_replay", context=context)
     try:
         player = RecordingPlayer(node, args.file, rate=args.rate, topics=args.topics,
                                  start_offset_s=args.start_offset, loop=args.loop, clock=args.clock,
@@ -333,7 +335,7 @@ def play_file(args: argparse.Namespace) -> int:
         return 0
     finally:
         node.destroy_node()
-        rclpy.try_shutdown()
+        context.try_shutdown()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,10 +14,10 @@ pytest.importorskip("rclpy")
 pytest.importorskip("mcap")
 
 from builtin_interfaces.msg import Time  # noqa: E402
-from rclpy.serialization import serialize_message  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from geometry_msgs.msg import PoseStamped, Twist, TwistStamped  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
+from rclpy.serialization import serialize_message  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import LaserScan  # noqa: E402
 from std_msgs.msg import Float32MultiArray, String  # noqa: E402
@@ -230,15 +230,14 @@ def test_tmp_then_rename_and_a_crash_leaves_finished_episodes_untouched(tmp_path
 
     second = tmp_path / "ep_001.mcap"
     rec = EpisodeRecorder(chunk_size=4096)
-    with pytest.raises(RuntimeError, match="simulated crash"):
-        with rec:
-            rec.begin_episode(second, RUN)
-            assert rec.path == str(second) and os.path.exists(str(second) + ".tmp")
-            assert not second.exists()
-            for i in range(50):
-                for topic, msg in step_messages(i):
-                    rec.write(topic, msg, i * DT_NS)
-            raise RuntimeError("simulated crash")
+    with pytest.raises(RuntimeError, match="simulated crash"), rec:
+        rec.begin_episode(second, RUN)
+        assert rec.path == str(second) and os.path.exists(str(second) + ".tmp")
+        assert not second.exists()
+        for i in range(50):
+            for topic, msg in step_messages(i):
+                rec.write(topic, msg, i * DT_NS)
+        raise RuntimeError("simulated crash")
     assert not second.exists()
     tmp = str(second) + ".tmp"
     assert os.path.exists(tmp)

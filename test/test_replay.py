@@ -20,10 +20,12 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor  #
 from rclpy.parameter import Parameter  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import LaserScan  # noqa: E402
-from std_msgs.msg import Float32MultiArray, String  # noqa: E402
+from std_msgs.msg import Float32MultiArray  # noqa: E402
 
-from dynshield_ros import replay  # noqa: E402
-from dynshield_ros import ros_io  # noqa: E402
+from dynshield_ros import (
+    replay,  # noqa: E402
+    ros_io,  # noqa: E402
+)
 from dynshield_ros.recording import EpisodeRecorder  # noqa: E402
 from dynshield_ros.replay import RecordingPlayer  # noqa: E402
 
@@ -47,7 +49,7 @@ def make_recording(path, seconds: float = 10.0, with_events: bool = True) -> int
     goal = PoseStamped()
     goal.pose.position.x = 2.0
     rec.write("/goal_pose", goal, 0)
-    n = int(round(seconds / 0.2)) + 1
+    n = round(seconds / 0.2) + 1
     for i in range(n):
         t = i * DT_NS
         rec.write("/scan", scan_msg(i), t)
