@@ -1,0 +1,149 @@
+"""`dynshield experiment`: a sweep of independent, resumable training runs, then figure and summary.
+
+    dynshield experiment --envs env1,env2,env3 --methods ours,sac,sac_lag,sac_pid,mpc_tuned,ours_goal \\
+        --seeds 0,1,2 --steps 100000 --runs runs --workers 2
+    dynshield experiment ... --ray-address auto      # the same runs as Ray tasks on a cluster
+
+Each run lives in <runs>/<env>/<method>/<seed>: finished runs are skipped, interrupted ones resume
+from their last checkpoint, so an interrupted sweep continues where it stopped. At the end the
+paper-layout figure goes to <results>/figure.png (and the ablation to ablation.png) and the table
+of final goals, collisions and ratio (mean ± std over seeds) to <results>/summary.md.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import shutil
+import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
+
+import numpy as np
+
+from .core.config import ENVIRONMENTS
+from .core.pipeline import METHODS
+
+
+def run_dir(runs: str, env: str, method: str, seed: int) -> str:
+    return os.path.join(runs, env, method, str(seed))
+
+
+def run_one(spec: dict) -> dict:
+    """Train (or resume, or skip) one run; returns its final metrics. Used locally and by Ray."""
+    import torch  # noqa: PLC0415
+
+    from .core.train import make_trainer  # noqa: PLC0415
+
+    out = run_dir(spec["runs"], spec["env"], spec["method"], spec["seed"])
+    ck = os.path.join(out, "checkpoint.pt")
+    if os.path.exists(ck):
+        step = int(torch.load(ck, weights_only=True)["step"])
+        if step >= spec["steps"]:
+            return {**spec, "status": "done", "step": step}
+    elif os.path.exists(os.path.join(out, "metrics.csv")):
+        shutil.rmtree(out)  # died before its first checkpoint: nothing to resume
+    t = make_trainer(spec["method"], spec["env"], spec["seed"], spec["steps"], out, **spec.get("overrides", {}))
+    try:
+        row = t.run(resume=True)
+    finally:
+        t.close()
+    return {**spec, "status": "trained", "step": row["step"], "goals": row["goals"], "collisions": row["collisions"]}
+
+
+def final_rows(runs: str) -> dict[tuple[str, str], list[dict]]:
+    """{(env, method): [last metrics row of each seed]}"""
+    out: dict[tuple[str, str], list[dict]] = {}
+    for env in sorted(os.listdir(runs)) if os.path.isdir(runs) else []:
+        for method in sorted(os.listdir(os.path.join(runs, env))):
+            for seed in sorted(os.listdir(os.path.join(runs, env, method))):
+                path = os.path.join(runs, env, method, seed, "metrics.csv")
+                if os.path.exists(path):
+                    with open(path, newline="", encoding="utf-8") as f:
+                        rows = list(csv.DictReader(f))
+                    if rows:
+                        out.setdefault((env, method), []).append({"seed": seed, **rows[-1]})
+    return out
+
+
+def summary_markdown(runs: str) -> str:
+    """Per environment: final accumulated goals, collisions and ratio, mean ± std over seeds."""
+    data = final_rows(runs)
+    lines = []
+    for env in sorted({e for e, _ in data}):
+        lines += [f"### {env}", "", "| method | seeds | steps | goals | collisions | goals / collisions |",
+                  "|---|---|---|---|---|---|"]
+        order = [m for m in METHODS if (env, m) in data]
+        for m in order:
+            rows = data[(env, m)]
+            stat = lambda k: np.array([float(r[k]) for r in rows])  # noqa: E731
+            steps = sorted({int(r["step"]) for r in rows})
+            fmt = lambda a: f"{a.mean():.1f} ± {a.std():.1f}"  # noqa: E731
+            lines.append(f"| {m} | {len(rows)} | {'/'.join(map(str, steps))} | {fmt(stat('goals'))} | "
+                         f"{fmt(stat('collisions'))} | {stat('goals_to_collisions').mean():.2f} ± "
+                         f"{stat('goals_to_collisions').std():.2f} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _ray_map(specs: list[dict], address: str) -> list[dict]:
+    import ray  # noqa: PLC0415
+
+    ray.init(address=None if address == "local" else address, ignore_reinit_error=True,
+             include_dashboard=False, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1)(run_one)
+        return ray.get([task.remote(s) for s in specs])
+    finally:
+        ray.shutdown()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="dynshield experiment", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--envs", default=",".join(ENVIRONMENTS))
+    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--steps", type=int, default=100_000)
+    p.add_argument("--runs", default="runs")
+    p.add_argument("--results", default="results")
+    p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)), help="local parallel runs")
+    p.add_argument("--ray-address", default=None, help="run on Ray: 'auto', 'ray://host:10001' or 'local'")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="train.* override for every run")
+    args = p.parse_args(argv)
+    envs, methods = args.envs.split(","), args.methods.split(",")
+    for e in envs:
+        if e not in ENVIRONMENTS:
+            p.error(f"unknown environment {e!r}; valid: {', '.join(ENVIRONMENTS)}")
+    for m in methods:
+        if m not in METHODS:
+            p.error(f"unknown method {m!r}; valid: {', '.join(METHODS)}")
+    from .train_cli import parse_sets  # noqa: PLC0415
+
+    overrides = parse_sets(args.set)
+    specs = [{"env": e, "method": m, "seed": int(s), "steps": args.steps, "runs": args.runs, "overrides": overrides}
+             for e in envs for m in methods for s in args.seeds.split(",")]
+    results = []
+    if args.ray_address:
+        results = _ray_map(specs, args.ray_address)
+    else:
+        with ProcessPoolExecutor(max_workers=args.workers) as pool:
+            futures = {pool.submit(run_one, s): s for s in specs}
+            for fut in as_completed(futures):
+                r = fut.result()
+                results.append(r)
+                print(f"{r['env']}/{r['method']}/{r['seed']}: {r['status']} at step {r['step']}", file=sys.stderr)
+    os.makedirs(args.results, exist_ok=True)
+    from .plot import collect, plot_main  # noqa: PLC0415
+
+    data = collect(args.runs)
+    figs = [plot_main(data, os.path.join(args.results, "figure.png"))]
+    if any(m == "ours_goal" for _, m in data):
+        abl = {k: v for k, v in data.items() if k[1] in ("ours", "ours_goal")}
+        figs.append(plot_main(abl, os.path.join(args.results, "ablation.png"), methods=("ours", "ours_goal")))
+    with open(os.path.join(args.results, "summary.md"), "w", encoding="utf-8") as f:
+        f.write(f"# Sweep summary\n\nGenerated by `dynshield experiment` from `{args.runs}`.\n\n")
+        f.write(summary_markdown(args.runs))
+    print(json.dumps({"runs": len(results), "trained": sum(r["status"] == "trained" for r in results),
+                      "figures": figs, "summary": os.path.join(args.results, "summary.md")}))
+    return 0

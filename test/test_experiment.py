@@ -1,0 +1,48 @@
+"""The sweep: local workers and a local Ray instance; an interrupted sweep continues."""
+import json
+import os
+
+import pytest
+
+from dynshield_ros import experiment
+
+TINY = ["--set", "start_steps=40", "--set", "update_after=40", "--set", "metrics_every=40",
+        "--set", "checkpoint_every=40", "--set", "buffer_size=500",
+        "--set", "sac_common={hidden: [16, 16], batch_size: 16}"]
+
+
+def _run(tmp_path, capsys, *extra):
+    rc = experiment.main(["--envs", "env1", "--methods", "sac,sac_pid", "--seeds", "0", "--steps", "80",
+                          "--runs", str(tmp_path / "runs"), "--results", str(tmp_path / "results"), *TINY, *extra])
+    assert rc == 0
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+def test_local_sweep_then_rerun_skips_finished(tmp_path, capsys):
+    first = _run(tmp_path, capsys, "--workers", "2")
+    assert first["runs"] == 2 and first["trained"] == 2
+    assert os.path.exists(tmp_path / "results" / "figure.png")
+    summary = (tmp_path / "results" / "summary.md").read_text()
+    assert "| sac |" in summary and "| sac_pid |" in summary
+    again = _run(tmp_path, capsys, "--workers", "2")
+    assert again["trained"] == 0  # everything finished: nothing retrained
+
+
+def test_interrupted_sweep_resumes_unfinished_run(tmp_path, capsys):
+    from dynshield_ros.core.train import make_trainer
+
+    out = experiment.run_dir(str(tmp_path / "runs"), "env1", "sac", 0)
+    t = make_trainer("sac", "env1", 0, 80, out, start_steps=40, update_after=40, metrics_every=40,
+                     checkpoint_every=40, buffer_size=500, sac_common={"hidden": [16, 16], "batch_size": 16})
+    t.run(stop_at=40)  # as if the sweep was killed half-way through this run
+    t.close()
+    r = _run(tmp_path, capsys, "--workers", "1")
+    assert r["trained"] == 2
+    rows = (tmp_path / "runs" / "env1" / "sac" / "0" / "metrics.csv").read_text().splitlines()
+    assert [line.split(",")[0] for line in rows[1:]] == ["40", "80"]
+
+
+def test_sweep_on_local_ray(tmp_path, capsys):
+    pytest.importorskip("ray")
+    r = _run(tmp_path, capsys, "--ray-address", "local")
+    assert r["runs"] == 2 and r["trained"] == 2
