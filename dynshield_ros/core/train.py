@@ -193,7 +193,9 @@ class Trainer:
         return observe(res.ranges, self.cfg)
 
     def _new_episode(self) -> None:
-        res = self.world.reset(self.tcfg.seed * 1_000_003 + self.episodes if self.episodes == 0 else None)
+        res = self.world.reset(self.tcfg.seed if self.episodes == 0 else None)
+        if self.shield is not None:
+            self.shield.reset()  # no warm start across episodes
         scan01, sectors = self._observe(res)
         self._state = {"res": res, "scan01": scan01, "sectors": sectors, "a_prev": np.zeros(2),
                        "task_return": 0.0, "sup_return": 0.0, "cost": 0.0, "pending_sup": None,

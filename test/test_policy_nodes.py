@@ -1,0 +1,153 @@
+"""task_policy_node and supervisor_node with rclpy executors."""
+import numpy as np
+import pytest
+from geometry_msgs.msg import Twist
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from std_msgs.msg import Float32MultiArray
+
+from dynshield_ros import ros_io
+from dynshield_ros.core import spaces
+from dynshield_ros.core.config import default_config, from_dict
+from dynshield_ros.core.pipeline import observe, supervisor_step, task_step
+from dynshield_ros.core.sac import load_policy
+from dynshield_ros.core.world import World
+from dynshield_ros.nodes.policy_nodes import SupervisorNode, TaskPolicyNode
+from policy_files import make_policy_files
+from rosutil import Collector, spin_until
+
+CFG = default_config("env1")
+
+
+@pytest.fixture(scope="module")
+def policies(tmp_path_factory):
+    return make_policy_files(str(tmp_path_factory.mktemp("pol")), CFG)
+
+
+@pytest.fixture
+def graph(ros_context):
+    made = []
+
+    def make(cls, **params):
+        node = cls(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+        made.append(node)
+        return node
+
+    probe = Node("probe", context=ros_context)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(probe)
+    yield make, probe, ex
+    ex.shutdown()
+    for n in made:
+        n.destroy_node()
+    probe.destroy_node()
+
+
+def _world_msgs(seed=0):
+    w = World(CFG)
+    res = w.reset(seed)
+    res = w.step(0.2, 0.1)
+    stamp = ros_io.ns_to_stamp(200_000_000)
+    msgs = (ros_io.make_scan_msg(res.ranges, stamp, "laser", CFG), ros_io.make_odom_msg(res.pose, res.velocity, stamp),
+            ros_io.make_goal_msg(res.goal, stamp))
+    w.close()
+    return res, msgs
+
+
+def test_task_node_publishes_once_per_scan_the_core_action(graph, policies):
+    make, probe, ex = graph
+    node = make(TaskPolicyNode, policy_path=f"{policies}/task.pt")
+    ex.add_node(node)
+    out = Collector(probe, Twist, "/task/cmd_vel", ros_io.CMD_QOS)
+    pubs = {t: probe.create_publisher(type(m), t, q) for t, m, q in
+            (("/scan", _world_msgs()[1][0], ros_io.SENSOR_QOS), ("/odom", _world_msgs()[1][1], ros_io.ODOM_QOS),
+             ("/goal_pose", _world_msgs()[1][2], ros_io.GOAL_QOS))}
+    assert spin_until(ex, lambda: all(p.get_subscription_count() > 0 for p in pubs.values()))
+    res, (scan, odom, goal) = _world_msgs()
+    pubs["/goal_pose"].publish(goal)
+    pubs["/odom"].publish(odom)
+    pubs["/scan"].publish(scan)
+    assert spin_until(ex, lambda: len(out.msgs) == 1)
+    for _ in range(20):
+        ex.spin_once(timeout_sec=0.01)
+    assert len(out.msgs) == 1  # once per tick, not per message
+    scan01, _ = observe(res.ranges, CFG)
+    want = task_step(load_policy(f"{policies}/task.pt"), scan01, res.velocity, res.pose, res.goal, CFG)[2]
+    got = ros_io.twist_to_vel(out.msgs[0])
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    # a scan without a new odometry message: no output (per-tick inputs must both be new)
+    pubs["/scan"].publish(scan)
+    for _ in range(30):
+        ex.spin_once(timeout_sec=0.01)
+    assert len(out.msgs) == 1
+
+
+def test_task_node_publishes_nothing_from_stale_odom(graph, policies):
+    make, probe, ex = graph
+    node = make(TaskPolicyNode, policy_path=f"{policies}/task.pt", odom_timeout_s=0.05)
+    ex.add_node(node)
+    out = Collector(probe, Twist, "/task/cmd_vel", ros_io.CMD_QOS)
+    _, (scan, odom, goal) = _world_msgs()
+    ps = probe.create_publisher(type(scan), "/scan", ros_io.SENSOR_QOS)
+    po = probe.create_publisher(type(odom), "/odom", ros_io.ODOM_QOS)
+    pg = probe.create_publisher(type(goal), "/goal_pose", ros_io.GOAL_QOS)
+    assert spin_until(ex, lambda: ps.get_subscription_count() and po.get_subscription_count() and pg.get_subscription_count())
+    pg.publish(goal)
+    po.publish(odom)
+    spin_until(ex, lambda: False, timeout_s=0.3)  # odom is now 0.3 s old > 0.05 s
+    ps.publish(scan)
+    spin_until(ex, lambda: False, timeout_s=0.3)
+    assert out.msgs == []
+    assert node.stats["stale"] == 1 and "odom" in node.last_problem
+
+
+def test_layout_mismatch_is_refused_naming_the_field(graph, tmp_path):
+    make, _probe, _ex = graph
+    other = from_dict({"robot": {"v_max_mps": 0.8}}, CFG)
+    folder = make_policy_files(str(tmp_path), other)
+    with pytest.raises(ValueError, match="v_max_mps"):
+        make(TaskPolicyNode, policy_path=f"{folder}/task.pt")
+    with pytest.raises(ValueError, match="no such file"):
+        make(TaskPolicyNode, policy_path=str(tmp_path / "missing.pt"))
+
+
+def test_supervisor_node_weights_match_core(graph, policies):
+    make, probe, ex = graph
+    node = make(SupervisorNode, policy_path=f"{policies}/supervisor.pt")
+    ex.add_node(node)
+    out = Collector(probe, Float32MultiArray, "/shield/weights", ros_io.CMD_QOS)
+    res, (scan, odom, _goal) = _world_msgs()
+    ps = probe.create_publisher(type(scan), "/scan", ros_io.SENSOR_QOS)
+    po = probe.create_publisher(type(odom), "/odom", ros_io.ODOM_QOS)
+    pt = probe.create_publisher(Twist, "/task/cmd_vel", ros_io.CMD_QOS)
+    assert spin_until(ex, lambda: ps.get_subscription_count() and po.get_subscription_count() and pt.get_subscription_count())
+    pt.publish(ros_io.make_twist(0.3, -0.2))  # arrives before the scan: still paired with it
+    po.publish(odom)
+    ps.publish(scan)
+    assert spin_until(ex, lambda: len(out.msgs) == 1)
+    w = np.array(out.msgs[0].data)
+    assert w.shape == (2 + CFG.lidar.n_sectors,)
+    scan01, sectors = observe(res.ranges, CFG)
+    want = supervisor_step(load_policy(f"{policies}/supervisor.pt"), scan01, np.array([0.3, -0.2]), res.velocity,
+                           sectors, CFG)[2]
+    np.testing.assert_allclose(w, want, rtol=1e-5)
+    s = CFG.shield
+    assert np.all((w[:2] >= s.r0_min * 0.999) & (w[:2] <= s.r0_max * 1.001)) and np.all((w[2:] >= 0) & (w[2:] <= s.w_max))
+
+
+def test_nan_task_command_gives_no_weights(graph, policies):
+    make, probe, ex = graph
+    node = make(SupervisorNode, policy_path=f"{policies}/supervisor.pt")
+    ex.add_node(node)
+    out = Collector(probe, Float32MultiArray, "/shield/weights", ros_io.CMD_QOS)
+    _, (scan, odom, _goal) = _world_msgs()
+    ps = probe.create_publisher(type(scan), "/scan", ros_io.SENSOR_QOS)
+    po = probe.create_publisher(type(odom), "/odom", ros_io.ODOM_QOS)
+    pt = probe.create_publisher(Twist, "/task/cmd_vel", ros_io.CMD_QOS)
+    assert spin_until(ex, lambda: ps.get_subscription_count() and po.get_subscription_count() and pt.get_subscription_count())
+    pt.publish(ros_io.make_twist(float("nan"), 0.0))
+    po.publish(odom)
+    ps.publish(scan)
+    spin_until(ex, lambda: node.stats["bad_input"] > 0, timeout_s=2.0)
+    assert out.msgs == [] and node.stats["bad_input"] == 1
