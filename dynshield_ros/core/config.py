@@ -96,6 +96,8 @@ class ShieldConfig:
     """Fallback weights (r_v, r_ω, ω_1..ω_M) when the supervisor's are missing or invalid."""
     time_budget_s: float = 0.05
     """A solve slower than this is treated as a failure and falls back."""
+    n_starts: int = 12
+    """Initial guesses of the dynamic shield's multi-start Newton solver (warm start first)."""
 
 
 @dataclass(frozen=True)
@@ -174,6 +176,7 @@ def validate(cfg: Config) -> Config:
         (s.w_max >= 0, f"shield.w_max={s.w_max}: expected >= 0"),
         (len(s.default_weights) == 2 + l.n_sectors, f"shield.default_weights has {len(s.default_weights)} values: expected 2 + n_sectors = {2 + l.n_sectors}"),
         (s.time_budget_s > 0, f"shield.time_budget_s={s.time_budget_s}: expected > 0"),
+        (s.n_starts >= 1, f"shield.n_starts={s.n_starts}: expected >= 1"),
     ]
     for ok, msg in checks:
         if not ok:

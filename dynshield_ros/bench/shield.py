@@ -1,0 +1,140 @@
+"""`dynshield bench shield`: speed of the shields in closed loop and agreement with IPOPT.
+
+Closed loop (as in use): the robot drives among M world obstacle points with the shield's action;
+each point is re-drawn 0.3–5 m away when it leaves that ring; a_RL and the supervisor's action
+follow a random walk in [-1, 1]. The shield is warm started from its previous plan. The IPOPT
+reference (CasADi nlpsol, tol 1e-10) is timed on a subset of the same problems, one start (speed
+baseline) and multi-start (the optimum). Agreement: independent random problems (issue 3 item 2),
+cold shield vs multi-start reference. Last printed line: one JSON object.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import time
+
+import numpy as np
+
+from ..core.config import default_config, from_dict
+from ..core.spaces import action_to_velocity, supervisor_action_to_weights
+
+
+def _closed_loop_problems(cfg, n: int, seed: int):
+    """Generator state for closed-loop problems; yields (a_rl, obstacles_base, weights, world)."""
+    rng = np.random.default_rng(seed)
+    M = cfg.lidar.n_sectors
+    pose = np.zeros(3)
+    world = np.zeros((M, 2))
+    alive = np.zeros(M, dtype=bool)
+    a_scaled = np.zeros(2)
+    sup = np.zeros(2 + M)
+
+    def to_base(pw):
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        d = pw - pose[:2]
+        return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
+
+    for _ in range(n):
+        ob = to_base(world)
+        r = np.linalg.norm(ob, axis=1)
+        redraw = ~alive | (r < 0.3) | (r > 5.0)
+        for j in np.flatnonzero(redraw):
+            d, b = rng.uniform(0.3, 5.0), rng.uniform(-math.pi, math.pi) + pose[2]
+            world[j] = pose[:2] + d * np.array([math.cos(b), math.sin(b)])
+            alive[j] = True
+        a_scaled = np.clip(0.8 * a_scaled + 0.5 * rng.normal(size=2), -1, 1)
+        sup = np.clip(0.8 * sup + 0.5 * rng.normal(size=2 + M), -1, 1)
+        applied = yield action_to_velocity(a_scaled, cfg), to_base(world), supervisor_action_to_weights(sup, cfg)
+        v, w = applied
+        dt = cfg.robot.dt_s
+        pose = pose + dt * np.array([v * math.cos(pose[2]), v * math.sin(pose[2]), w])
+
+
+def _stats(times_s) -> dict:
+    t = np.asarray(times_s) * 1e3
+    return {"median_ms": round(float(np.median(t)), 4), "p99_ms": round(float(np.percentile(t, 99)), 4),
+            "max_ms": round(float(np.max(t)), 4), "n": int(t.size)}
+
+
+def _run_closed_loop(shield, cfg, n: int, seed: int, weights: bool, ref=None, ref_every: int = 0):
+    gen = _closed_loop_problems(cfg, n, seed)
+    prob = next(gen)
+    times, fallbacks, ref_once, ref_multi = [], 0, [], []
+    for i in range(n):
+        a, o, w = prob
+        res = shield.solve(a, o, w) if weights else shield.solve(a, o)
+        times.append(res.solve_time_s)
+        fallbacks += res.status != "optimal"
+        if ref is not None and ref_every and i % ref_every == 0:
+            t0 = time.perf_counter()
+            ref.solve_dynamic_once(a, o, w)
+            ref_once.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            ref.solve_dynamic(a, o, w)
+            ref_multi.append(time.perf_counter() - t0)
+        try:
+            prob = gen.send(res.action)
+        except StopIteration:
+            break
+    out = {**_stats(times), "fallbacks": fallbacks}
+    return out, ref_once, ref_multi
+
+
+def _agreement(shield, ref, cfg, n: int, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    s, r, M = cfg.shield, cfg.robot, cfg.lidar.n_sectors
+    within, worse1, worst = 0, 0, 0.0
+    for _ in range(n):
+        a = np.array([rng.uniform(r.v_min_mps, r.v_max_mps), rng.uniform(-r.omega_max_radps, r.omega_max_radps)])
+        r0 = np.exp(rng.uniform(math.log(s.r0_min), math.log(s.r0_max), 2))
+        d, b = rng.uniform(0.3, 5.0, M), rng.uniform(-math.pi, math.pi, M)
+        o = np.stack([d * np.cos(b), d * np.sin(b)], axis=1)
+        w = np.concatenate([r0, rng.uniform(0, s.w_max, M)])
+        shield.reset()
+        j = shield.solve(a, o, w).cost
+        j_ref, _ = ref.solve_dynamic(a, o, w)
+        gap = j - j_ref
+        within += gap <= 1e-4 * (1 + abs(j_ref))
+        worse1 += gap > 0.01 * abs(j_ref)
+        worst = max(worst, gap / abs(j_ref))
+    return {"n": n, "within_1e-4_rate": round(within / n, 5), "worse_than_1pct": worse1,
+            "worst_rel_gap": round(worst, 6)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="dynshield bench shield", description=__doc__.splitlines()[0])
+    p.add_argument("--n", type=int, default=2000, help="closed-loop problems per shield and horizon")
+    p.add_argument("--n-agree", type=int, default=2000, help="random problems for the agreement check (0: skip)")
+    p.add_argument("--n-tuned", type=int, default=300, help="closed-loop problems for the tuned shield")
+    p.add_argument("--ref-every", type=int, default=20, help="time the IPOPT reference on every k-th problem")
+    p.add_argument("--horizons", type=int, nargs="+", default=[10, 20])
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    from ..core.shield import DynamicShield, IpoptReference, TunedShield  # noqa: PLC0415
+
+    base = default_config()
+    out = {"bench": "shield", "machine": platform.node(), "solver": "multi-start projected Newton (compiled C)",
+           "tuned_solver": "IPOPT elastic, multi-start", "reference": "IPOPT tol 1e-10"}
+    for T in args.horizons:
+        cfg = from_dict({"shield": {"horizon": T}}, base)
+        t0 = time.perf_counter()
+        dyn = DynamicShield(cfg)
+        build_s = time.perf_counter() - t0
+        ref = IpoptReference(cfg)
+        d_stats, once, multi = _run_closed_loop(dyn, cfg, args.n, args.seed, True, ref, args.ref_every)
+        tuned = TunedShield(cfg)
+        t_stats, _, _ = _run_closed_loop(tuned, cfg, args.n_tuned, args.seed, False)
+        entry = {"dynamic": {**d_stats, "backend": dyn.backend, "starts": dyn.K, "build_s": round(build_s, 2)},
+                 "tuned": t_stats, "ipopt_one_start": _stats(once), "ipopt_reference_multistart": _stats(multi)}
+        entry["speedup_vs_ipopt_one_start"] = round(entry["ipopt_one_start"]["median_ms"] / d_stats["median_ms"], 2)
+        entry["speedup_vs_ipopt_reference"] = round(
+            entry["ipopt_reference_multistart"]["median_ms"] / d_stats["median_ms"], 2)
+        if T == args.horizons[0] and args.n_agree > 0:
+            entry["agreement"] = _agreement(dyn, ref, cfg, args.n_agree, args.seed + 1)
+        out[f"T{T}"] = entry
+        print(f"T={T}: {json.dumps(entry)}", flush=True)
+    out["in_node_latency"] = None  # shield_node not built yet (issue 3 item 7)
+    print(json.dumps(out))
+    return 0

@@ -1,0 +1,178 @@
+"""The MPC shields (core/shield.py): agreement with the IPOPT reference, constraints, behaviour."""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dynshield_ros.core import shield as S
+from dynshield_ros.core.config import default_config
+
+CFG = default_config()
+M = CFG.lidar.n_sectors
+V_MAX, W_MAX = CFG.robot.v_max_mps, CFG.robot.omega_max_radps
+
+
+@pytest.fixture(scope="module")
+def dyn():
+    return S.DynamicShield(CFG)
+
+
+@pytest.fixture(scope="module")
+def tuned():
+    return S.TunedShield(CFG)
+
+
+@pytest.fixture(scope="module")
+def ref():
+    return S.IpoptReference(CFG, n_random=6)
+
+
+def random_problem(rng: np.random.Generator):
+    """Issue 3's distribution: obstacles 0.3–5 m any direction, weights over their full ranges."""
+    s = CFG.shield
+    a = np.array([rng.uniform(CFG.robot.v_min_mps, V_MAX), rng.uniform(-W_MAX, W_MAX)])
+    r0 = np.exp(rng.uniform(np.log(s.r0_min), np.log(s.r0_max), 2))
+    d, b = rng.uniform(0.3, 5.0, M), rng.uniform(-np.pi, np.pi, M)
+    obs = np.stack([d * np.cos(b), d * np.sin(b)], axis=1)
+    return a, obs, np.concatenate([r0, rng.uniform(0.0, s.w_max, M)])
+
+
+def far_obstacles():
+    return np.array([[100.0, 0.0], [0.0, 100.0], [-100.0, 0.0], [0.0, -100.0]])
+
+
+def test_structured_derivatives_equal_casadi_ad():
+    T, r, s = 6, CFG.robot, CFG.shield
+    u, p = ca.SX.sym("u", 2 * T), ca.SX.sym("p", 4 + 3 * M)
+    f, g, H, HG = S._sx_dynamic_derivatives(u, p, T, M, r.dt_s, r.radius_m, s.dist_eps_m, s.r_diag)
+    mine = ca.Function("m", [u, p], [f, ca.vertcat(*g), ca.blockcat(H), ca.blockcat(HG)])
+    fa = S._sx_dynamic_cost(u, p, T, M, r.dt_s, r.radius_m, s.dist_eps_m, s.r_diag)
+    Ha, ga = ca.hessian(fa, u)
+    ad = ca.Function("a", [u, p], [fa, ga, Ha])
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        uu = rng.uniform(np.tile([0, -1], T), np.tile([0.5, 1], T))
+        P = np.concatenate([[0.2, 0.1, 2.0, 0.5], rng.uniform(-1.0, 1.0, 2 * M), rng.uniform(0, 1, M)])
+        got, want = [np.array(x) for x in mine(uu, P)], [np.array(x) for x in ad(uu, P)]
+        for x, y in zip(got[:3], want):
+            np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-9)
+        assert np.linalg.eigvalsh(got[3]).min() > -1e-9  # Gauss–Newton matrix is PSD
+
+
+def test_cost_reported_is_the_objective(dyn):
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        a, o, w = random_problem(rng)
+        res = dyn.solve(a, o, w)
+        assert res.cost == pytest.approx(S.dynamic_cost(res.plan_actions, a, o, w, CFG), rel=1e-9, abs=1e-9)
+        np.testing.assert_allclose(res.trajectory, S.rollout(res.plan_actions, CFG.robot.dt_s))
+        assert res.trajectory.shape == (CFG.shield.horizon + 1, 3) and res.plan_actions.shape == (CFG.shield.horizon, 2)
+
+
+def test_dynamic_agrees_with_ipopt_reference(dyn, ref):
+    """Issue 3 item 2 on a CI-sized sample (the bench runs ≥ 2,000)."""
+    rng = np.random.default_rng(2024)
+    n, within, worst = 150, 0, 0.0
+    for _ in range(n):
+        a, o, w = random_problem(rng)
+        dyn.reset()
+        res = dyn.solve(a, o, w)
+        j_ref, _ = ref.solve_dynamic(a, o, w)
+        gap = res.cost - j_ref
+        within += gap <= 1e-4 * (1 + abs(j_ref))
+        worst = max(worst, gap / abs(j_ref))
+    assert within / n >= 0.98, f"{within}/{n} within 1e-4·(1+|J_ref|)"
+    assert worst <= 0.01, f"worst relative gap {worst:.4f}"
+
+
+def test_tuned_satisfies_constraints_when_reference_feasible(tuned, ref):
+    rng = np.random.default_rng(11)
+    checked = 0
+    for _ in range(25):
+        a, o, _w = random_problem(rng)
+        res = tuned.solve(a, o)
+        j_ref, plan_ref = ref.solve_tuned(a, o)
+        if plan_ref is None:
+            continue
+        checked += 1
+        assert S.tuned_violation(res.trajectory, o, CFG) <= 1e-3
+        assert res.status == "optimal"
+        assert res.cost <= j_ref + 1e-4 * (1 + abs(j_ref)) + 0.01 * abs(j_ref)
+    assert checked >= 10
+
+
+def test_tuned_infeasible_falls_back_with_reason(tuned):
+    o = np.array([[0.25, 0.0], [0.0, 0.25], [-3.0, 0.0], [0.0, -3.0]])  # inside radius + δ = 0.32 m
+    res = tuned.solve(np.array([0.5, 0.0]), o)
+    assert res.status == "fallback" and res.reason.startswith("infeasible")
+    assert np.all(np.isfinite(res.action))
+    assert 0.0 <= res.action[0] <= V_MAX and abs(res.action[1]) <= W_MAX
+
+
+@pytest.mark.parametrize("a_rl", [(0.3, 0.2), (0.7, -2.0), (-0.2, 0.5), (0.0, 0.0)])
+def test_zero_weights_or_far_obstacles_follow_a_rl(dyn, a_rl):
+    a = np.array(a_rl)
+    want = np.clip(a, [CFG.robot.v_min_mps, -W_MAX], [V_MAX, W_MAX])
+    rng = np.random.default_rng(1)
+    for obs, w in [(random_problem(rng)[1], np.array([1.0, 1.0, 0, 0, 0, 0])),
+                   (far_obstacles(), np.array([1.0, 1.0, 1, 1, 1, 1]))]:
+        res = dyn.solve(a, obs, w)
+        np.testing.assert_allclose(res.action, want, atol=1e-3)
+
+
+def test_more_weight_on_obstacle_ahead_never_speeds_up(dyn):
+    o = np.array([[0.8, 0.0], [0.0, 4.0], [-4.0, 0.0], [0.0, -4.0]])
+    speeds = []
+    for w_ahead in np.linspace(0.0, 1.0, 11):
+        dyn.reset()
+        speeds.append(dyn.solve(np.array([0.5, 0.0]), o, np.array([1.0, 1.0, w_ahead, 0.2, 0.2, 0.2])).action[0])
+    assert np.all(np.diff(speeds) <= 1e-6), speeds
+    assert speeds[-1] < speeds[0]
+
+
+def test_larger_r0_follows_a_rl_more_closely(dyn):
+    o = np.array([[0.7, 0.1], [0.0, 3.0], [-3.0, 0.0], [0.0, -3.0]])
+    a = np.array([0.5, 0.0])
+    dev = []
+    for r0 in [0.01, 0.1, 1.0, 10.0, 100.0]:
+        dyn.reset()
+        dev.append(np.linalg.norm(dyn.solve(a, o, np.array([r0, r0, 1.0, 0.2, 0.2, 0.2])).action - a))
+    assert np.all(np.diff(dev) <= 1e-6), dev
+    assert dev[-1] < 0.25 * dev[0]
+
+
+finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(a=st.tuples(finite, finite), obs=st.lists(st.tuples(finite, finite), min_size=M, max_size=M),
+       w=st.lists(st.floats(0, 1e3, allow_nan=False), min_size=2 + M, max_size=2 + M))
+def test_outputs_finite_and_bounded(dyn, a, obs, w):
+    res = dyn.solve(np.array(a), np.array(obs), np.array(w))
+    assert np.all(np.isfinite(res.action)) and np.all(np.isfinite(res.trajectory)) and np.isfinite(res.cost)
+    assert CFG.robot.v_min_mps <= res.action[0] <= V_MAX and -W_MAX <= res.action[1] <= W_MAX
+    assert np.all(res.plan_actions[:, 0] <= V_MAX) and np.all(np.abs(res.plan_actions[:, 1]) <= W_MAX)
+    assert res.status in ("optimal", "fallback")
+
+
+def test_warm_start_is_the_shifted_plan_and_reset_drops_it(dyn):
+    rng = np.random.default_rng(8)
+    a, o, w = random_problem(rng)
+    res = dyn.solve(a, o, w)
+    np.testing.assert_allclose(dyn._warm.reshape(-1, 2), np.vstack([res.plan_actions[1:], res.plan_actions[-1:]]))
+    dyn.reset()
+    assert dyn._warm is None
+
+
+@pytest.mark.parametrize("args", [
+    (np.array([np.nan, 0.0]), far_obstacles(), np.ones(6)),
+    (np.zeros(2), far_obstacles()[:3], np.ones(6)),
+    (np.zeros(2), far_obstacles(), -np.ones(6)),
+    (np.zeros(2), far_obstacles(), np.ones(5)),
+])
+def test_invalid_inputs_are_clear_errors(dyn, args):
+    with pytest.raises(ValueError, match="expected"):
+        dyn.solve(*args)
