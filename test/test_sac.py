@@ -48,12 +48,11 @@ def test_fast_update_matches_plain_reference(variant):
         for key in ("critic_loss", "actor_loss", "alpha_loss"):
             _close(fast[key], ref[key], f"step {step} {key}")
         # gradients of the step (the fast path computes critic gradients from the critic loss only)
-        ens = agent.critic
         k_grads = iter(plain.grads["critic"])
-        for k in range(ens.n):
-            for w, b in zip(ens.weight, ens.bias):
-                _close(w.grad[k].T, next(k_grads), f"step {step} critic {k} weight grad")
-                _close(b.grad[k, 0], next(k_grads), f"step {step} critic {k} bias grad")
+        for k in range(agent.critic.n):
+            for w, b in agent.critic.member_linears(k, grad=True):
+                _close(w, next(k_grads), f"step {step} critic {k} weight grad")
+                _close(b, next(k_grads), f"step {step} critic {k} bias grad")
         fa = [p.grad for p in agent.actor.parameters()]
         pa = plain.grads["actor"]
         for g_fast, g_ref in zip(fa[:-2], pa[:-4]):

@@ -98,9 +98,9 @@ class PlainSAC:
             plain.actor.fc_logstd.bias.copy_(agent.actor.head.bias[a:])
             for nets, ens in ((plain.qfs, agent.critic), (plain.qf_targets, agent.critic_target)):
                 for k, q in enumerate(nets):
-                    for layer, w, b in zip(q.layers, ens.weight, ens.bias):
-                        layer.weight.copy_(w[k].T)
-                        layer.bias.copy_(b[k, 0])
+                    for layer, (w, b) in zip(q.layers, ens.member_linears(k)):
+                        layer.weight.copy_(w)
+                        layer.bias.copy_(b)
             plain.log_alpha.copy_(agent.log_alpha)
         plain.alpha = plain.log_alpha.exp().item()
         plain.lagrange = agent.lambda_
@@ -177,14 +177,19 @@ def _random_buffer(obs_dim: int, act_dim: int, n: int = 10_000, seed: int = 0) -
     return buf
 
 
-def _rate(step, seconds: float, warmup: int) -> tuple[float, int]:
+def _rate(step, seconds: float, warmup: int) -> tuple[float, float]:
+    """Calls per second of `step`, by wall clock and by this process's CPU time.
+
+    On a machine shared with other jobs the wall rate swings with their load; with one torch
+    thread the CPU-time rate measures the work itself and is the steadier comparison.
+    """
     for _ in range(warmup):
         step()
-    n, t0 = 0, time.perf_counter()
+    n, t0, c0 = 0, time.perf_counter(), time.process_time()
     while time.perf_counter() - t0 < seconds:
         step()
         n += 1
-    return n / (time.perf_counter() - t0), n
+    return n / (time.perf_counter() - t0), n / max(time.process_time() - c0, 1e-9)
 
 
 def bench_one(obs_dim: int, act_dim: int, cfg: SACConfig, seconds: float, rounds: int) -> dict:
@@ -202,37 +207,45 @@ def bench_one(obs_dim: int, act_dim: int, cfg: SACConfig, seconds: float, rounds
     def fast_step():
         agent.update(buf, gradient_steps=10)
 
-    fast, slow = [], []
-    for _ in range(rounds):  # interleaved so that load from others on the machine hits both alike
-        slow.append(_rate(plain_step, seconds, 3)[0])
-        fast.append(10 * _rate(fast_step, seconds, 1)[0])
+    fast, slow, fast_cpu, slow_cpu = [], [], [], []
+    for _ in range(rounds):  # interleaved, so that load from others on the machine hits both alike
+        wall, cpu = _rate(plain_step, seconds, 3)
+        slow.append(wall)
+        slow_cpu.append(cpu)
+        wall, cpu = _rate(fast_step, seconds, 1)
+        fast.append(10 * wall)
+        fast_cpu.append(10 * cpu)
     f, s = float(np.median(fast)), float(np.median(slow))
-    return {"obs_dim": obs_dim, "act_dim": act_dim, "fast_steps_per_s": round(f, 1),
-            "plain_steps_per_s": round(s, 1), "fast_ms": round(1e3 / f, 3), "plain_ms": round(1e3 / s, 3),
-            "ratio": round(f / s, 3), "first_update_s": round(first_s, 2)}
+    fc, sc = float(np.median(fast_cpu)), float(np.median(slow_cpu))
+    return {"obs_dim": obs_dim, "act_dim": act_dim, "threads": torch.get_num_threads(),
+            "fast_steps_per_s": round(f, 1), "plain_steps_per_s": round(s, 1),
+            "fast_ms": round(1e3 / f, 3), "plain_ms": round(1e3 / s, 3), "ratio": round(f / s, 3),
+            "best_ratio": round(max(fast) / max(slow), 3),
+            "fast_cpu_ms": round(1e3 / fc, 3), "plain_cpu_ms": round(1e3 / sc, 3), "cpu_ratio": round(fc / sc, 3),
+            "round_ratios": [round(a / b, 3) for a, b in zip(fast, slow)], "first_update_s": round(first_s, 2)}
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="dynshield bench sac", description=__doc__.splitlines()[0])
-    p.add_argument("--seconds", type=float, default=3.0, help="measuring time per round and update kind")
-    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds; the median is reported")
-    p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: keep torch's default)")
+    p.add_argument("--seconds", type=float, default=1.0, help="measuring time per round and update kind")
+    p.add_argument("--rounds", type=int, default=5, help="interleaved rounds; medians (and bests) are reported")
+    p.add_argument("--threads", default="1,2", help="comma-separated torch.set_num_threads values to measure")
     p.add_argument("--compile", action="store_true", help="SACConfig.compile=True for the fast path")
     p.add_argument("--batch-size", type=int, default=256)
     args = p.parse_args(argv)
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
     cfg = SACConfig(batch_size=args.batch_size, compile=args.compile)
     results = []
-    for obs_dim, act_dim in ((104, 2), (112, 6)):
-        r = bench_one(obs_dim, act_dim, cfg, args.seconds, args.rounds)
-        print(f"obs {obs_dim} act {act_dim}: fast {r['fast_ms']} ms/step, plain {r['plain_ms']} ms/step, "
-              f"ratio {r['ratio']}", flush=True)
-        results.append(r)
+    for threads in (int(t) for t in args.threads.split(",")):
+        torch.set_num_threads(threads)
+        for obs_dim, act_dim in ((104, 2), (112, 6)):
+            r = bench_one(obs_dim, act_dim, cfg, args.seconds, args.rounds)
+            r["matmul_gflops_1024"] = round(matmul_gflops(1024), 1)
+            print(f"threads {threads} obs {obs_dim} act {act_dim}: wall fast {r['fast_ms']} / plain {r['plain_ms']} "
+                  f"ms/step = {r['ratio']}x; CPU time fast {r['fast_cpu_ms']} / plain {r['plain_cpu_ms']} ms/step = "
+                  f"{r['cpu_ratio']}x; matmul {r['matmul_gflops_1024']} GFLOP/s", flush=True)
+            results.append(r)
     out = {"bench": "sac", "batch_size": cfg.batch_size, "hidden": list(cfg.hidden), "compile": cfg.compile,
-           "torch": torch.__version__, "threads": torch.get_num_threads(), "cpus": os.cpu_count(),
-           "machine": platform.processor() or platform.machine(),
-           "matmul_gflops_1024": round(matmul_gflops(1024), 1), "matmul_gflops_256": round(matmul_gflops(256), 1),
-           "results": results}
+           "torch": torch.__version__, "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine(),
+           "load_avg_1min": round(os.getloadavg()[0], 2), "results": results}
     print(json.dumps(out))
     return 0

@@ -141,9 +141,15 @@ class Actor(nn.Module):
         self.head = nn.Linear(sizes[-1], 2 * act_dim)
         self.act_dim = act_dim
         self.log_std_min, self.log_std_max = log_std_min, log_std_max
+        # (weight, bias) per layer, read directly in forward: cheaper than nn.Module calls, and the
+        # same Parameter objects as in the state dict (load_state_dict copies into them).
+        self._layers = [(m.weight, m.bias) for m in self.trunk if isinstance(m, nn.Linear)]
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.head(self.trunk(obs)).chunk(2, dim=-1)
+        x = obs
+        for w, b in self._layers:
+            x = torch.relu(F.linear(x, w, b))
+        mean, log_std = F.linear(x, self.head.weight, self.head.bias).chunk(2, dim=-1)
         # Soft bounds on log std (CleanRL / SpinningUp): tanh onto [log_std_min, log_std_max].
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(log_std) + 1.0)
         return mean, log_std
@@ -165,31 +171,44 @@ class Actor(nn.Module):
 class EnsembleCritic(nn.Module):
     """n independent Q-networks [obs ‖ act] → hidden (ReLU) → 1, evaluated together.
 
-    Member k's layer l is weight[l][k] (in, out) and bias[l][k] (1, out), initialised as nn.Linear.
-    The input is shared by all members, so the forward is a few batched matmuls instead of n
-    times as many small ones. Members 0, 1 are the twin reward critics; member 2 (variants) is Q_c.
+    Member k's first layer is obs·w_obs[k] + act·w_act[k] + bias[0][k] (the rows of one nn.Linear
+    on [obs ‖ act], split so that the actor's gradient through Q needs only the action rows); layer
+    l > 0 is weight[l-1][k] (in, out) and bias[l][k] (1, out). Initialised as nn.Linear. All members
+    see the same input, so the forward is a few batched matmuls instead of n times as many small
+    ones. Members 0 and 1 are the twin reward critics; member 2 (variants only) is Q_c.
     """
 
-    def __init__(self, n: int, in_dim: int, hidden: tuple):
+    def __init__(self, n: int, obs_dim: int, act_dim: int, hidden: tuple):
         super().__init__()
-        sizes = (in_dim, *hidden, 1)
+        sizes = (obs_dim + act_dim, *hidden, 1)
         self.n = n
+        b0 = 1.0 / math.sqrt(obs_dim + act_dim)
+        self.w_obs = nn.Parameter(torch.empty(n, obs_dim, hidden[0]).uniform_(-b0, b0))
+        self.w_act = nn.Parameter(torch.empty(n, act_dim, hidden[0]).uniform_(-b0, b0))
         self.weight = nn.ParameterList()
-        self.bias = nn.ParameterList()
-        for i, o in zip(sizes[:-1], sizes[1:]):
+        self.bias = nn.ParameterList([nn.Parameter(torch.empty(n, 1, hidden[0]).uniform_(-b0, b0))])
+        for i, o in zip(sizes[1:-1], sizes[2:]):
             bound = 1.0 / math.sqrt(i)
             self.weight.append(nn.Parameter(torch.empty(n, i, o).uniform_(-bound, bound)))
             self.bias.append(nn.Parameter(torch.empty(n, 1, o).uniform_(-bound, bound)))
+        self._first = (self.w_obs, self.w_act, self.bias[0])  # plain references: no ParameterList lookups
+        self._rest = list(zip(self.weight, self.bias[1:]))
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """(B, obs_dim), (B, act_dim) → Q values (n, B)."""
-        x = torch.cat([obs, act], dim=-1).expand(self.n, -1, -1)
-        last = len(self.weight) - 1
-        for l, (w, b) in enumerate(zip(self.weight, self.bias)):
-            x = torch.baddbmm(b, x, w)
-            if l < last:
-                x = torch.relu(x)
+        w_obs, w_act, b0 = self._first
+        x = torch.baddbmm(b0, obs.expand(self.n, -1, -1), w_obs)
+        x = torch.baddbmm(x, act.expand(self.n, -1, -1), w_act)
+        for w, b in self._rest:
+            x = torch.baddbmm(b, torch.relu(x), w)
         return x.squeeze(-1)
+
+    def member_linears(self, k: int, grad: bool = False) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Member k as nn.Linear-shaped (weight (out, in), bias (out,)) pairs, of values or gradients."""
+        get = (lambda p: p.grad) if grad else (lambda p: p)
+        first = torch.cat([get(self.w_obs)[k], get(self.w_act)[k]]).T
+        rest = [get(w)[k].T for w in self.weight]
+        return list(zip([first, *rest], [get(b)[k, 0] for b in self.bias]))
 
 
 def lr_factor(cfg: SACConfig, updates_done: int) -> float:
@@ -219,8 +238,8 @@ class Agent:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             self.actor = Actor(obs_dim, act_dim, cfg.hidden, cfg.log_std_min, cfg.log_std_max)
-            self.critic = EnsembleCritic(n_critics, obs_dim + act_dim, cfg.hidden)
-        self.critic_target = EnsembleCritic(n_critics, obs_dim + act_dim, cfg.hidden)
+            self.critic = EnsembleCritic(n_critics, obs_dim, act_dim, cfg.hidden)
+        self.critic_target = EnsembleCritic(n_critics, obs_dim, act_dim, cfg.hidden)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.target_entropy = float(-act_dim if cfg.target_entropy is None else cfg.target_entropy)
@@ -230,9 +249,11 @@ class Agent:
         self.target_params = list(self.critic_target.parameters())
         critic_lr = cfg.lr if cfg.critic_lr is None else cfg.critic_lr
         self.critic_opt = torch.optim.Adam(self.critic_params, lr=critic_lr, fused=True)
-        self.actor_opt = torch.optim.Adam(self.actor_params, lr=cfg.lr, fused=True)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr, fused=True)
-        self._base_lrs = [(self.critic_opt, critic_lr), (self.actor_opt, cfg.lr), (self.alpha_opt, cfg.lr)]
+        # Actor and α step together: their losses share no parameters, so one backward and one
+        # fused Adam call give the same result as two.
+        self.policy_params = self.actor_params + ([self.log_alpha] if cfg.autotune else [])
+        self.actor_opt = torch.optim.Adam(self.policy_params, lr=cfg.lr, fused=True)
+        self._base_lrs = [(self.critic_opt, critic_lr), (self.actor_opt, cfg.lr)]
         # λ: a tensor so the actor loss reads it without a host sync.
         self.lagrange = torch.tensor(float(cfg.lambda_init), requires_grad=cfg.variant == "sac_lag")
         self.lambda_opt = torch.optim.Adam([self.lagrange], lr=cfg.lambda_lr) if cfg.variant == "sac_lag" else None
@@ -303,18 +324,13 @@ class Agent:
         critic_loss.backward()
         self.critic_opt.step()
 
-        # The actor loss sees the updated critics; only actor gradients are computed.
+        # The actor loss sees the updated critics; gradients only for the actor (not the critics).
         actor_loss, log_prob, q_pi = self._actor_loss(b["obs"], eps[1], alpha, self.lagrange.detach())
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward(inputs=self.actor_params)
-        self.actor_opt.step()
-
-        # α loss J(α) = E[−α·(log π + H̄)] (Haarnoja et al. 2018, eq. 18).
+        # α loss J(α) = E[−α·(log π + H̄)] (Haarnoja et al. 2018, eq. 18), on the same sample.
         alpha_loss = -(self.log_alpha.exp() * (log_prob.detach() + self.target_entropy)).mean()
-        if self.cfg.autotune:
-            self.alpha_opt.zero_grad(set_to_none=True)
-            alpha_loss.backward()
-            self.alpha_opt.step()
+        self.actor_opt.zero_grad(set_to_none=True)
+        (actor_loss + alpha_loss if self.cfg.autotune else actor_loss).backward(inputs=self.policy_params)
+        self.actor_opt.step()
 
         with torch.no_grad():
             torch._foreach_lerp_(self.target_params, self.critic_params, self.cfg.tau)
@@ -326,6 +342,8 @@ class Agent:
 
     def set_lr(self) -> float:
         """Apply the schedule for the current update count; returns the multiplier."""
+        if self.cfg.lr_schedule == "constant":
+            return 1.0
         f = lr_factor(self.cfg, self.updates)
         for opt, base in self._base_lrs:
             for group in opt.param_groups:
@@ -390,7 +408,7 @@ class Agent:
             "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
             "critic_target": self.critic_target.state_dict(), "log_alpha": self.log_alpha.detach().clone(),
             "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-            "alpha_opt": self.alpha_opt.state_dict(), "lagrange": self.lagrange.detach().clone(),
+            "lagrange": self.lagrange.detach().clone(),
             "lambda_opt": self.lambda_opt.state_dict() if self.lambda_opt else None,
             "pid": {k: (list(v) if isinstance(v, list) else v) for k, v in self.pid.items()},
             "updates": self.updates, "episodes": self.episodes, "pending_costs": list(self._pending_costs),
@@ -412,7 +430,6 @@ class Agent:
             self.lagrange.copy_(state["lagrange"])
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
-        self.alpha_opt.load_state_dict(state["alpha_opt"])
         if self.lambda_opt is not None:
             self.lambda_opt.load_state_dict(state["lambda_opt"])
         self.pid = {k: (list(v) if isinstance(v, list) else v) for k, v in state["pid"].items()}
