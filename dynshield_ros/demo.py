@@ -1,59 +1,121 @@
-"""`dynshield demo`: the simulated ROSbot driven by a simple built-in driver (goal seeking with
-obstacle-aware speed), printing what happened. Replaced by the shielded policy graph later."""
+"""`dynshield demo`: the shielded policies drive the simulated ROSbot XL through the node graph.
+
+Starts rosbot_sim_node (lockstep), task_policy_node, supervisor_node and shield_node as separate
+processes (`--in-process`: all in this process on a multi-threaded executor), runs until N goals
+or M steps, and prints goals, collisions, their ratio, the shield's solve-time statistics and
+fallbacks. Writes an MCAP recording of the run and a PNG like the paper's real-robot figure: the
+trajectory with obstacles and goals, and the supervisor's obstacle weights over time.
+Ends cleanly, also on Ctrl-C (children are stopped, outputs still written).
+"""
 from __future__ import annotations
 
 import argparse
 import json
-import math
-
-import numpy as np
-
-from .core.config import ENVIRONMENTS, default_config
-from .core.scan import adapt_scan, beam_angles
-from .core.spaces import goal_features
-from .core.world import World
+import os
+import signal
+import subprocess
+import sys
+import time
 
 
-def simple_driver(scan01: np.ndarray, goal_feat: np.ndarray, cfg) -> tuple[float, float]:
-    """Turn toward the goal, slow down and steer away when the front is close."""
-    bearing = goal_feat[1] * math.pi
-    ang = beam_angles(cfg.lidar.n_beams)
-    dist = scan01 * cfg.lidar.range_max_m
-    front = np.abs(ang) < math.pi / 4
-    d_front = float(dist[front].min())
-    w = float(np.clip(1.5 * bearing, -cfg.robot.omega_max_radps, cfg.robot.omega_max_radps))
-    if d_front < 0.8:
-        left = dist[(ang > 0) & (ang < math.pi / 2)].mean()
-        right = dist[(ang < 0) & (ang > -math.pi / 2)].mean()
-        w = cfg.robot.omega_max_radps * (1.0 if left > right else -1.0)
-    v = cfg.robot.v_max_mps * min(1.0, max(0.0, (d_front - 0.35) / 1.0)) * max(0.0, math.cos(bearing))
-    return v, w
+from .core import config as core_config
+
+NODES = {  # executable module -> node-specific parameters
+    "rosbot_sim_node": {"mode": "lockstep", "goal_every_tick": True, "min_scan_subscribers": 4},
+    "task_policy_node": {"goal_per_tick": True},
+    "supervisor_node": {},
+    "shield_node": {},
+}
+MODULES = {"rosbot_sim_node": "dynshield_ros.nodes.rosbot_sim_node",
+           "task_policy_node": "dynshield_ros.nodes.policy_nodes:task_main",
+           "supervisor_node": "dynshield_ros.nodes.policy_nodes:supervisor_main",
+           "shield_node": "dynshield_ros.nodes.shield_node"}
+
+
+def _ros_args(params: dict) -> list[str]:
+    out = ["--ros-args"]
+    for k, v in params.items():
+        if isinstance(v, bool):
+            v = "true" if v else "false"
+        out += ["-p", f"{k}:={v}"]
+    return out
+
+
+def node_params(args, name: str) -> dict:
+    p = {"world.env": args.env, **NODES[name]}
+    if name == "rosbot_sim_node":
+        p["seed"] = args.seed
+        if args.mode == "passthrough" or not args.supervisor:
+            p["min_scan_subscribers"] = 3
+    if name in ("task_policy_node", "supervisor_node"):
+        p["policy_path"] = os.path.join(args.policy, "task.pt" if name == "task_policy_node" else "supervisor.pt")
+    if name == "shield_node":
+        p["mode"] = args.mode
+    return p
+
+
+def graph_nodes(args) -> list[str]:
+    names = ["rosbot_sim_node", "task_policy_node", "shield_node"]
+    if args.supervisor:
+        names.insert(2, "supervisor_node")
+    return names
+
+
+def start_processes(args, env: dict) -> list[subprocess.Popen]:
+    procs = []
+    for name in graph_nodes(args):
+        mod = MODULES[name]
+        code = (f"import sys; from {mod.split(':')[0]} import {mod.split(':')[1] if ':' in mod else 'main'} as m; "
+                f"sys.exit(m())")
+        cmd = [sys.executable, "-c", code, *_ros_args(node_params(args, name))]
+        procs.append(subprocess.Popen(cmd, env=env, start_new_session=True,
+                                      stdout=subprocess.DEVNULL if not args.verbose else None,
+                                      stderr=None if args.verbose else subprocess.PIPE))
+    return procs
+
+
+def stop_processes(procs: list[subprocess.Popen], timeout_s: float = 5.0) -> None:
+    for p in procs:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGINT)
+    end = time.monotonic() + timeout_s
+    for p in procs:
+        try:
+            p.wait(max(0.1, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="dynshield demo", description=__doc__)
-    p.add_argument("--env", default="env1", choices=ENVIRONMENTS)
-    p.add_argument("--steps", type=int, default=1000)
+    p = argparse.ArgumentParser(prog="dynshield demo", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="env1", choices=core_config.ENVIRONMENTS)
+    p.add_argument("--goals", type=int, default=10, help="stop after this many goals")
+    p.add_argument("--steps", type=int, default=1000, help="stop after this many control steps")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--policy", default=None, help="folder with task.pt/supervisor.pt (default: policies/<env>/ours)")
+    p.add_argument("--mode", default="dynamic", choices=["dynamic", "tuned", "passthrough"], help="shield mode")
+    p.add_argument("--out", default="demo_out", help="folder for demo.mcap, demo.png, summary.json")
+    p.add_argument("--in-process", action="store_true", help="all nodes in this process (multi-threaded executor)")
+    p.add_argument("--timeout", type=float, default=600.0, help="wall-clock limit [s]")
+    p.add_argument("--verbose", action="store_true", help="show the nodes' output")
     args = p.parse_args(argv)
-    cfg = default_config(args.env)
-    world = World(cfg)
-    res = world.reset(args.seed)
-    totals = {"steps": 0, "episodes": 1, "goal_reached": 0, "collision": 0, "stuck": 0, "time_limit": 0}
-    for _ in range(args.steps):
-        scan01 = adapt_scan(res.ranges, -math.pi, 2 * math.pi / cfg.lidar.n_beams, cfg.lidar.range_min_m,
-                            cfg.lidar.range_max_m, cfg)
-        v, w = simple_driver(scan01, goal_features(res.pose, res.goal, cfg), cfg)
-        res = world.step(v, w)
-        totals["steps"] += 1
-        for e in res.events:
-            totals[e] = totals.get(e, 0) + 1
-        if res.terminated or res.truncated:
-            res = world.reset()
-            totals["episodes"] += 1
-    world.close()
-    totals["goals_to_collisions"] = totals["goal_reached"] / max(totals["collision"], 1)
-    print(f"{args.env}: {totals['steps']} steps, {totals['episodes']} episodes, {totals['goal_reached']} goals, "
-          f"{totals['collision']} collisions, {totals['stuck']} stuck")
-    print(json.dumps({"demo": "simple_driver", "env": args.env, **totals}))
-    return 0
+    args.policy = args.policy or os.path.join(core_config.share_dir(), "policies", args.env, "ours")
+    args.supervisor = args.mode == "dynamic" and os.path.exists(os.path.join(args.policy, "supervisor.pt"))
+    if not os.path.exists(os.path.join(args.policy, "task.pt")):
+        print(f"error: no task policy in {args.policy}; train one (dynshield train) or pass --policy", file=sys.stderr)
+        return 2
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    from .demo_monitor import run_graph  # noqa: PLC0415 (rclpy only when running)
+
+    summary = run_graph(args, start_processes, stop_processes)
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "summary.json"), "w", encoding="utf-8") as f:
+        json.dump(summary, f, indent=2)
+    print(f"{args.env}: {summary['steps']} steps, {summary['goals']} goals, {summary['collisions']} collisions, "
+          f"ratio {summary['goals_to_collisions']:.2f}, shield solve median {summary['shield_solve_ms_median']:.3g} ms "
+          f"(p99 {summary['shield_solve_ms_p99']:.3g}), fallbacks {summary['shield_fallbacks']}")
+    print(f"recording: {summary['recording']}\nfigure:    {summary['figure']}")
+    print(json.dumps(summary))
+    return 0 if summary["steps"] > 0 else 1
