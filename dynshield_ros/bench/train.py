@@ -1,0 +1,70 @@
+"""`dynshield bench train`: env steps per second of the training loop, per method, after warm-up.
+
+Defaults as in training ([256, 256], batch 256, T = 10 shield; supervisor 2 and task 1 gradient
+steps per env step). Reports where each step's time goes: gradient updates, shield, world,
+acting (policies + observation building) and the rest of the loop.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections import defaultdict
+
+from ..core.pipeline import METHODS
+
+
+def _timed(obj, name: str, acc: dict, key: str) -> None:
+    fn = getattr(obj, name)
+
+    def wrapper(*a, **kw):
+        t0 = time.perf_counter()
+        try:
+            return fn(*a, **kw)
+        finally:
+            acc[key] += time.perf_counter() - t0
+
+    setattr(obj, name, wrapper)
+
+
+def bench_method(method: str, env: str, warmup: int, steps: int, threads: int) -> dict:
+    from ..core import train as train_mod  # noqa: PLC0415
+
+    t = train_mod.make_trainer(method, env, seed=0, steps=10**9, out_dir=None, start_steps=warmup // 2,
+                               update_after=warmup // 2, torch_threads=threads)
+    for _ in range(warmup):  # fills the buffers, compiles/warms solvers and kernels
+        t.train_step()
+    acc: dict = defaultdict(float)
+    _timed(t.task, "update", acc, "update_task")
+    if t.sup is not None:
+        _timed(t.sup, "update", acc, "update_supervisor")
+    if t.shield is not None:
+        _timed(t.shield, "solve", acc, "shield")
+    _timed(t.world, "step", acc, "world")
+    for agent in (a for a in (t.task, t.sup) if a is not None):
+        _timed(agent, "act", acc, "act")
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        t.train_step()
+    wall = time.perf_counter() - t0
+    t.close()
+    parts = {k: round(v / steps * 1e3, 3) for k, v in acc.items()}
+    parts["rest"] = round(wall / steps * 1e3 - sum(parts.values()), 3)
+    return {"steps_per_s": round(steps / wall, 2), "ms_per_step": round(wall / steps * 1e3, 3), "breakdown_ms": parts}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="dynshield bench train", description=__doc__)
+    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--env", default="env1")
+    p.add_argument("--warmup", type=int, default=600, help="env steps before timing (half random, then learning)")
+    p.add_argument("--steps", type=int, default=300, help="timed env steps per method")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
+    args = p.parse_args(argv)
+    out = {"bench": "train", "env": args.env, "steps": args.steps, "threads": args.threads}
+    for m in args.methods.split(","):
+        r = bench_method(m, args.env, args.warmup, args.steps, args.threads)
+        out[m] = r
+        print(f"{m:10s} {r['steps_per_s']:8.1f} env steps/s  {r['breakdown_ms']}", flush=True)
+    print(json.dumps(out))
+    return 0
