@@ -18,6 +18,7 @@ COMMANDS = {
     "replay": ("dynshield_ros.replay", "replay / inspect / re-shield an MCAP recording"),
     "plot": ("dynshield_ros.plot", "plot training metrics like the paper's figure"),
     "preflight": ("dynshield_ros.preflight", "check topics and policy files before the robot moves"),
+    "report": ("dynshield_ros.report", "generate docs/results.md from the committed runs"),
 }
 BENCHES = ("sim", "shield", "sac", "pendulum", "train", "loop")
 
