@@ -118,9 +118,10 @@ def rollout(plan_actions: np.ndarray, dt: float) -> np.ndarray:
     """(T, 2) controls → (T+1, 3) states of the Euler unicycle from (0, 0, 0)."""
     a = np.asarray(plan_actions, dtype=np.float64).reshape(-1, 2)
     x = np.zeros((a.shape[0] + 1, 3))
-    for k in range(a.shape[0]):
-        th = x[k, 2]
-        x[k + 1] = x[k] + dt * np.array([a[k, 0] * math.cos(th), a[k, 0] * math.sin(th), a[k, 1]])
+    np.cumsum(dt * a[:, 1], out=x[1:, 2])  # θ_{k+1} = θ_k + dt·ω_k (cumsum adds in order)
+    th = x[:-1, 2]
+    np.cumsum(dt * (a[:, 0] * np.cos(th)), out=x[1:, 0])
+    np.cumsum(dt * (a[:, 0] * np.sin(th)), out=x[1:, 1])
     return x
 
 
@@ -303,82 +304,249 @@ def _sx_dynamic_derivatives(u: ca.SX, p: ca.SX, T: int, M: int, dt: float, rad: 
     return f, grad, hessian(ex, True), hessian(gn, False)
 
 
-def _sx_cholesky_solve(A, b, n: int):
-    """Solve A x = b by Cholesky; also return 1 if every pivot was clearly positive, else 0.
-
-    Non-positive pivots are floored, so x is always defined (used only when the flag is 1, or for
-    a matrix that is positive definite by construction).
-    """
-    L = [[None] * n for _ in range(n)]
-    pd = ca.SX(1)
-    for j in range(n):
-        s = A[j][j]
-        for k in range(j):
-            s -= L[j][k] * L[j][k]
-        floor = 1e-9 * (1 + ca.fabs(A[j][j]))
-        pd = pd * (s > floor)
-        L[j][j] = ca.sqrt(ca.fmax(s, floor))
-        for i in range(j + 1, n):
-            t = A[i][j]
-            for k in range(j):
-                t -= L[i][k] * L[j][k]
-            L[i][j] = t / L[j][j]
-    z = [None] * n
-    for i in range(n):
-        t = b[i]
-        for k in range(i):
-            t -= L[i][k] * z[k]
-        z[i] = t / L[i][i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        t = z[i]
-        for k in range(i + 1, n):
-            t -= L[k][i] * x[k]
-        x[i] = t / L[i][i]
-    return ca.vertcat(*x), pd
-
-
-def _build_newton_step(T: int, M: int, dt: float, rad: float, eps: float, r_diag, lb: np.ndarray,
-                       ub: np.ndarray, n_trials: int = 4, eps_active: float = 0.05,
-                       armijo: float = 1e-4) -> ca.Function:
-    """One projected Newton iteration (u, p, step scale) → (u⁺, scale⁺, J(u), ‖u − P(u − ∇J)‖∞)."""
+def _build_dynamic_functions(T: int, M: int, dt: float, rad: float, eps: float, r_diag) -> dict:
+    """The three compiled pieces of one Newton iteration (u = controls, p = parameters):
+    fgh (u, p) → (J, ∇J, exact ∇²J), hgn (u, p) → Gauss–Newton matrix, cost (u, p) → J."""
     n = 2 * T
     u = ca.SX.sym("u", n)
     p = ca.SX.sym("p", 4 + 3 * M)
-    scale = ca.SX.sym("scale")
     f, grad, H, HG = _sx_dynamic_derivatives(u, p, T, M, dt, rad, eps, r_diag)
-    g = ca.vertcat(*grad)
-    lbs, ubs = ca.DM(lb), ca.DM(ub)
-    pg = ca.mmax(ca.fabs(u - ca.fmin(ca.fmax(u - g, lbs), ubs)))
-    e = ca.fmin(ca.DM(eps_active * (ub - lb)), pg)
-    act = ca.logic_or(ca.logic_and(u <= lbs + e, g > 0), ca.logic_and(u >= ubs - e, g < 0))
-    free = 1 - act
+    tag = f"T{T}_M{M}"
+    return {
+        "fgh": ca.Function(f"dynshield_fgh_{tag}", [u, p], [f, ca.vertcat(*grad), ca.densify(ca.blockcat(H))]),
+        "hgn": ca.Function(f"dynshield_hgn_{tag}", [u, p], [ca.densify(ca.blockcat(HG))]),
+        "cost": ca.Function(f"dynshield_cost_{tag}", [u, p],
+                            [_sx_dynamic_cost(u, p, T, M, dt, rad, eps, r_diag)]),
+    }
 
-    def reduced(Hm):
-        out = [[None] * n for _ in range(n)]
-        for i in range(n):
-            for j in range(n):
-                if i == j:
-                    out[i][i] = free[i] * Hm[i][i] + act[i] * ca.fmax(ca.fabs(Hm[i][i]), 1e-6)
-                else:
-                    out[i][j] = free[i] * free[j] * Hm[i][j]
-        return out
 
-    neg_g = [-g[i] for i in range(n)]
-    d_exact, pd = _sx_cholesky_solve(reduced(H), neg_g, n)
-    d_gn, _ = _sx_cholesky_solve(reduced(HG), neg_g, n)
-    d = ca.if_else(pd, d_exact, d_gn)
-    slope = ca.dot(free * g, d)  # < 0: descent on the free variables
-    cost = ca.Function("J", [u, p], [_sx_dynamic_cost(u, p, T, M, dt, rad, eps, r_diag)])
-    u_next, s_next = u, scale * 0.5 ** n_trials
-    for m in reversed(range(n_trials)):
-        alpha = scale * 0.5 ** m
-        um = ca.fmin(ca.fmax(u + alpha * d, lbs), ubs)
-        ok = (f - cost(um, p)) >= armijo * (-alpha * slope + ca.dot(act * g, u - um))
-        u_next = ca.if_else(ok, um, u_next)
-        s_next = ca.if_else(ok, ca.fmin(1.0, 2.0 * alpha), s_next)
-    return ca.Function(f"dynshield_newton_T{T}_M{M}", [u, p, scale], [u_next, s_next, f, pg],
-                       ["u", "p", "scale"], ["u_next", "scale_next", "f", "pg"])
+# The multi-start projected Newton driver, in C (appended to the CasADi-generated pieces). It is the
+# algorithm of `_py_multistart` below line for line; that one runs when no C compiler is available.
+_DRIVER_C = r"""
+#include <string.h>
+
+#define DS_N $n
+static const double ds_lb[DS_N] = {$lb};
+static const double ds_ub[DS_N] = {$ub};
+static const double ds_eact[DS_N] = {$eact};
+
+static double ds_clip(double x, int i) { return x < ds_lb[i] ? ds_lb[i] : (x > ds_ub[i] ? ds_ub[i] : x); }
+
+/* Reduced Newton matrix: free rows/columns of H, active variables on a positive diagonal. */
+static void ds_reduce(const double* H, const int* act, double* R) {
+  for (int i = 0; i < DS_N; ++i)
+    for (int j = 0; j < DS_N; ++j)
+      R[i * DS_N + j] = (act[i] || act[j]) ? 0.0 : H[i * DS_N + j];
+  for (int i = 0; i < DS_N; ++i)
+    if (act[i]) R[i * DS_N + i] = fmax(fabs(H[i * DS_N + i]), 1e-6);
+}
+
+/* In-place Cholesky (lower triangle) with floored pivots; 1 if every pivot was clearly positive.
+   With stop_early it returns 0 at the first pivot that is not. */
+static int ds_chol(double* A, int stop_early) {
+  int pd = 1;
+  for (int j = 0; j < DS_N; ++j) {
+    double s = A[j * DS_N + j];
+    const double floor_ = 1e-9 * (1.0 + fabs(s));
+    for (int k = 0; k < j; ++k) s -= A[j * DS_N + k] * A[j * DS_N + k];
+    if (!(s > floor_)) { pd = 0; if (stop_early) return 0; }
+    const double l = sqrt(fmax(s, floor_));
+    A[j * DS_N + j] = l;
+    for (int i = j + 1; i < DS_N; ++i) {
+      double t = A[i * DS_N + j];
+      for (int k = 0; k < j; ++k) t -= A[i * DS_N + k] * A[j * DS_N + k];
+      A[i * DS_N + j] = t / l;
+    }
+  }
+  return pd;
+}
+
+static void ds_chol_solve(const double* L, const double* b, double* x) {
+  double z[DS_N];
+  for (int i = 0; i < DS_N; ++i) {
+    double t = b[i];
+    for (int k = 0; k < i; ++k) t -= L[i * DS_N + k] * z[k];
+    z[i] = t / L[i * DS_N + i];
+  }
+  for (int i = DS_N - 1; i >= 0; --i) {
+    double t = z[i];
+    for (int k = i + 1; k < DS_N; ++k) t -= L[k * DS_N + i] * x[k];
+    x[i] = t / L[i * DS_N + i];
+  }
+}
+
+/* K starts in U (K×N, overwritten by each start's last point). Per start: F (J at a stationary
+   point, else inf), iters, status (0 not converged, 1 converged, 2 stopped in the basin of an
+   earlier start's minimum, 3 converged by stagnation). Returns the best start, or -1.
+   gn_count (out): Newton matrices replaced by the Gauss-Newton one. */
+CASADI_SYMBOL_EXPORT int $name(const double* p, double* U, int K, int max_iter, double tol, double dup,
+                               double* F, int* iters, int* status, int* gn_count,
+                               casadi_int* iw, casadi_real* w) {
+  double f, fc, g[DS_N], H[DS_N * DS_N], R[DS_N * DS_N], d[DS_N], um[DS_N], mg[DS_N];
+  int act[DS_N];
+  const casadi_real* arg[2];
+  casadi_real* res[3];
+  int n_min = 0, best = -1, gn = 0;
+  int minima[K > 0 ? K : 1];
+  for (int i = 0; i < K; ++i) {
+    double* u = U + (long)i * DS_N;
+    double scale = 1.0;
+    F[i] = INFINITY; iters[i] = 0; status[i] = 0;
+    for (int it = 0; it < max_iter; ++it) {
+      int in_basin = 0;
+      for (int m = 0; m < n_min && !in_basin; ++m) {
+        const double* um_ = U + (long)minima[m] * DS_N;
+        double dist = 0.0;
+        for (int k = 0; k < DS_N; ++k) dist = fmax(dist, fabs(um_[k] - u[k]));
+        in_basin = dist < dup;
+      }
+      if (in_basin) { status[i] = 2; break; }
+      arg[0] = u; arg[1] = p; res[0] = &f; res[1] = g; res[2] = H;
+      $fgh(arg, res, iw, w, 0);
+      double pg = 0.0;
+      for (int k = 0; k < DS_N; ++k) pg = fmax(pg, fabs(u[k] - ds_clip(u[k] - g[k], k)));
+      if (!isfinite(f)) pg = NAN;
+      for (int k = 0; k < DS_N; ++k) if (!isfinite(g[k])) pg = NAN;
+      if (pg <= tol || !isfinite(pg)) {
+        if (isfinite(pg)) { status[i] = 1; F[i] = f; minima[n_min++] = i; }
+        break;
+      }
+      for (int k = 0; k < DS_N; ++k) {
+        const double e = fmin(ds_eact[k], pg);
+        act[k] = (u[k] <= ds_lb[k] + e && g[k] > 0) || (u[k] >= ds_ub[k] - e && g[k] < 0);
+        mg[k] = -g[k];
+      }
+      ds_reduce(H, act, R);
+      if (!ds_chol(R, 1)) {
+        ++gn;
+        arg[0] = u; arg[1] = p; res[0] = H;
+        $hgn(arg, res, iw, w, 0);
+        ds_reduce(H, act, R);
+        ds_chol(R, 0);
+      }
+      ds_chol_solve(R, mg, d);
+      double slope = 0.0;
+      for (int k = 0; k < DS_N; ++k) if (!act[k]) slope += g[k] * d[k];
+      double s_next = scale * $shrink;
+      int ok = 0;
+      for (int m = 0; m < $n_trials && !ok; ++m) {
+        const double alpha = scale * pow(0.5, m);
+        double lin = 0.0;
+        for (int k = 0; k < DS_N; ++k) {
+          um[k] = ds_clip(u[k] + alpha * d[k], k);
+          if (act[k]) lin += g[k] * (u[k] - um[k]);
+        }
+        arg[0] = um; arg[1] = p; res[0] = &fc;
+        $cost(arg, res, iw, w, 0);
+        if (f - fc >= $armijo * (-alpha * slope + lin)) { ok = 1; s_next = fmin(1.0, 2.0 * alpha); }
+      }
+      if (s_next < 1e-12) {  /* no further decrease measurable: stationary to rounding */
+        if (pg <= 1e3 * tol) { status[i] = 3; F[i] = f; minima[n_min++] = i; }
+        break;
+      }
+      if (ok) memcpy(u, um, sizeof(um));
+      scale = s_next;
+      ++iters[i];
+    }
+    if ((status[i] == 1 || status[i] == 3) && (best < 0 || F[i] < F[best])) best = i;
+  }
+  *gn_count = gn;
+  return best;
+}
+"""
+
+
+def _driver_source(name: str, fns: dict, lb: np.ndarray, ub: np.ndarray, n_trials: int = 4,
+                   eps_active: float = 0.05, armijo: float = 1e-4) -> str:
+    import string  # noqa: PLC0415
+    arr = lambda a: ", ".join(repr(float(x)) for x in a)  # noqa: E731
+    return string.Template(_DRIVER_C).substitute(
+        n=len(lb), lb=arr(lb), ub=arr(ub), eact=arr(eps_active * (ub - lb)), name=name,
+        fgh=fns["fgh"].name(), hgn=fns["hgn"].name(), cost=fns["cost"].name(),
+        shrink=repr(0.5 ** n_trials), n_trials=n_trials, armijo=repr(armijo))
+
+
+def _py_floored_cholesky(A: np.ndarray, stop_early: bool) -> tuple[np.ndarray | None, bool]:
+    """ds_chol of the C driver in numpy: (L, all pivots clearly positive)."""
+    n = A.shape[0]
+    L = np.zeros_like(A)
+    pd = True
+    for j in range(n):
+        floor = 1e-9 * (1.0 + abs(A[j, j]))
+        s = A[j, j] - L[j, :j] @ L[j, :j]
+        if not s > floor:
+            pd = False
+            if stop_early:
+                return None, False
+        L[j, j] = math.sqrt(max(s, floor)) if math.isfinite(s) else math.sqrt(floor)
+        L[j + 1:, j] = (A[j + 1:, j] - L[j + 1:, :j] @ L[j, :j]) / L[j, j]
+    return L, pd
+
+
+def _py_multistart(fns: dict, p: np.ndarray, U: np.ndarray, lb: np.ndarray, ub: np.ndarray, max_iter: int,
+                   tol: float, dup: float, F: np.ndarray, iters: np.ndarray, status: np.ndarray,
+                   n_trials: int = 4, eps_active: float = 0.05, armijo: float = 1e-4) -> tuple[int, int]:
+    """The C driver's algorithm in Python with the SX functions (no compiler): → (best, gn_count)."""
+    eact = eps_active * (ub - lb)
+    minima: list[int] = []
+    best, gn = -1, 0
+    for i in range(U.shape[0]):
+        u = U[i]
+        scale = 1.0
+        F[i], iters[i], status[i] = np.inf, 0, 0
+        for _ in range(max_iter):
+            if minima and np.min(np.max(np.abs(U[minima] - u), axis=1)) < dup:
+                status[i] = 2
+                break
+            f, g, H = (np.asarray(x, dtype=float) for x in fns["fgh"](u, p))
+            f, g = float(f.reshape(-1)[0]), g.reshape(-1)
+            pg = float(np.max(np.abs(u - np.clip(u - g, lb, ub))))
+            if not (math.isfinite(f) and np.all(np.isfinite(g))):
+                pg = math.nan
+            if pg <= tol or not math.isfinite(pg):
+                if math.isfinite(pg):
+                    status[i], F[i] = 1, f
+                    minima.append(i)
+                break
+            e = np.minimum(eact, pg)
+            act = ((u <= lb + e) & (g > 0)) | ((u >= ub - e) & (g < 0))
+
+            def reduce(Hm):
+                R = np.where(act[:, None] | act[None, :], 0.0, Hm)
+                R[act, act] = np.maximum(np.abs(np.diag(Hm)[act]), 1e-6)
+                return R
+
+            L, pd = _py_floored_cholesky(reduce(H), True)
+            if not pd:
+                gn += 1
+                L, _ = _py_floored_cholesky(reduce(np.asarray(fns["hgn"](u, p), dtype=float)), False)
+            z = np.zeros_like(g)
+            for k in range(len(g)):
+                z[k] = (-g[k] - L[k, :k] @ z[:k]) / L[k, k]
+            d = np.zeros_like(g)
+            for k in reversed(range(len(g))):
+                d[k] = (z[k] - L[k + 1:, k] @ d[k + 1:]) / L[k, k]
+            slope = float(np.sum(np.where(act, 0.0, g * d)))
+            s_next, ok, um = scale * 0.5 ** n_trials, False, u
+            for m in range(n_trials):
+                alpha = scale * 0.5 ** m
+                um = np.clip(u + alpha * d, lb, ub)
+                lin = float(np.sum(np.where(act, g * (u - um), 0.0)))
+                if f - float(fns["cost"](um, p)) >= armijo * (-alpha * slope + lin):
+                    ok, s_next = True, min(1.0, 2.0 * alpha)
+                    break
+            if s_next < 1e-12:
+                if pg <= 1e3 * tol:
+                    status[i], F[i] = 3, f
+                    minima.append(i)
+                break
+            if ok:
+                u[:] = um
+            scale = s_next
+            iters[i] += 1
+        if status[i] in (1, 3) and (best < 0 or F[i] < F[best]):
+            best = i
+    return best, gn
 
 
 # ---------------------------------------------------------------- compiled-function cache
@@ -389,18 +557,20 @@ def cache_dir() -> str:
         os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "dynshield_ros")
 
 
-def compile_function(fn: ca.Function, flags: tuple = ("-O1",)) -> tuple[ca.Function, str]:
-    """C code for `fn`, compiled with gcc once per source hash; → (function, backend name).
+def compile_library(name: str, fns: list, extra_c: str = "", flags: tuple = ("-O2",)) -> str | None:
+    """C code for `fns` (+ `extra_c`), compiled with gcc once per source hash → path of the .so,
+    or None without a working compiler.
 
     Parallel processes may compile the same file: each writes its own temporary and renames it
-    into place atomically. Without a working compiler the SX function itself is returned.
+    into place atomically.
     """
-    cg = ca.CodeGenerator(fn.name() + ".c", {"with_header": False})
-    cg.add(fn)
-    src = cg.dump()
+    cg = ca.CodeGenerator(name + ".c", {"with_header": False})
+    for fn in fns:
+        cg.add(fn)
+    src = cg.dump() + extra_c
     key = hashlib.sha256((src + " ".join(flags) + ca.__version__).encode()).hexdigest()[:16]
     d = cache_dir()
-    so = os.path.join(d, f"{fn.name()}_{key}.so")
+    so = os.path.join(d, f"{name}_{key}.so")
     try:
         if not os.path.exists(so):
             os.makedirs(d, exist_ok=True)
@@ -412,9 +582,10 @@ def compile_function(fn: ca.Function, flags: tuple = ("-O1",)) -> tuple[ca.Funct
                 subprocess.run([os.environ.get("CC", "gcc"), *flags, "-shared", "-fPIC", "-o", tmp_so, c_file, "-lm"],
                                check=True, capture_output=True, timeout=600)
                 os.replace(tmp_so, so)
-        return ca.external(fn.name(), so), "compiled-c"
-    except (OSError, subprocess.SubprocessError, RuntimeError):
-        return fn, "sx-vm"
+        return so
+    except (OSError, subprocess.SubprocessError):
+        return None
+
 
 
 # ---------------------------------------------------------------- input checks
@@ -507,7 +678,7 @@ class DynamicShield:
     """
 
     def __init__(self, cfg: Config, horizon: int | None = None, n_starts: int | None = None,
-                 max_iter: int = 60, tol: float = 1e-6, duplicate_tol: float = 1e-2):
+                 max_iter: int = 60, tol: float = 1e-6, duplicate_tol: float = 1e-2, backend: str = "auto"):
         s, r = cfg.shield, cfg.robot
         self.cfg = cfg
         self.T = int(horizon or s.horizon)
@@ -517,30 +688,45 @@ class DynamicShield:
         self.tol = tol
         self.duplicate_tol = duplicate_tol
         self.bounds = _Bounds(cfg, self.T)
-        step = _build_newton_step(self.T, self.M, r.dt_s, r.radius_m, s.dist_eps_m, s.r_diag,
-                                  self.bounds.lb, self.bounds.ub)
-        self._fn, self.backend = compile_function(step)
+        self._fns = _build_dynamic_functions(self.T, self.M, r.dt_s, r.radius_m, s.dist_eps_m, s.r_diag)
         n = 2 * self.T
         self._U = np.zeros((self.K, n))
-        self._Unew = np.zeros((self.K, n))
-        self._S = np.ones((self.K, 1))
-        self._Snew = np.ones((self.K, 1))
-        self._F = np.zeros((self.K, 1))
-        self._PG = np.zeros((self.K, 1))
+        self._F = np.zeros(self.K)
+        self._iters = np.zeros(self.K, dtype=np.int32)
+        self._status = np.zeros(self.K, dtype=np.int32)
+        self._gn = np.zeros(1, dtype=np.int32)
         self._P = np.zeros(4 + 3 * self.M)
-        self._calls = []
-        for i in range(self.K):  # one buffer per start, bound to its rows: ≈1 µs per call
-            buf, ev = self._fn.buffer()
-            buf.set_arg(0, memoryview(self._U[i]))
-            buf.set_arg(1, memoryview(self._P))
-            buf.set_arg(2, memoryview(self._S[i]))
-            buf.set_res(0, memoryview(self._Unew[i]))
-            buf.set_res(1, memoryview(self._Snew[i]))
-            buf.set_res(2, memoryview(self._F[i]))
-            buf.set_res(3, memoryview(self._PG[i]))
-            self._calls.append((buf, ev))
+        self._c_solve = None
+        self.backend = "sx-vm"
+        if backend not in ("auto", "sx-vm"):
+            raise ValueError(f"backend={backend!r}: expected 'auto' or 'sx-vm'")
+        if backend == "auto":
+            self._bind_compiled()
         self._warm: np.ndarray | None = None
         self._guesses = _StartGuesses(self.bounds, self.T, self.K)
+
+    def _bind_compiled(self) -> None:
+        import ctypes  # noqa: PLC0415
+        fns = self._fns
+        name = f"dynshield_solve_T{self.T}_M{self.M}"
+        so = compile_library(name, [fns["fgh"], fns["hgn"], fns["cost"]],
+                             _driver_source(name, fns, self.bounds.lb, self.bounds.ub))
+        if so is None:
+            return
+        assert all(f.sz_arg() <= 2 and f.sz_res() <= 3 for f in fns.values())
+        self._lib = ctypes.CDLL(so)
+        fn = self._lib[name]
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_double,
+                       ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                       ctypes.c_void_p, ctypes.c_void_p]
+        self._w = np.zeros(max(f.sz_w() for f in fns.values()) + 1)
+        self._iw = np.zeros(max(f.sz_iw() for f in fns.values()) + 1, dtype=np.int64)
+        args = (self._P.ctypes.data, self._U.ctypes.data, self.K, self.max_iter, self.tol, self.duplicate_tol,
+                self._F.ctypes.data, self._iters.ctypes.data, self._status.ctypes.data, self._gn.ctypes.data,
+                self._iw.ctypes.data, self._w.ctypes.data)
+        self._c_solve = lambda: fn(*args)
+        self.backend = "compiled-c"
 
     def reset(self) -> None:
         """Forget the warm start (new episode)."""
@@ -551,64 +737,37 @@ class DynamicShield:
         t0 = time.perf_counter()
         a, o = _check_inputs(a_rl, obstacles, self.M)
         w = _check_weights(weights, self.M)
-        self._P[:] = np.concatenate([a, w[:2], o.reshape(-1), w[2:]])
+        P = self._P
+        P[0:2], P[2:4], P[4:4 + 2 * self.M], P[4 + 2 * self.M:] = a, w[:2], o.reshape(-1), w[2:]
         self._U[:] = self._guesses(a, self._warm)
-        self._S[:] = 1.0
-        done = np.zeros(self.K, dtype=bool)
-        converged = np.zeros(self.K, dtype=bool)
-        iters = np.zeros(self.K, dtype=int)
-        active = list(range(self.K))
-        U, Unew, S, Snew, PG, calls, tol = self._U, self._Unew, self._S, self._Snew, self._PG, self._calls, self.tol
-        minima: list[int] = []  # starts that converged to distinct local minima
-        dup = self.duplicate_tol
-        for _ in range(self.max_iter):
-            still = []
-            for i in active:
-                if minima and np.min(np.max(np.abs(U[minima] - U[i]), axis=1)) < dup:
-                    done[i] = True  # in the basin of a minimum already found: the same answer
-                    continue
-                calls[i][1]()
-                pg = PG[i, 0]
-                if pg <= tol or not math.isfinite(pg):
-                    done[i] = True
-                    converged[i] = math.isfinite(pg)
-                    if converged[i]:
-                        minima.append(i)
-                elif Snew[i, 0] < 1e-12:  # no further decrease measurable: stationary to rounding
-                    done[i] = True
-                    converged[i] = pg <= 1e3 * tol
-                    if converged[i]:
-                        minima.append(i)
-                else:
-                    U[i] = Unew[i]
-                    S[i] = Snew[i]
-                    iters[i] += 1
-                    still.append(i)
-            active = still
-            if not active:
-                break
-        f = np.where(converged & np.isfinite(self._F[:, 0]), self._F[:, 0], np.inf)
-        if not np.isfinite(f).any():
-            return self._fallback(a, o, w, t0, iters, "not converged: no start reached a stationary point")
-        best = int(np.argmin(f))
+        if self._c_solve is not None:
+            best = self._c_solve()
+            gn = int(self._gn[0])
+        else:
+            best, gn = _py_multistart(self._fns, P, self._U, self.bounds.lb, self.bounds.ub, self.max_iter,
+                                      self.tol, self.duplicate_tol, self._F, self._iters, self._status)
+        st, iters = self._status, self._iters
+        info = {"total_iterations": int(iters.sum()), "starts": self.K,
+                "starts_converged": int(np.count_nonzero((st == 1) | (st == 3))),
+                "starts_in_known_basin": int(np.count_nonzero(st == 2)), "gauss_newton_steps": gn,
+                "backend": self.backend}
+        if best < 0 or not math.isfinite(self._F[best]):
+            return self._fallback(a, o, w, t0, info, "not converged: no start reached a stationary point")
         plan = self.bounds.clip(self._U[best].reshape(self.T, 2).copy())
         self._warm = np.concatenate([plan[1:], plan[-1:]]).reshape(-1)
-        traj = rollout(plan, self.cfg.robot.dt_s)
-        return ShieldResult(action=plan[0].copy(), trajectory=traj, plan_actions=plan, cost=float(f[best]),
-                            status="optimal", reason="", iterations=int(iters[best]),
-                            solve_time_s=time.perf_counter() - t0,
-                            info={"total_iterations": int(iters.sum()), "starts": self.K,
-                                  "starts_converged": int(converged.sum()), "best_start": best,
-                                  "backend": self.backend})
+        info["best_start"] = int(best)
+        return ShieldResult(action=plan[0].copy(), trajectory=rollout(plan, self.cfg.robot.dt_s), plan_actions=plan,
+                            cost=float(self._F[best]), status="optimal", reason="", iterations=int(iters[best]),
+                            solve_time_s=time.perf_counter() - t0, info=info)
 
-    def _fallback(self, a, o, w, t0, iters, reason: str) -> ShieldResult:
+    def _fallback(self, a, o, w, t0, info: dict, reason: str) -> ShieldResult:
         self._warm = None
         plan = np.tile(self.bounds.stop(), (self.T, 1))
         return ShieldResult(action=plan[0].copy(), trajectory=rollout(plan, self.cfg.robot.dt_s),
                             plan_actions=plan, cost=dynamic_cost(plan, a, o, w, self.cfg), status="fallback",
-                            reason=reason, iterations=int(iters.max(initial=0)),
-                            solve_time_s=time.perf_counter() - t0,
-                            info={"total_iterations": int(iters.sum()), "starts": self.K, "backend": self.backend})
+                            reason=reason, iterations=int(self._iters.max(initial=0)),
+                            solve_time_s=time.perf_counter() - t0, info=info)
+
 
 
 # ---------------------------------------------------------------- the tuned shield
