@@ -31,10 +31,15 @@ def _close(a, b, what):
 
 
 # ---------------------------------------------------------------- fast update == plain reference
+COMPILE = pytest.param(True, marks=pytest.mark.skipif(
+    not os.environ.get("DYNSHIELD_TEST_COMPILE"), reason="torch.compile takes ~30 s; set DYNSHIELD_TEST_COMPILE=1"))
+
+
+@pytest.mark.parametrize("compile_", [False, COMPILE])
 @pytest.mark.parametrize("variant", ["sac", "sac_lag", "sac_pid"])
-def test_fast_update_matches_plain_reference(variant):
+def test_fast_update_matches_plain_reference(variant, compile_):
     obs_dim, act_dim = 7, 3
-    cfg = SACConfig(hidden=(32, 24), batch_size=64, lr=1e-3, variant=variant, lambda_init=0.7)
+    cfg = SACConfig(hidden=(32, 24), batch_size=64, lr=1e-3, variant=variant, lambda_init=0.7, compile=compile_)
     agent = Agent(obs_dim, act_dim, cfg, seed=3)
     plain = PlainSAC.from_agent(agent)
     buf = _random_buffer(obs_dim, act_dim)

@@ -296,7 +296,7 @@ class Agent:
             v_next = torch.min(q_next[0], q_next[1]) - alpha * next_log_prob
             bootstrap = self.cfg.gamma * (1.0 - b["terminated"])  # terminations stop bootstrapping
             y = (b["reward"] + bootstrap * v_next).expand(2, -1)
-            if self.constrained:  # [variant] cost target, no entropy term
+            if self.constrained:  # [variant] cost target: no entropy term; same sampled a' (OmniSafe: mean action)
                 y_c = b["cost"] + bootstrap * q_next[2]
                 y = torch.cat([y, y_c.unsqueeze(0)])
         q = self.critic(b["obs"], b["act"])
