@@ -38,10 +38,10 @@ def test_each_method_trains_and_writes_metrics_and_checkpoint(tmp_path, method):
     assert pol.act(torch.zeros(104).numpy()).shape == (2,)
     has_sup = method in ("ours", "ours_goal")
     assert os.path.exists(tmp_path / "supervisor.pt") == has_sup
-    if has_sup:
-        assert t.sup_buf is not None and len(t.sup_buf) >= 200  # collision samples stored 3x
-        if method == "ours":
-            assert t.totals["collision"] + t.totals["stuck"] == 0 or len(t.sup_buf) > 200
+    if has_sup:  # one supervisor transition per step, collision/stuck ones stored 3 times
+        terminal = t.totals["collision"] + t.totals["stuck"]
+        pending = t._state is not None and t._state["pending_sup"] is not None
+        assert len(t.sup_buf) == 200 + (t.tcfg.collision_copies - 1) * terminal - int(pending)
 
 
 def test_sigkill_then_resume_keeps_counters_and_continues(tmp_path):
