@@ -11,3 +11,4 @@ shield:
   default_weights: [1.0, 1.0, 0.2, 0.2, 0.2, 0.2]
   time_budget_s: 0.05
   n_starts: 12            # dynamic shield: initial guesses of the multi-start Newton solver
+  n_polish: 3             # dynamic shield: polish rounds (speed profile moved one step later/earlier)

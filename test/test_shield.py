@@ -88,6 +88,40 @@ def test_dynamic_agrees_with_ipopt_reference(dyn, ref):
     assert worst <= 0.01, f"worst relative gap {worst:.4f}"
 
 
+STOP_GO_PROBLEMS = [  # (a_RL, obstacles, weights): the starts alone end one step off the best stop/go switch
+    ([0.2356, 0.3757], [[-0.2722, -4.3324], [0.858, -1.5117], [0.4241, 0.2308], [-3.9104, 0.0275]],
+     [0.2268, 51.1414, 0.2997, 0.4685, 0.6275, 0.6834]),
+    ([0.0845, -0.1114], [[-2.6788, 0.1595], [2.4684, -0.4568], [-2.0047, 4.1412], [0.3345, -0.0351]],
+     [66.3598, 3.4571, 0.8269, 0.0984, 0.4257, 0.7701]),
+]
+
+
+@pytest.mark.parametrize("problem", STOP_GO_PROBLEMS)
+def test_polish_moves_the_stop_go_switch_to_the_reference_optimum(dyn, ref, problem):
+    a, o, w = (np.array(x, dtype=float) for x in problem)
+    j_ref, _ = ref.solve_dynamic(a, o, w)
+    unpolished = S.DynamicShield(CFG, n_polish=0)
+    assert unpolished.solve(a, o, w).cost > j_ref + 1e-3 * abs(j_ref)  # the case the polish exists for
+    dyn.reset()
+    assert dyn.solve(a, o, w).cost <= j_ref + 1e-4 * (1 + abs(j_ref))
+
+
+def test_sx_backend_runs_the_same_algorithm(dyn):
+    """Without a C compiler the SX functions and the Python mirror of the C driver give the same answer."""
+    if dyn.backend != "compiled-c":
+        pytest.skip("no C compiler: only the SX backend exists")
+    py = S.DynamicShield(CFG, backend="sx-vm")
+    rng = np.random.default_rng(17)
+    for _ in range(3):
+        a, o, w = random_problem(rng)
+        dyn.reset()
+        r1, r2 = dyn.solve(a, o, w), py.solve(a, o, w)
+        assert r1.cost == pytest.approx(r2.cost, rel=1e-9)  # sums in another order: rounding only
+        assert abs(r1.info["total_iterations"] - r2.info["total_iterations"]) <= 3
+        assert r1.info["best_start"] == r2.info["best_start"]
+        np.testing.assert_allclose(r1.plan_actions, r2.plan_actions, atol=1e-6)
+
+
 def test_tuned_satisfies_constraints_when_reference_feasible(tuned, ref):
     rng = np.random.default_rng(11)
     checked = 0

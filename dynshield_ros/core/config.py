@@ -98,6 +98,9 @@ class ShieldConfig:
     """A solve slower than this is treated as a failure and falls back."""
     n_starts: int = 12
     """Initial guesses of the dynamic shield's multi-start Newton solver (warm start first)."""
+    n_polish: int = 3
+    """Dynamic shield: rounds of polish after the starts (the best plan's speed profile moved one
+    step later / earlier, re-solved; repeated while it improves)."""
 
 
 @dataclass(frozen=True)
@@ -177,6 +180,7 @@ def validate(cfg: Config) -> Config:
         (len(s.default_weights) == 2 + l.n_sectors, f"shield.default_weights has {len(s.default_weights)} values: expected 2 + n_sectors = {2 + l.n_sectors}"),
         (s.time_budget_s > 0, f"shield.time_budget_s={s.time_budget_s}: expected > 0"),
         (s.n_starts >= 1, f"shield.n_starts={s.n_starts}: expected >= 1"),
+        (s.n_polish >= 0, f"shield.n_polish={s.n_polish}: expected >= 0"),
     ]
     for ok, msg in checks:
         if not ok:

@@ -375,80 +375,111 @@ static void ds_chol_solve(const double* L, const double* b, double* x) {
   }
 }
 
-/* K starts in U (K×N, overwritten by each start's last point). Per start: F (J at a stationary
-   point, else inf), iters, status (0 not converged, 1 converged, 2 stopped in the basin of an
-   earlier start's minimum, 3 converged by stagnation). Returns the best start, or -1.
-   gn_count (out): Newton matrices replaced by the Gauss-Newton one. */
-CASADI_SYMBOL_EXPORT int $name(const double* p, double* U, int K, int max_iter, double tol, double dup,
-                               double* F, int* iters, int* status, int* gn_count,
-                               casadi_int* iw, casadi_real* w) {
+/* One start: projected Newton from row i of U (overwritten by its last point) until a stationary
+   point (status 1; 3 when it stopped on rounding), the basin of a minimum already in `minima`
+   (status 2) or max_iter (status 0). F[i] = J at the stationary point, else inf. */
+static void ds_start(const double* p, double* U, int i, int* minima, int* n_min, int max_iter, double tol,
+                     double dup, double* F, int* iters, int* status, int* gn, casadi_int* iw, casadi_real* w) {
   double f, fc, g[DS_N], H[DS_N * DS_N], R[DS_N * DS_N], d[DS_N], um[DS_N], mg[DS_N];
   int act[DS_N];
   const casadi_real* arg[2];
   casadi_real* res[3];
-  int n_min = 0, best = -1, gn = 0;
-  int minima[K > 0 ? K : 1];
-  for (int i = 0; i < K; ++i) {
-    double* u = U + (long)i * DS_N;
-    double scale = 1.0;
-    F[i] = INFINITY; iters[i] = 0; status[i] = 0;
-    for (int it = 0; it < max_iter; ++it) {
-      int in_basin = 0;
-      for (int m = 0; m < n_min && !in_basin; ++m) {
-        const double* um_ = U + (long)minima[m] * DS_N;
-        double dist = 0.0;
-        for (int k = 0; k < DS_N; ++k) dist = fmax(dist, fabs(um_[k] - u[k]));
-        in_basin = dist < dup;
-      }
-      if (in_basin) { status[i] = 2; break; }
-      arg[0] = u; arg[1] = p; res[0] = &f; res[1] = g; res[2] = H;
-      $fgh(arg, res, iw, w, 0);
-      double pg = 0.0;
-      for (int k = 0; k < DS_N; ++k) pg = fmax(pg, fabs(u[k] - ds_clip(u[k] - g[k], k)));
-      if (!isfinite(f)) pg = NAN;
-      for (int k = 0; k < DS_N; ++k) if (!isfinite(g[k])) pg = NAN;
-      if (pg <= tol || !isfinite(pg)) {
-        if (isfinite(pg)) { status[i] = 1; F[i] = f; minima[n_min++] = i; }
-        break;
-      }
-      for (int k = 0; k < DS_N; ++k) {
-        const double e = fmin(ds_eact[k], pg);
-        act[k] = (u[k] <= ds_lb[k] + e && g[k] > 0) || (u[k] >= ds_ub[k] - e && g[k] < 0);
-        mg[k] = -g[k];
-      }
-      ds_reduce(H, act, R);
-      if (!ds_chol(R, 1)) {
-        ++gn;
-        arg[0] = u; arg[1] = p; res[0] = H;
-        $hgn(arg, res, iw, w, 0);
-        ds_reduce(H, act, R);
-        ds_chol(R, 0);
-      }
-      ds_chol_solve(R, mg, d);
-      double slope = 0.0;
-      for (int k = 0; k < DS_N; ++k) if (!act[k]) slope += g[k] * d[k];
-      double s_next = scale * $shrink;
-      int ok = 0;
-      for (int m = 0; m < $n_trials && !ok; ++m) {
-        const double alpha = scale * pow(0.5, m);
-        double lin = 0.0;
-        for (int k = 0; k < DS_N; ++k) {
-          um[k] = ds_clip(u[k] + alpha * d[k], k);
-          if (act[k]) lin += g[k] * (u[k] - um[k]);
-        }
-        arg[0] = um; arg[1] = p; res[0] = &fc;
-        $cost(arg, res, iw, w, 0);
-        if (f - fc >= $armijo * (-alpha * slope + lin)) { ok = 1; s_next = fmin(1.0, 2.0 * alpha); }
-      }
-      if (s_next < 1e-12) {  /* no further decrease measurable: stationary to rounding */
-        if (pg <= 1e3 * tol) { status[i] = 3; F[i] = f; minima[n_min++] = i; }
-        break;
-      }
-      if (ok) memcpy(u, um, sizeof(um));
-      scale = s_next;
-      ++iters[i];
+  double* u = U + (long)i * DS_N;
+  double scale = 1.0;
+  F[i] = INFINITY; iters[i] = 0; status[i] = 0;
+  for (int it = 0; it < max_iter; ++it) {
+    int in_basin = 0;
+    for (int m = 0; m < *n_min && !in_basin; ++m) {
+      const double* um_ = U + (long)minima[m] * DS_N;
+      double dist = 0.0;
+      for (int k = 0; k < DS_N; ++k) dist = fmax(dist, fabs(um_[k] - u[k]));
+      in_basin = dist < dup;
     }
-    if ((status[i] == 1 || status[i] == 3) && (best < 0 || F[i] < F[best])) best = i;
+    if (in_basin) { status[i] = 2; return; }
+    arg[0] = u; arg[1] = p; res[0] = &f; res[1] = g; res[2] = H;
+    $fgh(arg, res, iw, w, 0);
+    double pg = 0.0;
+    for (int k = 0; k < DS_N; ++k) pg = fmax(pg, fabs(u[k] - ds_clip(u[k] - g[k], k)));
+    if (!isfinite(f)) pg = NAN;
+    for (int k = 0; k < DS_N; ++k) if (!isfinite(g[k])) pg = NAN;
+    if (pg <= tol || !isfinite(pg)) {
+      if (isfinite(pg)) { status[i] = 1; F[i] = f; minima[(*n_min)++] = i; }
+      return;
+    }
+    for (int k = 0; k < DS_N; ++k) {
+      const double e = fmin(ds_eact[k], pg);
+      act[k] = (u[k] <= ds_lb[k] + e && g[k] > 0) || (u[k] >= ds_ub[k] - e && g[k] < 0);
+      mg[k] = -g[k];
+    }
+    ds_reduce(H, act, R);
+    if (!ds_chol(R, 1)) {
+      ++*gn;
+      arg[0] = u; arg[1] = p; res[0] = H;
+      $hgn(arg, res, iw, w, 0);
+      ds_reduce(H, act, R);
+      ds_chol(R, 0);
+    }
+    ds_chol_solve(R, mg, d);
+    double slope = 0.0;
+    for (int k = 0; k < DS_N; ++k) if (!act[k]) slope += g[k] * d[k];
+    double s_next = scale * $shrink;
+    int ok = 0;
+    for (int m = 0; m < $n_trials && !ok; ++m) {
+      const double alpha = scale * pow(0.5, m);
+      double lin = 0.0;
+      for (int k = 0; k < DS_N; ++k) {
+        um[k] = ds_clip(u[k] + alpha * d[k], k);
+        if (act[k]) lin += g[k] * (u[k] - um[k]);
+      }
+      arg[0] = um; arg[1] = p; res[0] = &fc;
+      $cost(arg, res, iw, w, 0);
+      if (f - fc >= $armijo * (-alpha * slope + lin)) { ok = 1; s_next = fmin(1.0, 2.0 * alpha); }
+    }
+    if (s_next < 1e-12) {  /* no further decrease measurable: stationary to rounding */
+      if (pg <= 1e3 * tol) { status[i] = 3; F[i] = f; minima[(*n_min)++] = i; }
+      return;
+    }
+    if (ok) memcpy(u, um, sizeof(um));
+    scale = s_next;
+    ++iters[i];
+  }
+}
+
+static int ds_better(const double* F, const int* status, int i, int best) {
+  return (status[i] == 1 || status[i] == 3) && (best < 0 || F[i] < F[best] - 1e-12 * (1.0 + fabs(F[best])));
+}
+
+/* K starts in rows 0..K-1 of U ((K + 2·n_polish)×N). Then up to n_polish rounds of polish: the best
+   plan with its speed profile moved one step later and one step earlier (rows K+2r, K+2r+1; this
+   moves a stop/go switch, whose neighbours are separate local minima), repeated while it improves.
+   Per row: F, iters, status (see ds_start). Returns the best row, or -1.
+   gn_count (out): Newton matrices replaced by the Gauss-Newton one. */
+CASADI_SYMBOL_EXPORT int $name(const double* p, double* U, int K, int n_polish, int max_iter, double tol,
+                               double dup, double* F, int* iters, int* status, int* gn_count,
+                               casadi_int* iw, casadi_real* w) {
+  int n_min = 0, best = -1, gn = 0;
+  int minima[K + 2 * n_polish + 1];
+  for (int i = 0; i < K + 2 * n_polish; ++i) { F[i] = INFINITY; iters[i] = 0; status[i] = 0; }
+  for (int i = 0; i < K; ++i) {
+    ds_start(p, U, i, minima, &n_min, max_iter, tol, dup, F, iters, status, &gn, iw, w);
+    if (ds_better(F, status, i, best)) best = i;
+  }
+  for (int r = 0; r < n_polish && best >= 0; ++r) {
+    const double* ub = U + (long)best * DS_N;
+    double* later = U + (long)(K + 2 * r) * DS_N;
+    double* earlier = later + DS_N;
+    for (int k = 0; k < DS_N / 2; ++k) {
+      later[2 * k] = ub[2 * (k > 0 ? k - 1 : 0)];
+      earlier[2 * k] = ub[2 * (k < DS_N / 2 - 1 ? k + 1 : k)];
+      later[2 * k + 1] = earlier[2 * k + 1] = ub[2 * k + 1];
+    }
+    int improved = -1;
+    for (int i = K + 2 * r; i < K + 2 * r + 2; ++i) {
+      ds_start(p, U, i, minima, &n_min, max_iter, tol, dup, F, iters, status, &gn, iw, w);
+      if (ds_better(F, status, i, improved < 0 ? best : improved)) improved = i;
+    }
+    if (improved < 0) break;
+    best = improved;
   }
   *gn_count = gn;
   return best;
@@ -483,69 +514,97 @@ def _py_floored_cholesky(A: np.ndarray, stop_early: bool) -> tuple[np.ndarray | 
     return L, pd
 
 
-def _py_multistart(fns: dict, p: np.ndarray, U: np.ndarray, lb: np.ndarray, ub: np.ndarray, max_iter: int,
-                   tol: float, dup: float, F: np.ndarray, iters: np.ndarray, status: np.ndarray,
-                   n_trials: int = 4, eps_active: float = 0.05, armijo: float = 1e-4) -> tuple[int, int]:
-    """The C driver's algorithm in Python with the SX functions (no compiler): → (best, gn_count)."""
+def _py_start(fns: dict, p: np.ndarray, U: np.ndarray, i: int, minima: list, lb: np.ndarray, ub: np.ndarray,
+              max_iter: int, tol: float, dup: float, F: np.ndarray, iters: np.ndarray, status: np.ndarray,
+              n_trials: int = 4, eps_active: float = 0.05, armijo: float = 1e-4) -> int:
+    """ds_start of the C driver in Python with the SX functions → Gauss–Newton steps taken."""
     eact = eps_active * (ub - lb)
+    u = U[i]
+    scale, gn = 1.0, 0
+    F[i], iters[i], status[i] = np.inf, 0, 0
+    for _ in range(max_iter):
+        if minima and np.min(np.max(np.abs(U[minima] - u), axis=1)) < dup:
+            status[i] = 2
+            return gn
+        f, g, H = (np.asarray(x, dtype=float) for x in fns["fgh"](u, p))
+        f, g = float(f.reshape(-1)[0]), g.reshape(-1)
+        pg = float(np.max(np.abs(u - np.clip(u - g, lb, ub))))
+        if not (math.isfinite(f) and np.all(np.isfinite(g))):
+            pg = math.nan
+        if pg <= tol or not math.isfinite(pg):
+            if math.isfinite(pg):
+                status[i], F[i] = 1, f
+                minima.append(i)
+            return gn
+        e = np.minimum(eact, pg)
+        act = ((u <= lb + e) & (g > 0)) | ((u >= ub - e) & (g < 0))
+
+        def reduce(Hm):
+            R = np.where(act[:, None] | act[None, :], 0.0, Hm)
+            R[act, act] = np.maximum(np.abs(np.diag(Hm)[act]), 1e-6)
+            return R
+
+        L, pd = _py_floored_cholesky(reduce(H), True)
+        if not pd:
+            gn += 1
+            L, _ = _py_floored_cholesky(reduce(np.asarray(fns["hgn"](u, p), dtype=float)), False)
+        z = np.zeros_like(g)
+        for k in range(len(g)):
+            z[k] = (-g[k] - L[k, :k] @ z[:k]) / L[k, k]
+        d = np.zeros_like(g)
+        for k in reversed(range(len(g))):
+            d[k] = (z[k] - L[k + 1:, k] @ d[k + 1:]) / L[k, k]
+        slope = float(np.sum(np.where(act, 0.0, g * d)))
+        s_next, ok, um = scale * 0.5 ** n_trials, False, u
+        for m in range(n_trials):
+            alpha = scale * 0.5 ** m
+            um = np.clip(u + alpha * d, lb, ub)
+            lin = float(np.sum(np.where(act, g * (u - um), 0.0)))
+            if f - float(fns["cost"](um, p)) >= armijo * (-alpha * slope + lin):
+                ok, s_next = True, min(1.0, 2.0 * alpha)
+                break
+        if s_next < 1e-12:
+            if pg <= 1e3 * tol:
+                status[i], F[i] = 3, f
+                minima.append(i)
+            return gn
+        if ok:
+            u[:] = um
+        scale = s_next
+        iters[i] += 1
+    return gn
+
+
+def _py_multistart(fns: dict, p: np.ndarray, U: np.ndarray, K: int, n_polish: int, lb: np.ndarray, ub: np.ndarray,
+                   max_iter: int, tol: float, dup: float, F: np.ndarray, iters: np.ndarray,
+                   status: np.ndarray) -> tuple[int, int]:
+    """The C driver's algorithm in Python with the SX functions (no compiler): → (best row, gn_count)."""
+    def better(i, best):
+        return status[i] in (1, 3) and (best < 0 or F[i] < F[best] - 1e-12 * (1.0 + abs(F[best])))
+
+    F[:], iters[:], status[:] = np.inf, 0, 0
     minima: list[int] = []
     best, gn = -1, 0
-    for i in range(U.shape[0]):
-        u = U[i]
-        scale = 1.0
-        F[i], iters[i], status[i] = np.inf, 0, 0
-        for _ in range(max_iter):
-            if minima and np.min(np.max(np.abs(U[minima] - u), axis=1)) < dup:
-                status[i] = 2
-                break
-            f, g, H = (np.asarray(x, dtype=float) for x in fns["fgh"](u, p))
-            f, g = float(f.reshape(-1)[0]), g.reshape(-1)
-            pg = float(np.max(np.abs(u - np.clip(u - g, lb, ub))))
-            if not (math.isfinite(f) and np.all(np.isfinite(g))):
-                pg = math.nan
-            if pg <= tol or not math.isfinite(pg):
-                if math.isfinite(pg):
-                    status[i], F[i] = 1, f
-                    minima.append(i)
-                break
-            e = np.minimum(eact, pg)
-            act = ((u <= lb + e) & (g > 0)) | ((u >= ub - e) & (g < 0))
-
-            def reduce(Hm):
-                R = np.where(act[:, None] | act[None, :], 0.0, Hm)
-                R[act, act] = np.maximum(np.abs(np.diag(Hm)[act]), 1e-6)
-                return R
-
-            L, pd = _py_floored_cholesky(reduce(H), True)
-            if not pd:
-                gn += 1
-                L, _ = _py_floored_cholesky(reduce(np.asarray(fns["hgn"](u, p), dtype=float)), False)
-            z = np.zeros_like(g)
-            for k in range(len(g)):
-                z[k] = (-g[k] - L[k, :k] @ z[:k]) / L[k, k]
-            d = np.zeros_like(g)
-            for k in reversed(range(len(g))):
-                d[k] = (z[k] - L[k + 1:, k] @ d[k + 1:]) / L[k, k]
-            slope = float(np.sum(np.where(act, 0.0, g * d)))
-            s_next, ok, um = scale * 0.5 ** n_trials, False, u
-            for m in range(n_trials):
-                alpha = scale * 0.5 ** m
-                um = np.clip(u + alpha * d, lb, ub)
-                lin = float(np.sum(np.where(act, g * (u - um), 0.0)))
-                if f - float(fns["cost"](um, p)) >= armijo * (-alpha * slope + lin):
-                    ok, s_next = True, min(1.0, 2.0 * alpha)
-                    break
-            if s_next < 1e-12:
-                if pg <= 1e3 * tol:
-                    status[i], F[i] = 3, f
-                    minima.append(i)
-                break
-            if ok:
-                u[:] = um
-            scale = s_next
-            iters[i] += 1
-        if status[i] in (1, 3) and (best < 0 or F[i] < F[best]):
+    for i in range(K):
+        gn += _py_start(fns, p, U, i, minima, lb, ub, max_iter, tol, dup, F, iters, status)
+        if better(i, best):
             best = i
+    for r in range(n_polish):
+        if best < 0:
+            break
+        v = U[best, 0::2]
+        i0 = K + 2 * r
+        U[i0, 0::2] = np.concatenate([v[:1], v[:-1]])   # speed profile one step later
+        U[i0 + 1, 0::2] = np.concatenate([v[1:], v[-1:]])  # one step earlier
+        U[i0:i0 + 2, 1::2] = U[best, 1::2]
+        improved = -1
+        for i in (i0, i0 + 1):
+            gn += _py_start(fns, p, U, i, minima, lb, ub, max_iter, tol, dup, F, iters, status)
+            if better(i, best if improved < 0 else improved):
+                improved = i
+        if improved < 0:
+            break
+        best = improved
     return best, gn
 
 
@@ -678,22 +737,25 @@ class DynamicShield:
     """
 
     def __init__(self, cfg: Config, horizon: int | None = None, n_starts: int | None = None,
-                 max_iter: int = 60, tol: float = 1e-6, duplicate_tol: float = 1e-2, backend: str = "auto"):
+                 n_polish: int | None = None, max_iter: int = 60, tol: float = 1e-6,
+                 duplicate_tol: float = 1e-2, backend: str = "auto"):
         s, r = cfg.shield, cfg.robot
         self.cfg = cfg
         self.T = int(horizon or s.horizon)
         self.M = cfg.lidar.n_sectors
         self.K = int(n_starts or s.n_starts)
+        self.n_polish = int(s.n_polish if n_polish is None else n_polish)
         self.max_iter = max_iter
         self.tol = tol
         self.duplicate_tol = duplicate_tol
         self.bounds = _Bounds(cfg, self.T)
         self._fns = _build_dynamic_functions(self.T, self.M, r.dt_s, r.radius_m, s.dist_eps_m, s.r_diag)
         n = 2 * self.T
-        self._U = np.zeros((self.K, n))
-        self._F = np.zeros(self.K)
-        self._iters = np.zeros(self.K, dtype=np.int32)
-        self._status = np.zeros(self.K, dtype=np.int32)
+        rows = self.K + 2 * self.n_polish  # the starts, then two rows per polish round
+        self._U = np.zeros((rows, n))
+        self._F = np.zeros(rows)
+        self._iters = np.zeros(rows, dtype=np.int32)
+        self._status = np.zeros(rows, dtype=np.int32)
         self._gn = np.zeros(1, dtype=np.int32)
         self._P = np.zeros(4 + 3 * self.M)
         self._c_solve = None
@@ -717,14 +779,15 @@ class DynamicShield:
         self._lib = ctypes.CDLL(so)
         fn = self._lib[name]
         fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_double,
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_double,
                        ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
                        ctypes.c_void_p, ctypes.c_void_p]
         self._w = np.zeros(max(f.sz_w() for f in fns.values()) + 1)
         self._iw = np.zeros(max(f.sz_iw() for f in fns.values()) + 1, dtype=np.int64)
-        args = (self._P.ctypes.data, self._U.ctypes.data, self.K, self.max_iter, self.tol, self.duplicate_tol,
+        args = (self._P.ctypes.data, self._U.ctypes.data, self.K, self.n_polish, self.max_iter, self.tol, self.duplicate_tol,
                 self._F.ctypes.data, self._iters.ctypes.data, self._status.ctypes.data, self._gn.ctypes.data,
                 self._iw.ctypes.data, self._w.ctypes.data)
+        self._c_fn = fn
         self._c_solve = lambda: fn(*args)
         self.backend = "compiled-c"
 
@@ -739,13 +802,13 @@ class DynamicShield:
         w = _check_weights(weights, self.M)
         P = self._P
         P[0:2], P[2:4], P[4:4 + 2 * self.M], P[4 + 2 * self.M:] = a, w[:2], o.reshape(-1), w[2:]
-        self._U[:] = self._guesses(a, self._warm)
+        self._U[:self.K] = self._guesses(a, self._warm)
         if self._c_solve is not None:
             best = self._c_solve()
             gn = int(self._gn[0])
         else:
-            best, gn = _py_multistart(self._fns, P, self._U, self.bounds.lb, self.bounds.ub, self.max_iter,
-                                      self.tol, self.duplicate_tol, self._F, self._iters, self._status)
+            best, gn = _py_multistart(self._fns, P, self._U, self.K, self.n_polish, self.bounds.lb, self.bounds.ub,
+                                      self.max_iter, self.tol, self.duplicate_tol, self._F, self._iters, self._status)
         st, iters = self._status, self._iters
         info = {"total_iterations": int(iters.sum()), "starts": self.K,
                 "starts_converged": int(np.count_nonzero((st == 1) | (st == 3))),
@@ -755,7 +818,7 @@ class DynamicShield:
             return self._fallback(a, o, w, t0, info, "not converged: no start reached a stationary point")
         plan = self.bounds.clip(self._U[best].reshape(self.T, 2).copy())
         self._warm = np.concatenate([plan[1:], plan[-1:]]).reshape(-1)
-        info["best_start"] = int(best)
+        info["best_start"] = int(best)  # ≥ starts: found by the polish
         return ShieldResult(action=plan[0].copy(), trajectory=rollout(plan, self.cfg.robot.dt_s), plan_actions=plan,
                             cost=float(self._F[best]), status="optimal", reason="", iterations=int(iters[best]),
                             solve_time_s=time.perf_counter() - t0, info=info)
