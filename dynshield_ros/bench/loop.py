@@ -70,6 +70,11 @@ def main(argv: list[str] | None = None) -> int:
     got: list[tuple[float, np.ndarray]] = []  # (receipt time, (v, ω))
     node.create_subscription(Twist, "/cmd_vel", lambda m: got.append((time.perf_counter(), ros_io.twist_to_vel(m))),
                              ros_io.CMD_QOS)
+    from diagnostic_msgs.msg import DiagnosticArray  # noqa: PLC0415
+
+    diags: dict[str, dict[str, str]] = {}
+    node.create_subscription(DiagnosticArray, "/diagnostics",
+                             lambda m: diags.update({s.name: {kv.key: kv.value for kv in s.values} for s in m.status}), 10)
     pub_scan = node.create_publisher(LaserScan, "/scan", ros_io.SENSOR_QOS)
     pub_odom = node.create_publisher(Odometry, "/odom", ros_io.ODOM_QOS)
     pub_goal = node.create_publisher(PoseStamped, "/goal_pose", ros_io.GOAL_QOS)
@@ -102,6 +107,9 @@ def main(argv: list[str] | None = None) -> int:
                 v = got[-1][1]
             res = world.step(*v) if not (res.terminated or res.truncated) else world.reset()
             time.sleep(0.002)  # let the late /goal_pose etc. of this tick settle
+        end = time.monotonic() + 1.5  # one more round of the nodes' 1 Hz diagnostics
+        while time.monotonic() < end:
+            rclpy.spin_once(node, timeout_sec=0.05)
     finally:
         stop_processes(procs)
         node.destroy_node()
@@ -110,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     lat_a = np.array(lat)
     out = {"bench": "loop", "mode": args.mode, "ticks": len(lat), "lost": lost,
            "fresh_policies": fresh, "median_ms": round(float(np.median(lat_a)), 3),
-           "p99_ms": round(float(np.percentile(lat_a, 99)), 3), "max_ms": round(float(lat_a.max()), 3)}
+           "p99_ms": round(float(np.percentile(lat_a, 99)), 3), "max_ms": round(float(lat_a.max()), 3),
+           "node_diagnostics": {name: {k: v for k, v in d.items() if "ms" in k} for name, d in diags.items()}}
     print(f"scan → cmd_vel over {len(lat)} ticks: median {out['median_ms']} ms, p99 {out['p99_ms']} ms, lost {lost}")
     print(json.dumps(out))
     return 0
