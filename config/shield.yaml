@@ -10,5 +10,5 @@ shield:
   tuned_clearance_m: 0.1  # δ: centre distance >= radius + δ
   default_weights: [1.0, 1.0, 0.2, 0.2, 0.2, 0.2]
   time_budget_s: 0.05
-  n_starts: 12            # dynamic shield: initial guesses of the multi-start Newton solver
+  n_starts: 10            # dynamic shield: initial guesses of the multi-start Newton solver
   n_polish: 3             # dynamic shield: polish rounds (speed profile moved one step later/earlier)

@@ -96,7 +96,7 @@ class ShieldConfig:
     """Fallback weights (r_v, r_ω, ω_1..ω_M) when the supervisor's are missing or invalid."""
     time_budget_s: float = 0.05
     """A solve slower than this is treated as a failure and falls back."""
-    n_starts: int = 12
+    n_starts: int = 10
     """Initial guesses of the dynamic shield's multi-start Newton solver (warm start first)."""
     n_polish: int = 3
     """Dynamic shield: rounds of polish after the starts (the best plan's speed profile moved one

@@ -686,14 +686,22 @@ _ARCS = (  # (v, ω) held over the horizon; "a" = take that component of a_RL; "
     ("mid", "a"), ("a", "hi/2"), ("a", "-hi/2"), ("hi", "hi"), ("hi", "-hi"), ("mid", "hi"),
     ("mid", "-hi"), ("hi", "hi/2"), ("hi", "-hi/2"))
 
+# DynamicShield's starts, in order of use (chosen on 2,000 random problems against the reference):
+# "stopgo" = turn on the spot at ω for half the horizon, then straight on at v_max.
+_SHIELD_ARCS = (
+    ("a", "a"), ("lo", 0.0), ("stopgo", "hi"), ("stopgo", "-hi"), ("a", "hi"), ("a", "-hi"), ("lo", "hi"),
+    ("lo", "-hi"), ("hi", 0.0), ("mid", "a"), ("a", "hi/2"), ("a", "-hi/2"), ("hi", "hi"), ("hi", "-hi"),
+    ("mid", "hi"), ("mid", "-hi"), ("hi", "hi/2"), ("hi", "-hi/2"))
+
 
 class _StartGuesses:
-    """(k, 2T) initial guesses, most useful first: warm start, a_RL held, stop, arcs at the bounds.
+    """(k, 2T) initial guesses, most useful first: [warm start,] a_RL held, stop, arcs at the bounds.
 
-    Beyond the listed arcs: reproducible pseudo-random controls in the box.
+    Without a warm start the first k arcs, with one the warm start and the first k−1. Beyond the
+    listed arcs: reproducible pseudo-random controls in the box.
     """
 
-    def __init__(self, b: _Bounds, T: int, k: int, with_warm: bool = True):
+    def __init__(self, b: _Bounds, T: int, k: int, arcs: tuple = _ARCS):
         self.T, self.k = T, k
         v_lo, v_hi, w_hi = b.lo[0], b.hi[0], b.hi[1]
         vals_v = {"lo": v_lo, "hi": v_hi, "mid": 0.5 * (v_lo + v_hi)}
@@ -701,12 +709,15 @@ class _StartGuesses:
         self.base = np.zeros((k, T, 2))
         self.use_av = np.zeros(k, dtype=bool)
         self.use_aw = np.zeros(k, dtype=bool)
-        first = 1 if with_warm else 0  # row 0 is replaced by the warm start when there is one
-        for i in range(k):
-            j = i - first if i >= first else 0
-            if j < len(_ARCS):
-                cv, cw = _ARCS[j]
+        for i in range(k):  # with a warm start: warm start, arcs 0..k-2; without: arcs 0..k-1
+            j = i
+            if j < len(arcs):
+                cv, cw = arcs[j]
                 self.use_av[i], self.use_aw[i] = cv == "a", cw == "a"
+                if cv == "stopgo":  # turn on the spot for half the horizon, then drive straight at v_max
+                    self.base[i, :, 0] = np.where(np.arange(T) < T // 2, v_lo, v_hi)
+                    self.base[i, :, 1] = np.where(np.arange(T) < T // 2, vals_w[cw], 0.0)
+                    continue
                 self.base[i, :, 0] = 0.0 if cv == "a" else vals_v[cv]
                 self.base[i, :, 1] = 0.0 if cw == "a" else (vals_w[cw] if isinstance(cw, str) else cw)
             else:
@@ -720,9 +731,12 @@ class _StartGuesses:
         g = self.base.copy()
         g[self.use_av, :, 0] = a[0]
         g[self.use_aw, :, 1] = a[1]
-        self.out[:] = g.reshape(self.k, -1)
-        if warm is not None:
+        g = g.reshape(self.k, -1)
+        if warm is None:
+            self.out[:] = g
+        else:
             self.out[0] = warm
+            self.out[1:] = g[:-1]
         return self.out
 
 
@@ -765,7 +779,7 @@ class DynamicShield:
         if backend == "auto":
             self._bind_compiled()
         self._warm: np.ndarray | None = None
-        self._guesses = _StartGuesses(self.bounds, self.T, self.K)
+        self._guesses = _StartGuesses(self.bounds, self.T, self.K, arcs=_SHIELD_ARCS)
 
     def _bind_compiled(self) -> None:
         import ctypes  # noqa: PLC0415
@@ -953,7 +967,7 @@ class IpoptReference:
         self.dynamic_solver = ca.nlpsol("ref_dynamic", "ipopt", nlp, opts)
         self.tuned_hard = ca.nlpsol("ref_tuned", "ipopt", _sx_tuned_nlp(
             self.T, self.M, r.dt_s, r.radius_m, s.tuned_clearance_m, s.tuned_r0, s.r_diag, None), opts)
-        self._guesses = _StartGuesses(self.bounds, self.T, len(_ARCS), with_warm=False)
+        self._guesses = _StartGuesses(self.bounds, self.T, len(_ARCS))
         rng = np.random.default_rng(seed)
         self._random = [rng.uniform(self.bounds.lb, self.bounds.ub) for _ in range(n_random)]
 
