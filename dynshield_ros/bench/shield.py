@@ -4,14 +4,17 @@ Closed loop (as in use): the robot drives among M world obstacle points with the
 each point is re-drawn 0.3–5 m away when it leaves that ring; a_RL and the supervisor's action
 follow a random walk in [-1, 1]. The shield is warm started from its previous plan. The IPOPT
 reference (CasADi nlpsol, tol 1e-10) is timed on a subset of the same problems, one start (speed
-baseline) and multi-start (the optimum). Agreement: independent random problems (issue 3 item 2),
-cold shield vs multi-start reference. Last printed line: one JSON object.
+baseline: `speedup_vs_ipopt_one_start`) and multi-start (the optimum: `speedup_vs_ipopt_reference`).
+Agreement: independent random problems (issue 3 item 2), cold shield vs multi-start reference.
+The 1-minute load average at start and end is recorded (the development machine is shared).
+Last printed line: one JSON object.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import math
+import os
 import platform
 import time
 
@@ -85,8 +88,8 @@ def _run_closed_loop(shield, cfg, n: int, seed: int, weights: bool, ref=None, re
 def _agreement(shield, ref, cfg, n: int, seed: int) -> dict:
     rng = np.random.default_rng(seed)
     s, r, M = cfg.shield, cfg.robot, cfg.lidar.n_sectors
-    within, worse1, worst = 0, 0, 0.0
-    for _ in range(n):
+    within, worse1, worst, misses = 0, 0, 0.0, []
+    for i in range(n):
         a = np.array([rng.uniform(r.v_min_mps, r.v_max_mps), rng.uniform(-r.omega_max_radps, r.omega_max_radps)])
         r0 = np.exp(rng.uniform(math.log(s.r0_min), math.log(s.r0_max), 2))
         d, b = rng.uniform(0.3, 5.0, M), rng.uniform(-math.pi, math.pi, M)
@@ -96,11 +99,14 @@ def _agreement(shield, ref, cfg, n: int, seed: int) -> dict:
         j = shield.solve(a, o, w).cost
         j_ref, _ = ref.solve_dynamic(a, o, w)
         gap = j - j_ref
-        within += gap <= 1e-4 * (1 + abs(j_ref))
+        ok = gap <= 1e-4 * (1 + abs(j_ref))
+        within += ok
         worse1 += gap > 0.01 * abs(j_ref)
         worst = max(worst, gap / abs(j_ref))
+        if not ok:
+            misses.append({"problem": i, "rel_gap": round(gap / abs(j_ref), 6)})
     return {"n": n, "within_1e-4_rate": round(within / n, 5), "worse_than_1pct": worse1,
-            "worst_rel_gap": round(worst, 6)}
+            "worst_rel_gap": round(worst, 6), "misses": misses[:20]}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -115,8 +121,12 @@ def main(argv: list[str] | None = None) -> int:
     from ..core.shield import DynamicShield, IpoptReference, TunedShield  # noqa: PLC0415
 
     base = default_config()
-    out = {"bench": "shield", "machine": platform.node(), "solver": "multi-start projected Newton (compiled C)",
-           "tuned_solver": "IPOPT elastic, multi-start", "reference": "IPOPT tol 1e-10"}
+    out = {"bench": "shield", "machine": platform.node(), "cpus": os.cpu_count(),
+           "load_avg_1m_start": round(os.getloadavg()[0], 2),
+           "solver": "multi-start projected Newton + stop/go polish, loop in compiled C",
+           "tuned_solver": "IPOPT elastic, multi-start",
+           "reference": "IPOPT (CasADi nlpsol, SX, tol 1e-10); 'ipopt_one_start' = one solve from a_RL held, "
+                        "'ipopt_reference_multistart' = best of 16 arcs + 8 random starts (the agreement reference)"}
     for T in args.horizons:
         cfg = from_dict({"shield": {"horizon": T}}, base)
         t0 = time.perf_counter()
@@ -126,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
         d_stats, once, multi = _run_closed_loop(dyn, cfg, args.n, args.seed, True, ref, args.ref_every)
         tuned = TunedShield(cfg)
         t_stats, _, _ = _run_closed_loop(tuned, cfg, args.n_tuned, args.seed, False)
-        entry = {"dynamic": {**d_stats, "backend": dyn.backend, "starts": dyn.K, "build_s": round(build_s, 2)},
+        entry = {"dynamic": {**d_stats, "backend": dyn.backend, "starts": dyn.K, "polish_rounds": dyn.n_polish,
+                             "build_s": round(build_s, 2)},
                  "tuned": t_stats, "ipopt_one_start": _stats(once), "ipopt_reference_multistart": _stats(multi)}
         entry["speedup_vs_ipopt_one_start"] = round(entry["ipopt_one_start"]["median_ms"] / d_stats["median_ms"], 2)
         entry["speedup_vs_ipopt_reference"] = round(
@@ -135,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
             entry["agreement"] = _agreement(dyn, ref, cfg, args.n_agree, args.seed + 1)
         out[f"T{T}"] = entry
         print(f"T={T}: {json.dumps(entry)}", flush=True)
+    out["load_avg_1m_end"] = round(os.getloadavg()[0], 2)
     out["in_node_latency"] = None  # shield_node not built yet (issue 3 item 7)
     print(json.dumps(out))
     return 0
