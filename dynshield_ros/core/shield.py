@@ -117,12 +117,12 @@ class ShieldResult:
 def rollout(plan_actions: np.ndarray, dt: float) -> np.ndarray:
     """(T, 2) controls → (T+1, 3) states of the Euler unicycle from (0, 0, 0)."""
     a = np.asarray(plan_actions, dtype=np.float64).reshape(-1, 2)
-    x = np.zeros((a.shape[0] + 1, 3))
-    np.cumsum(dt * a[:, 1], out=x[1:, 2])  # θ_{k+1} = θ_k + dt·ω_k (cumsum adds in order)
-    th = x[:-1, 2]
-    np.cumsum(dt * (a[:, 0] * np.cos(th)), out=x[1:, 0])
-    np.cumsum(dt * (a[:, 0] * np.sin(th)), out=x[1:, 1])
-    return x
+    rows = [(0.0, 0.0, 0.0)]
+    x = y = th = 0.0
+    for v, om in a.tolist():  # plain floats: ≈ 10× faster than numpy for T ≈ 10
+        x, y, th = x + dt * (v * math.cos(th)), y + dt * (v * math.sin(th)), th + dt * om
+        rows.append((x, y, th))
+    return np.array(rows)
 
 
 def obstacle_distance(points_xy: np.ndarray, obstacles: np.ndarray, radius: float, eps: float) -> np.ndarray:
@@ -651,17 +651,17 @@ def compile_library(name: str, fns: list, extra_c: str = "", flags: tuple = ("-O
 
 def _check_inputs(a_rl, obstacles, m: int):
     a = np.asarray(a_rl, dtype=np.float64).reshape(-1)
-    if a.shape != (2,) or not np.all(np.isfinite(a)):
+    if a.shape != (2,) or not np.isfinite(a).all():
         raise ValueError(f"a_rl={a_rl!r}: expected 2 finite numbers (v [m/s], ω [rad/s])")
     o = np.asarray(obstacles, dtype=np.float64)
-    if o.shape != (m, 2) or not np.all(np.isfinite(o)):
+    if o.shape != (m, 2) or not np.isfinite(o).all():
         raise ValueError(f"obstacles has shape {o.shape}: expected ({m}, 2) finite x, y [m] in base_link")
     return a, o
 
 
 def _check_weights(weights, m: int) -> np.ndarray:
     w = np.asarray(weights, dtype=np.float64).reshape(-1)
-    if w.shape != (2 + m,) or not np.all(np.isfinite(w)) or np.any(w < 0):
+    if w.shape != (2 + m,) or not np.isfinite(w).all() or (w < 0).any():
         raise ValueError(f"weights={weights!r}: expected {2 + m} finite values >= 0 (r_v, r_ω, ω_1..ω_{m})")
     return w
 
@@ -722,22 +722,29 @@ class _StartGuesses:
                 self.base[i, :, 1] = 0.0 if cw == "a" else (vals_w[cw] if isinstance(cw, str) else cw)
             else:
                 self.base[i] = np.random.default_rng(i).uniform(b.lb, b.ub).reshape(T, 2)
-        self.base = b.clip(self.base)
+        self.base = b.clip(self.base).reshape(k, 2 * T)
         self.bounds = b
         self.out = np.zeros((k, 2 * T))
+        # rows that take a_RL's v / ω, without and with a warm start in row 0
+        self._rows = {False: (np.flatnonzero(self.use_av), np.flatnonzero(self.use_aw)),
+                      True: (np.flatnonzero(self.use_av[:-1]) + 1, np.flatnonzero(self.use_aw[:-1]) + 1)}
+
+    def fill(self, out: np.ndarray, a_rl: np.ndarray, warm: np.ndarray | None) -> np.ndarray:
+        """Write the guesses into out (k, 2T)."""
+        lo, hi = self.bounds.lo, self.bounds.hi
+        av, aw = min(max(a_rl[0], lo[0]), hi[0]), min(max(a_rl[1], lo[1]), hi[1])
+        if warm is None:
+            out[:] = self.base
+        else:
+            out[0] = warm
+            out[1:] = self.base[:-1]
+        rv, rw = self._rows[warm is not None]
+        out[rv, 0::2] = av
+        out[rw, 1::2] = aw
+        return out
 
     def __call__(self, a_rl: np.ndarray, warm: np.ndarray | None) -> np.ndarray:
-        a = self.bounds.clip(a_rl)
-        g = self.base.copy()
-        g[self.use_av, :, 0] = a[0]
-        g[self.use_aw, :, 1] = a[1]
-        g = g.reshape(self.k, -1)
-        if warm is None:
-            self.out[:] = g
-        else:
-            self.out[0] = warm
-            self.out[1:] = g[:-1]
-        return self.out
+        return self.fill(self.out, a_rl, warm)
 
 
 # ---------------------------------------------------------------- the dynamic shield
@@ -816,7 +823,7 @@ class DynamicShield:
         w = _check_weights(weights, self.M)
         P = self._P
         P[0:2], P[2:4], P[4:4 + 2 * self.M], P[4 + 2 * self.M:] = a, w[:2], o.reshape(-1), w[2:]
-        self._U[:self.K] = self._guesses(a, self._warm)
+        self._guesses.fill(self._U[:self.K], a, self._warm)
         if self._c_solve is not None:
             best = self._c_solve()
             gn = int(self._gn[0])
@@ -824,13 +831,13 @@ class DynamicShield:
             best, gn = _py_multistart(self._fns, P, self._U, self.K, self.n_polish, self.bounds.lb, self.bounds.ub,
                                       self.max_iter, self.tol, self.duplicate_tol, self._F, self._iters, self._status)
         st, iters = self._status, self._iters
-        info = {"total_iterations": int(iters.sum()), "starts": self.K,
-                "starts_converged": int(np.count_nonzero((st == 1) | (st == 3))),
-                "starts_in_known_basin": int(np.count_nonzero(st == 2)), "gauss_newton_steps": gn,
-                "backend": self.backend}
+        counts = np.bincount(st, minlength=4).tolist()
+        info = {"total_iterations": int(iters.sum()), "starts": self.K, "starts_converged": counts[1] + counts[3],
+                "starts_in_known_basin": counts[2], "gauss_newton_steps": gn, "backend": self.backend}
         if best < 0 or not math.isfinite(self._F[best]):
             return self._fallback(a, o, w, t0, info, "not converged: no start reached a stationary point")
-        plan = self.bounds.clip(self._U[best].reshape(self.T, 2).copy())
+        u = np.minimum(np.maximum(self._U[best], self.bounds.lb), self.bounds.ub)  # projected already; cheap guard
+        plan = u.reshape(self.T, 2)
         self._warm = np.concatenate([plan[1:], plan[-1:]]).reshape(-1)
         info["best_start"] = int(best)  # ≥ starts: found by the polish
         return ShieldResult(action=plan[0].copy(), trajectory=rollout(plan, self.cfg.robot.dt_s), plan_actions=plan,
