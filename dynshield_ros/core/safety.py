@@ -1,0 +1,619 @@
+"""The fail-safe layer around the MPC shield (issue 3 item 5), in pure Python: no ROS.
+
+`shield_node` converts messages to arrays and hands them to a `SafetyLayer`; what to publish, and
+why, is decided here so that every rule can be tested without ROS. Organised like Nav2's
+collision_monitor, in three named pieces that the layer only combines:
+
+- **sources** (`Source`): each input owns its timeout and validity. /scan and /odom missing,
+  stale or malformed → stop (ERROR); /task/cmd_vel older than `velocity_timeout_s` → decelerate
+  to zero within the deceleration limits (WARN), like Nav2's velocity_smoother.
+- **optimisation** (`GuardedShield`): one shield solve with its failure modes — an exception, a
+  non-finite action, the dynamic shield's own fallback (no start converged), the tuned shield's
+  solver failure, or a solve slower than `shield.time_budget_s` — turned into the fallback chain
+  tuned shield → stop. An unsolved action is never returned.
+- **fallback policy** (`check_task`, `check_weights`, `FallbackPolicy`): a non-finite task
+  command is treated as zero; weights missing, stale, of the wrong length, non-finite, negative
+  or outside the supervisor's ranges → `weights_fallback` (the config's default weights or the
+  tuned shield); the stop and the deceleration ramp; how long the watchdog keeps publishing.
+
+Timing. A control tick runs when the tick's per-tick inputs have arrived (core.sync.TickSync):
+scan and task command, plus the supervisor's weights in `dynamic` mode. So in lockstep exactly one
+command goes out per scan. If scan and task are in but the weights are not within
+`weights_wait_s`, the watchdog runs the tick with the weights fallback. The watchdog
+(`watchdog()`, called at `watchdog_rate_hz`) publishes only while something is wrong — never
+while the loop is healthy — and only for a bounded time (`stop_publish_duration_s`, as Nav2's
+stop_pub_timeout), and only once the loop has been active (a command published or a task
+command received): a node that never drove the robot has nothing to stop.
+
+Pairing. The task command and the weights carry no stamp; they belong to the newest scan if
+they arrived after it (they are computed from it). One that arrived before the newest scan is a
+leftover of an earlier tick and is not paired with it (counted as `unpaired`).
+
+Episode boundaries (simulation). The simulator publishes the observation that ends an episode
+and then the reset observation, both with the same stamp, and announces both on /episode/events
+(the terminal event before its scan). The in-process loop never acts on the terminal
+observation, so the layer drops that scan (`skip_terminal_observation`); the next task command
+pairs with the reset observation. On "reset" the shield's warm start is dropped.
+
+All times are seconds of a monotonic clock passed in by the caller; velocities are (v [m/s],
+ω [rad/s]) in base_link.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .config import Config
+from .pipeline import PassthroughResult, shield_step
+from .sync import TickSync
+
+OK, WARN, ERROR = 0, 1, 2
+"""Levels, numerically those of diagnostic_msgs/DiagnosticStatus."""
+LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR"}
+
+MODES = ("dynamic", "tuned", "passthrough")
+WEIGHTS_FALLBACKS = ("default_weights", "tuned")
+SOLVER_FALLBACKS = ("tuned", "stop")
+TERMINAL_EVENTS = ("collision", "stuck", "time_limit")
+
+# Every reason a published command can carry, with its level (diagnostics count each one).
+REASONS = {
+    "scan_missing": ERROR, "scan_stale": ERROR, "scan_invalid": ERROR,
+    "odom_missing": ERROR, "odom_stale": ERROR, "odom_invalid": ERROR,
+    "task_timeout": WARN, "task_nonfinite": WARN,
+    "weights_missing": WARN, "weights_stale": WARN, "weights_wrong_length": WARN,
+    "weights_nonfinite": WARN, "weights_negative": WARN, "weights_out_of_range": WARN,
+    "solver_exception": WARN, "solver_not_converged": WARN, "solver_failure": WARN,
+    "solver_over_budget": WARN, "solver_nonfinite": WARN, "tuned_infeasible": WARN,
+}
+
+
+@dataclass(frozen=True)
+class SafetyParams:
+    """The node's own parameters (the shield's are in Config.shield)."""
+
+    mode: str = "dynamic"
+    """dynamic (supervisor weights, paper Eq. mpc_mod), tuned (hard constraints, Eq. mpc) or passthrough (a_RL clipped)."""
+    scan_timeout_s: float = 0.5
+    """/scan older than this (or missing, or malformed) → stop, ERROR."""
+    odom_timeout_s: float = 0.5
+    """/odom older than this (or missing, or non-finite) → stop, ERROR."""
+    velocity_timeout_s: float = 0.5
+    """/task/cmd_vel older than this → decelerate to zero within the limits, WARN."""
+    weights_timeout_s: float = 0.5
+    """/shield/weights older than this at a tick → weights_fallback, WARN."""
+    weights_wait_s: float = 0.05
+    """How long a tick waits for the supervisor's weights once scan and task command are in."""
+    weights_fallback: str = "default_weights"
+    """Weights missing or invalid: default_weights (shield.default_weights) or tuned (the tuned shield)."""
+    solver_fallback: str = "tuned"
+    """Solver failure or over budget: tuned (the tuned shield, then stop) or stop."""
+    decel_v_mps2: float = 2.5
+    """Deceleration limit of v when the task command times out (Nav2 velocity_smoother default)."""
+    decel_omega_radps2: float = 3.2
+    """Deceleration limit of ω when the task command times out."""
+    stop_publish_duration_s: float = 2.0
+    """After a fault, the watchdog publishes zero velocity this long, then stays silent."""
+    watchdog_rate_hz: float = 50.0
+    """Rate of the watchdog that detects stale inputs and late weights between ticks."""
+    skip_terminal_observation: bool = True
+    """Do not act on the scan that ends an episode (/episode/events: collision, stuck, time_limit)."""
+
+
+RANGES: dict[str, tuple[float, float]] = {
+    "scan_timeout_s": (0.01, 60.0), "odom_timeout_s": (0.01, 60.0), "velocity_timeout_s": (0.01, 60.0),
+    "weights_timeout_s": (0.01, 60.0), "weights_wait_s": (0.0, 10.0), "decel_v_mps2": (0.01, 100.0),
+    "decel_omega_radps2": (0.01, 100.0), "stop_publish_duration_s": (0.0, 3600.0),
+    "watchdog_rate_hz": (1.0, 1000.0),
+}
+CHOICES: dict[str, tuple[str, ...]] = {"mode": MODES, "weights_fallback": WEIGHTS_FALLBACKS,
+                                       "solver_fallback": SOLVER_FALLBACKS}
+
+
+def validate_params(p: SafetyParams) -> SafetyParams:
+    """Raises ValueError naming the parameter, the bad value and what is expected."""
+    for name, choices in CHOICES.items():
+        if getattr(p, name) not in choices:
+            raise ValueError(f"parameter {name}={getattr(p, name)!r}: expected one of {list(choices)}")
+    for name, (lo, hi) in RANGES.items():
+        v = getattr(p, name)
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
+            raise ValueError(f"parameter {name}={v!r}: expected a number in [{lo}, {hi}]")
+    return p
+
+
+# ----------------------------------------------------------------------------- sources
+
+class Source:
+    """One input's freshness and validity: missing, invalid (last message bad) or stale."""
+
+    def __init__(self, name: str, timeout_s: float):
+        self.name, self.timeout_s = name, float(timeout_s)
+        self.t = -math.inf
+        self.problem = ""
+
+    def put(self, now: float, problem: str = "") -> None:
+        """A message arrived at `now`; `problem` says why it is unusable ("" when valid)."""
+        self.t, self.problem = now, problem
+
+    def age(self, now: float) -> float:
+        return now - self.t
+
+    def fault(self, now: float) -> tuple[str, str] | None:
+        """(reason code, text) of what is wrong, or None."""
+        if self.t == -math.inf:
+            return f"{self.name}_missing", f"{self.name}: no message received"
+        if self.problem:
+            return f"{self.name}_invalid", f"{self.name}: {self.problem}"
+        if now - self.t > self.timeout_s:
+            return f"{self.name}_stale", f"{self.name}: {now - self.t:.2f} s old > {self.timeout_s:.2f} s"
+        return None
+
+
+@dataclass
+class ScanInput:
+    """What the node extracted from one LaserScan."""
+
+    sectors: np.ndarray | None
+    """(M, 2) sector obstacle points [m] in base_link, or None for a malformed scan."""
+    problem: str = ""
+    """Why the scan is malformed ("" when valid)."""
+    stamp_ns: int | None = None
+    """header.stamp of the scan (identifies the terminal observation)."""
+
+
+class TerminalFilter:
+    """Recognises the simulator's terminal observation: the first scan stamped with the sim time of
+    a terminal event (collision, stuck, time_limit). The reset observation that follows has the same
+    stamp and passes. Usable by any node of the loop that should not act on it."""
+
+    def __init__(self) -> None:
+        self.stamp_ns: int | None = None
+        self.skipped = 0
+
+    def event(self, kind: str, sim_time_s: float | None) -> None:
+        if kind in TERMINAL_EVENTS and sim_time_s is not None and math.isfinite(sim_time_s):
+            self.stamp_ns = int(round(sim_time_s * 1e9))
+
+    def is_terminal(self, stamp_ns: int | None) -> bool:
+        """True (once) for the terminal scan's stamp; the next scan with it is the reset observation."""
+        if self.stamp_ns is None or stamp_ns is None or abs(stamp_ns - self.stamp_ns) > 1000:
+            return False
+        self.stamp_ns = None
+        self.skipped += 1
+        return True
+
+
+# ----------------------------------------------------------------------------- fallback policy
+
+def check_task(vel: Any, cfg: Config) -> tuple[np.ndarray, str]:
+    """a_RL cleaned for the shield: non-finite or mis-shaped → zero ('task_nonfinite'), then clipped
+    to the action bounds (the agents map into them; a command outside is clipped, not refused)."""
+    r = cfg.robot
+    a = np.asarray(vel, dtype=np.float64).reshape(-1)
+    reason = ""
+    if a.shape != (2,) or not np.all(np.isfinite(a)):
+        a, reason = np.zeros(2), "task_nonfinite"
+    return np.array([min(max(a[0], r.v_min_mps), r.v_max_mps),
+                     min(max(a[1], -r.omega_max_radps), r.omega_max_radps)]), reason
+
+
+def check_weights(values: Any, cfg: Config, age_s: float = 0.0, timeout_s: float = math.inf,
+                  rel_tol: float = 1e-5) -> tuple[np.ndarray | None, str]:
+    """The supervisor's weights (r_v, r_ω, ω_1..ω_M) if usable, else (None, reason code).
+
+    Usable: 2 + M finite values, R0 in [r0_min, r0_max] and ω_j in [0, w_max] (the ranges of the
+    supervisor's action map, with a relative tolerance for the float32 of the message), not older
+    than `timeout_s`.
+    """
+    if values is None:
+        return None, "weights_missing"
+    if age_s > timeout_s:
+        return None, "weights_stale"
+    s, m = cfg.shield, cfg.lidar.n_sectors
+    w = np.asarray(values, dtype=np.float64).reshape(-1)
+    if w.shape != (2 + m,):
+        return None, "weights_wrong_length"
+    if not np.all(np.isfinite(w)):
+        return None, "weights_nonfinite"
+    if np.any(w < 0):
+        return None, "weights_negative"
+    r0, om = w[:2], w[2:]
+    if np.any(r0 < s.r0_min * (1 - rel_tol)) or np.any(r0 > s.r0_max * (1 + rel_tol)) \
+            or np.any(om > s.w_max * (1 + rel_tol) + 1e-12):
+        return None, "weights_out_of_range"
+    return w, ""
+
+
+class FallbackPolicy:
+    """The commands of the fault cases: stop (zero clipped to the bounds) and the deceleration ramp."""
+
+    def __init__(self, cfg: Config, p: SafetyParams):
+        r = cfg.robot
+        self.lo = np.array([r.v_min_mps, -r.omega_max_radps])
+        self.hi = np.array([r.v_max_mps, r.omega_max_radps])
+        self.decel = np.array([p.decel_v_mps2, p.decel_omega_radps2])
+
+    def clip(self, a: np.ndarray) -> np.ndarray:
+        return np.clip(a, self.lo, self.hi)
+
+    def stop(self) -> np.ndarray:
+        return self.clip(np.zeros(2))
+
+    def decelerate(self, last: np.ndarray, dt_s: float) -> np.ndarray:
+        """One step of the ramp from `last` toward stop, each component by at most decel·dt."""
+        target = self.stop()
+        step = self.decel * max(dt_s, 0.0)
+        return self.clip(last + np.clip(target - last, -step, step))
+
+
+# ----------------------------------------------------------------------------- optimisation
+
+@dataclass
+class Solve:
+    """What the guarded shield returns: always a finite action inside the bounds."""
+
+    action: np.ndarray
+    result: Any
+    """The ShieldResult (or PassthroughResult) whose action is used; None for a stop."""
+    status: str
+    """"optimal", "passthrough", "tuned" (fallback shield used) or "stop"."""
+    reasons: list[str]
+    solve_s: float
+    """Wall time of all solver calls of this tick."""
+
+
+class GuardedShield:
+    """The optimisation piece: the configured shield, and the chain tuned shield → stop when it fails.
+
+    `primary` is DynamicShield, TunedShield or None (passthrough); `tuned` is a TunedShield or None.
+    """
+
+    def __init__(self, cfg: Config, mode: str, primary, tuned, solver_fallback: str, policy: FallbackPolicy,
+                 clock=None):
+        import time  # noqa: PLC0415
+
+        self.cfg, self.mode, self.primary, self.tuned = cfg, mode, primary, tuned
+        self.solver_fallback = solver_fallback
+        self.policy = policy
+        self.budget_s = cfg.shield.time_budget_s
+        self.clock = clock or time.perf_counter
+
+    def reset(self) -> None:
+        """Forget the warm starts (new episode)."""
+        for s in {id(s): s for s in (self.primary, self.tuned) if s is not None}.values():
+            s.reset()
+
+    def _try(self, shield, is_tuned: bool, a_rl, obstacles, weights) -> tuple[Any, str, float]:
+        """One solver call → (result or None, failure reason or 'tuned_infeasible' or '', seconds)."""
+        t0 = self.clock()
+        try:
+            res = shield_step(shield, a_rl, obstacles, None if is_tuned else weights, self.cfg)
+        except Exception:  # noqa: BLE001 — any solver error is a solver failure, never a crash
+            return None, "solver_exception", self.clock() - t0
+        dt = self.clock() - t0
+        a = np.asarray(res.action, dtype=np.float64).reshape(-1)
+        if a.shape != (2,) or not np.all(np.isfinite(a)):
+            return None, "solver_nonfinite", dt
+        if dt > self.budget_s:
+            return None, "solver_over_budget", dt
+        if res.status == "fallback":
+            if is_tuned and res.reason.startswith("infeasible"):
+                return res, "tuned_infeasible", dt  # the defined minimum-violation plan
+            return None, "solver_failure" if is_tuned else "solver_not_converged", dt
+        return res, "", dt
+
+    def solve(self, a_rl: np.ndarray, obstacles: np.ndarray, weights: np.ndarray | None,
+              use_tuned: bool = False) -> Solve:
+        """a_RL (2,) clean; obstacles (M, 2) finite; weights (2+M,) valid or None (tuned/passthrough)."""
+        reasons: list[str] = []
+        total = 0.0
+        if self.mode == "passthrough":
+            shield, is_tuned = None, False
+        elif use_tuned or self.mode == "tuned":
+            shield, is_tuned = self.tuned if self.mode != "tuned" else self.primary, True
+        else:
+            shield, is_tuned = self.primary, False
+        res, why, dt = self._try(shield, is_tuned, a_rl, obstacles, weights)
+        total += dt
+        if why:
+            reasons.append(why)
+        used_fallback_shield = use_tuned
+        if res is None and not is_tuned and self.solver_fallback == "tuned" and self.tuned is not None:
+            res, why, dt = self._try(self.tuned, True, a_rl, obstacles, None)
+            total += dt
+            if why:
+                reasons.append(why)
+            used_fallback_shield = True
+        if res is None:
+            return Solve(self.policy.stop(), None, "stop", reasons, total)
+        action = self.policy.clip(np.asarray(res.action, dtype=np.float64).reshape(2))
+        if isinstance(res, PassthroughResult):
+            status = "passthrough"
+        else:
+            status = "tuned" if used_fallback_shield else "optimal"
+        return Solve(action, res, status, reasons, total)
+
+
+# ----------------------------------------------------------------------------- the layer
+
+@dataclass
+class Command:
+    """One /cmd_vel to publish, with everything the diagnostics and RViz topics need."""
+
+    action: np.ndarray
+    """(2,) (v, ω), finite, inside the bounds."""
+    decision: str
+    """optimal | passthrough | tuned | stop | decelerate."""
+    reasons: list[str]
+    level: int
+    source: str
+    """tick (a control tick) or watchdog."""
+    result: Any = None
+    obstacles: np.ndarray | None = None
+    solve_s: float = 0.0
+    scan_stamp_ns: int | None = None
+    scan_received: float | None = None
+    detail: str = ""
+
+
+class RollingStats:
+    """Median / p99 / max of the last `n` samples."""
+
+    def __init__(self, n: int = 1000):
+        self.x: deque = deque(maxlen=n)
+
+    def add(self, v: float) -> None:
+        self.x.append(float(v))
+
+    def summary(self, scale: float = 1.0) -> dict[str, float]:
+        if not self.x:
+            return {"median": math.nan, "p99": math.nan, "max": math.nan}
+        a = np.asarray(self.x) * scale
+        return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+class SafetyLayer:
+    """Combines sources, optimisation and fallback policy; the node calls it with arrays.
+
+    put_scan / put_odom / put_task / put_weights / event → a Command to publish or None;
+    watchdog(now) → a Command or None; diagnostics(now) → (level, message, values).
+    """
+
+    def __init__(self, cfg: Config, params: SafetyParams, primary=None, tuned=None, perf_clock=None):
+        self.cfg, self.p = cfg, validate_params(params)
+        self.mode = params.mode
+        self.policy = FallbackPolicy(cfg, params)
+        self.shield = GuardedShield(cfg, self.mode, primary, tuned, params.solver_fallback, self.policy, perf_clock)
+        if self.mode == "dynamic" and params.weights_fallback == "tuned" and tuned is None:
+            raise ValueError("weights_fallback='tuned' needs a tuned shield")
+        self.sources = {"scan": Source("scan", params.scan_timeout_s), "odom": Source("odom", params.odom_timeout_s),
+                        "task": Source("task", params.velocity_timeout_s),
+                        "weights": Source("weights", params.weights_timeout_s)}
+        per_tick = ["scan", "task"] + (["weights"] if self.mode == "dynamic" else [])
+        self.sync = TickSync(per_tick)
+        self.default_weights = np.asarray(cfg.shield.default_weights, dtype=np.float64)
+        self.period_s = 1.0 / params.watchdog_rate_hz
+        # state
+        self.engaged = False
+        self.fault_since: float | None = None
+        self.stopped_at: float | None = None   # when the ramp reached zero
+        self.last_action = self.policy.stop()
+        self.last_watchdog: float | None = None
+        self.terminal = TerminalFilter()
+        # what the diagnostics report
+        self.counts: dict[str, int] = {"ticks": 0, "commands": 0, "watchdog_commands": 0, "fallbacks": 0,
+                                       "unpaired": 0, "resets": 0, "watchdog_late": 0}
+        self.reason_counts = {r: 0 for r in REASONS}
+        self.solve_stats, self.latency_stats = RollingStats(), RollingStats()
+        self.overhead_stats, self.scan_to_cmd_stats = RollingStats(), RollingStats()
+        self.window_level = OK
+        self.window_notes: dict[str, str] = {}
+        self.last_decision = "none"
+        self.last_reasons: list[str] = []
+
+    # ----- inputs -------------------------------------------------------------------------------
+    def put_scan(self, now: float, scan: ScanInput) -> Command | None:
+        self.sources["scan"].put(now, scan.problem if scan.sectors is None else "")
+        if self.p.skip_terminal_observation and self.terminal.is_terminal(scan.stamp_ns):
+            return None
+        self.sync.put("scan", scan, now)
+        return self._maybe_tick(now)
+
+    def put_odom(self, now: float, problem: str = "") -> None:
+        self.sources["odom"].put(now, problem)
+
+    def put_task(self, now: float, vel: Any) -> Command | None:
+        self.engaged = True
+        self.sources["task"].put(now)
+        self.sync.put("task", vel, now)
+        return self._maybe_tick(now)
+
+    def put_weights(self, now: float, values: Any) -> Command | None:
+        self.sources["weights"].put(now)
+        if self.mode != "dynamic":
+            return None
+        self.sync.put("weights", values, now)
+        return self._maybe_tick(now)
+
+    def event(self, now: float, kind: str, sim_time_s: float | None = None) -> None:
+        """/episode/events: "reset" drops the shield's warm start; a terminal event marks its scan."""
+        if kind == "reset":
+            self.shield.reset()
+            self.counts["resets"] += 1
+        elif kind in TERMINAL_EVENTS and self.p.skip_terminal_observation:
+            self.terminal.event(kind, sim_time_s)
+            pending = self.sync.slots["scan"]
+            if pending.fresh and self.terminal.is_terminal(pending.value.stamp_ns):
+                pending.fresh = False  # the scan arrived before its event: take it back
+
+    def reset(self) -> None:
+        self.shield.reset()
+
+    # ----- the control tick ---------------------------------------------------------------------
+    def _unpair_leftovers(self) -> None:
+        """A task command or weights that arrived before the newest scan belong to an earlier tick."""
+        sl = self.sync.slots
+        if not sl["scan"].fresh:
+            return
+        for n in self.sync.per_tick[1:]:
+            if sl[n].fresh and sl[n].t < sl["scan"].t:
+                sl[n].fresh = False
+                self.counts["unpaired"] += 1
+
+    def _maybe_tick(self, now: float) -> Command | None:
+        self._unpair_leftovers()
+        if not self.sync.ready():
+            return None
+        return self._tick(now, self.sync.take(), with_weights=True)
+
+    def _tick(self, now: float, values: dict, with_weights: bool) -> Command:
+        self.counts["ticks"] += 1
+        scan: ScanInput = values["scan"]
+        received = self.sync.slots["scan"].t
+        faults = []
+        if scan.sectors is None:
+            faults.append(("scan_invalid", f"scan: {scan.problem}"))
+        odom = self.sources["odom"].fault(now)
+        if odom:
+            faults.append(odom)
+        if faults:
+            cmd = Command(self.policy.stop(), "stop", [f[0] for f in faults], ERROR, "tick",
+                          scan_stamp_ns=scan.stamp_ns, scan_received=received, detail="; ".join(f[1] for f in faults))
+            self._note_fault(now)
+            return self._emit(cmd)
+        reasons: list[str] = []
+        a_rl, why = check_task(values["task"], self.cfg)
+        if why:
+            reasons.append(why)
+        weights, use_tuned = None, False
+        if self.mode == "dynamic":
+            w_val = values.get("weights") if with_weights else None
+            weights, why = check_weights(w_val, self.cfg, self.sources["weights"].age(now), self.p.weights_timeout_s)
+            if why:
+                reasons.append(why)
+                if self.p.weights_fallback == "tuned":
+                    use_tuned = True
+                else:
+                    weights = self.default_weights
+        s = self.shield.solve(a_rl, scan.sectors, weights, use_tuned)
+        reasons += s.reasons
+        level = max([REASONS[r] for r in reasons], default=OK)
+        cmd = Command(s.action, s.status, reasons, level, "tick", s.result, scan.sectors, s.solve_s,
+                      scan.stamp_ns, received)
+        self.solve_stats.add(s.solve_s)
+        self.fault_since = self.stopped_at = None  # a healthy tick ends any fault episode
+        return self._emit(cmd)
+
+    # ----- the watchdog -------------------------------------------------------------------------
+    def watchdog(self, now: float) -> Command | None:
+        """Called at watchdog_rate_hz: the weights deadline of a pending tick, and the fault commands."""
+        late = self.last_watchdog is not None and now - self.last_watchdog > 3.0 * self.period_s
+        dt = self.period_s if self.last_watchdog is None else min(now - self.last_watchdog, 3.0 * self.period_s)
+        self.last_watchdog = now
+        if late:  # this process was starved: messages may be queued unseen, judge them next time
+            self.counts["watchdog_late"] += 1
+            return None
+        sl = self.sync.slots
+        if self.mode == "dynamic" and sl["scan"].fresh and sl["task"].fresh and not sl["weights"].fresh \
+                and now - max(sl["scan"].t, sl["task"].t) >= self.p.weights_wait_s:
+            return self._tick(now, self.sync.take(), with_weights=False)
+        faults = [f for f in (self.sources["scan"].fault(now), self.sources["odom"].fault(now)) if f]
+        task = self.sources["task"].fault(now)
+        if not faults and not task:
+            self.fault_since = self.stopped_at = None
+            return None
+        if not self.engaged:
+            return None
+        self._note_fault(now)
+        if faults:
+            if now - self.fault_since > self.p.stop_publish_duration_s:
+                return None
+            return self._emit(Command(self.policy.stop(), "stop", [f[0] for f in faults], ERROR, "watchdog",
+                                      detail="; ".join(f[1] for f in faults)))
+        # only the task command is missing: ramp down, then hold zero for the bounded time
+        stop = self.policy.stop()
+        if np.allclose(self.last_action, stop):
+            self.stopped_at = now if self.stopped_at is None else self.stopped_at
+            if now - self.stopped_at > self.p.stop_publish_duration_s:
+                return None
+            action = stop
+        else:
+            action = self.policy.decelerate(self.last_action, dt)
+        return self._emit(Command(action, "decelerate", ["task_timeout"], WARN, "watchdog",
+                                  detail=task[1]))
+
+    def _note_fault(self, now: float) -> None:
+        if self.fault_since is None:
+            self.fault_since = now
+
+    # ----- bookkeeping --------------------------------------------------------------------------
+    def _emit(self, cmd: Command) -> Command:
+        a = np.asarray(cmd.action, dtype=np.float64).reshape(-1)
+        if a.shape != (2,) or not np.all(np.isfinite(a)):  # cannot happen; never publish it anyway
+            a = self.policy.stop()
+        cmd.action = self.policy.clip(a)
+        self.engaged = True
+        self.last_action = cmd.action.copy()
+        self.counts["commands"] += 1
+        if cmd.source == "watchdog":
+            self.counts["watchdog_commands"] += 1
+        if cmd.reasons or cmd.decision in ("stop", "decelerate", "tuned"):
+            self.counts["fallbacks"] += 1
+        for r in cmd.reasons:
+            self.reason_counts[r] += 1
+            self.window_notes[r] = self._describe(r, cmd)
+        self.window_level = max(self.window_level, cmd.level)
+        self.last_decision, self.last_reasons = cmd.decision, list(cmd.reasons)
+        return cmd
+
+    def _describe(self, reason: str, cmd: Command) -> str:
+        """One human-readable line per reason: what was wrong → what was published."""
+        if reason.startswith("weights_"):
+            then = "tuned shield" if self.p.weights_fallback == "tuned" else "default weights"
+            return f"{reason.replace('_', ' ', 1)} → {then}"
+        if REASONS[reason] == ERROR or reason == "task_timeout":
+            text = next((d for d in cmd.detail.split("; ") if d.startswith(reason.split("_")[0])), reason)
+            return f"{text} → {'decelerate to zero' if reason == 'task_timeout' else 'stop'}"
+        return f"{reason.replace('_', ' ')} → {cmd.decision}"
+
+    def record_latency(self, cmd: Command, in_node_s: float, now: float) -> None:
+        """The node's measurement: callback entry → /cmd_vel published, and scan receipt → published."""
+        if cmd.source != "tick":
+            return
+        self.latency_stats.add(in_node_s)
+        self.overhead_stats.add(max(in_node_s - cmd.solve_s, 0.0))
+        if cmd.scan_received is not None:
+            self.scan_to_cmd_stats.add(now - cmd.scan_received)
+
+    def diagnostics(self, now: float) -> tuple[int, str, dict[str, Any]]:
+        """(level, message, key → value) of the last window; starts a new window."""
+        state = [f for f in (self.sources["scan"].fault(now), self.sources["odom"].fault(now)) if f]
+        level = max(self.window_level, ERROR if state else OK)
+        notes = dict(self.window_notes)
+        for code, text in state:
+            notes.setdefault(code, text)
+        msg = "; ".join(notes.values()) if notes else f"ok: {self.mode} shield"
+        solve, lat = self.solve_stats.summary(1e3), self.latency_stats.summary(1e3)
+        over, s2c = self.overhead_stats.summary(1e3), self.scan_to_cmd_stats.summary(1e3)
+        values: dict[str, Any] = {
+            "mode": self.mode, "weights_fallback": self.p.weights_fallback, "solver_fallback": self.p.solver_fallback,
+            "solve_ms_median": solve["median"], "solve_ms_p99": solve["p99"], "solve_ms_max": solve["max"],
+            "in_node_ms_median": lat["median"], "in_node_ms_p99": lat["p99"],
+            "overhead_ms_median": over["median"], "overhead_ms_p99": over["p99"],
+            "scan_to_cmd_ms_median": s2c["median"], "scan_to_cmd_ms_p99": s2c["p99"],
+            "fallbacks_total": self.counts["fallbacks"],
+            **{f"fallback_{r}": n for r, n in self.reason_counts.items()},
+            **{f"{k}_total": v for k, v in self.counts.items() if k != "fallbacks"},
+            "terminal_skipped_total": self.terminal.skipped,
+            **{f"age_{n}_s": s.age(now) for n, s in self.sources.items()},
+            **{f"source_{n}": (s.fault(now) or ("ok",))[0] for n, s in self.sources.items()
+               if n in ("scan", "odom", "task") or self.mode == "dynamic"},
+            "last_decision": self.last_decision, "last_reasons": ",".join(self.last_reasons) or "-",
+        }
+        self.window_level, self.window_notes = OK, {}
+        return level, msg, values

@@ -1,0 +1,356 @@
+"""core.safety: the shield node's decisions, without ROS, on a fake clock and fake shields."""
+import math
+
+import numpy as np
+import pytest
+
+from dynshield_ros.core import safety
+from dynshield_ros.core.config import default_config
+from dynshield_ros.core.shield import ShieldResult
+
+CFG = default_config("env1")
+M = CFG.lidar.n_sectors
+OBST = np.array([[-2.0, 0.0], [0.0, -2.0], [2.0, 0.0], [0.0, 2.0]])
+GOOD_W = np.array([1.0, 1.0, 0.3, 0.3, 0.3, 0.3])
+DT = CFG.robot.dt_s
+
+
+class FakeShield:
+    """Returns a_RL scaled by `gain` (or fails as told); records what it was called with."""
+
+    def __init__(self, gain=0.5, status="optimal", reason="", raises=False, action=None, delay_s=0.0, clock=None):
+        self.gain, self.status, self.reason, self.raises, self.action = gain, status, reason, raises, action
+        self.delay_s, self.clock = delay_s, clock
+        self.calls, self.resets = [], 0
+
+    def solve(self, a_rl, obstacles, weights=None):
+        self.calls.append((np.array(a_rl), None if weights is None else np.array(weights)))
+        if self.clock is not None:
+            self.clock.t += self.delay_s
+        if self.raises:
+            raise RuntimeError("solver blew up")
+        a = np.array(a_rl) * self.gain if self.action is None else np.array(self.action, dtype=float)
+        traj = np.zeros((11, 3))
+        return ShieldResult(a, traj, np.zeros((10, 2)), 0.0, self.status, self.reason, 3, self.delay_s)
+
+    def reset(self):
+        self.resets += 1
+
+
+class Clock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+def layer(mode="dynamic", primary=None, tuned=None, clock=None, **params):
+    primary = primary if primary is not None else (None if mode == "passthrough" else FakeShield())
+    tuned = tuned if tuned is not None else FakeShield(gain=0.25)
+    if mode == "tuned":
+        tuned = primary
+    return safety.SafetyLayer(CFG, safety.SafetyParams(mode=mode, **params), primary, tuned, perf_clock=clock)
+
+
+def scan(stamp_ns=0, sectors=OBST):
+    return safety.ScanInput(None if sectors is None else np.array(sectors), "" if sectors is not None else "bad",
+                            stamp_ns)
+
+
+def tick(lay, t, a=(0.4, 0.2), w=GOOD_W, stamp_ns=None, odom=True):
+    """One healthy tick at time t: odom, scan, task, weights. Returns the command(s) produced."""
+    if odom:
+        lay.put_odom(t)
+    out = [lay.put_scan(t, scan(int(t * 1e9) if stamp_ns is None else stamp_ns))]
+    out.append(lay.put_task(t + 0.002, np.array(a)))
+    if lay.mode == "dynamic" and w is not None:
+        out.append(lay.put_weights(t + 0.004, np.array(w)))
+    return [c for c in out if c is not None]
+
+
+# ----------------------------------------------------------------------------- parameters
+
+@pytest.mark.parametrize("kw, word", [({"mode": "fast"}, "mode"), ({"weights_fallback": "zero"}, "weights_fallback"),
+                                      ({"solver_fallback": "pray"}, "solver_fallback"),
+                                      ({"scan_timeout_s": 0.0}, "scan_timeout_s"),
+                                      ({"decel_v_mps2": math.nan}, "decel_v_mps2")])
+def test_invalid_parameters_are_refused_by_name(kw, word):
+    with pytest.raises(ValueError, match=word):
+        safety.validate_params(safety.SafetyParams(**kw))
+
+
+# ----------------------------------------------------------------------------- fallback policy pieces
+
+def test_task_command_non_finite_is_zero_and_out_of_bounds_is_clipped():
+    for bad in ([math.nan, 0.1], [0.1, math.inf], [-math.inf, 0.0], [1.0]):
+        a, why = safety.check_task(np.array(bad), CFG)
+        assert why == "task_nonfinite" and np.all(a == 0)
+    a, why = safety.check_task(np.array([3.0, -7.0]), CFG)
+    assert why == "" and a.tolist() == [CFG.robot.v_max_mps, -CFG.robot.omega_max_radps]
+
+
+@pytest.mark.parametrize("w, reason", [
+    (None, "weights_missing"), ([1, 1, 0.2], "weights_wrong_length"), ([1, 1, 0.2, 0.2, 0.2, 0.2, 0.2], "weights_wrong_length"),
+    ([1, math.nan, 0.2, 0.2, 0.2, 0.2], "weights_nonfinite"), ([1, 1, math.inf, 0.2, 0.2, 0.2], "weights_nonfinite"),
+    ([1, 1, -0.1, 0.2, 0.2, 0.2], "weights_negative"), ([1e6, 1, 0.2, 0.2, 0.2, 0.2], "weights_out_of_range"),
+    ([1, 1, 0.2, 5.0, 0.2, 0.2], "weights_out_of_range"), ([0.0, 1, 0.2, 0.2, 0.2, 0.2], "weights_out_of_range")])
+def test_bad_weights_are_named(w, reason):
+    assert safety.check_weights(w, CFG) == (None, reason)
+
+
+def test_weights_at_the_range_ends_in_float32_are_accepted_and_old_ones_are_stale():
+    s = CFG.shield
+    w = np.array([s.r0_min, s.r0_max, 0.0, s.w_max, 0.5, 0.5], dtype=np.float32).astype(np.float64)
+    got, why = safety.check_weights(w, CFG)
+    assert why == "" and np.array_equal(got, w)
+    assert safety.check_weights(w, CFG, age_s=0.6, timeout_s=0.5) == (None, "weights_stale")
+
+
+def test_deceleration_ramp_respects_the_limits():
+    pol = safety.FallbackPolicy(CFG, safety.SafetyParams(decel_v_mps2=1.0, decel_omega_radps2=2.0))
+    a, steps = np.array([0.5, -1.0]), 0
+    while not np.allclose(a, 0):
+        b = pol.decelerate(a, 0.05)
+        assert np.all(np.abs(b - a) <= np.array([1.0, 2.0]) * 0.05 + 1e-12)
+        assert np.all(np.abs(b) <= np.abs(a) + 1e-12)
+        a, steps = b, steps + 1
+    assert steps == 10  # 0.5 m/s at 1 m/s² in 0.05 s steps
+
+
+# ----------------------------------------------------------------------------- control ticks
+
+def test_one_command_per_scan_with_the_supervisor_weights():
+    sh = FakeShield()
+    lay = layer(primary=sh)
+    for k in range(5):
+        out = tick(lay, k * DT)
+        assert len(out) == 1 and out[0].decision == "optimal" and out[0].reasons == []
+        np.testing.assert_allclose(out[0].action, [0.2, 0.1])
+        np.testing.assert_allclose(sh.calls[-1][1], GOOD_W)
+        assert lay.watchdog(k * DT + 0.1) is None  # healthy: the watchdog is silent
+    lay.put_odom(1.0)
+    assert lay.put_scan(1.0, scan(10)) is None  # a scan alone does not tick
+    assert lay.put_weights(1.01, GOOD_W) is None
+    assert lay.counts["commands"] == 5
+    level, msg, values = lay.diagnostics(1.05)
+    assert level == safety.OK and msg.startswith("ok") and values["fallbacks_total"] == 0
+
+
+@pytest.mark.parametrize("w, reason", [([1, 1, 0.2], "weights_wrong_length"), ([1, math.nan, 0, 0, 0, 0], "weights_nonfinite"),
+                                       ([1, 1, -1, 0, 0, 0], "weights_negative")])
+def test_garbage_weights_fall_back_in_the_same_tick(w, reason):
+    sh, tu = FakeShield(), FakeShield(gain=0.25)
+    lay = layer(primary=sh, tuned=tu)
+    (cmd,) = tick(lay, 0.0, w=w)
+    assert cmd.reasons == [reason] and cmd.level == safety.WARN and cmd.decision == "optimal"
+    np.testing.assert_allclose(sh.calls[-1][1], CFG.shield.default_weights)
+    lay2 = layer(primary=FakeShield(), tuned=tu, weights_fallback="tuned")
+    (cmd,) = tick(lay2, 0.0, w=w)
+    assert cmd.decision == "tuned" and cmd.reasons == [reason]
+    np.testing.assert_allclose(cmd.action, [0.1, 0.05])
+    level, msg, values = lay.diagnostics(0.1)
+    assert level == safety.WARN and values[f"fallback_{reason}"] == 1 and values["fallbacks_total"] == 1
+    assert "default weights" in msg
+
+
+def test_weights_that_stop_arriving_fall_back_after_the_wait_within_one_period():
+    lay = layer(weights_wait_s=0.1, watchdog_rate_hz=20.0)
+    tick(lay, 0.0)
+    t = DT
+    lay.put_odom(t)
+    assert lay.put_scan(t, scan(1)) is None
+    assert lay.put_task(t + 0.002, np.array([0.4, 0.0])) is None  # waits for the weights
+    cmds = []
+    for k in range(1, 10):  # the watchdog at 20 Hz
+        c = lay.watchdog(t + 0.05 * k)
+        if c is not None:
+            cmds.append((0.05 * k, c))
+    assert len(cmds) == 1
+    after, cmd = cmds[0]
+    assert 0.1 <= after < DT and cmd.reasons == ["weights_missing"] and cmd.decision == "optimal"
+
+
+def test_task_command_nan_is_treated_as_zero():
+    sh = FakeShield()
+    lay = layer(primary=sh)
+    (cmd,) = tick(lay, 0.0, a=(math.nan, 0.3))
+    assert cmd.reasons == ["task_nonfinite"] and np.all(sh.calls[-1][0] == 0)
+
+
+# ----------------------------------------------------------------------------- optimisation failures
+
+def test_solver_failures_fall_back_to_tuned_then_stop():
+    # exception → tuned
+    lay = layer(primary=FakeShield(raises=True), tuned=FakeShield(gain=0.25))
+    (cmd,) = tick(lay, 0.0)
+    assert cmd.decision == "tuned" and cmd.reasons == ["solver_exception"]
+    np.testing.assert_allclose(cmd.action, [0.1, 0.05])
+    # not converged → tuned; tuned fails too → stop
+    lay = layer(primary=FakeShield(status="fallback", reason="not converged"), tuned=FakeShield(raises=True))
+    (cmd,) = tick(lay, 0.0)
+    assert cmd.decision == "stop" and cmd.reasons == ["solver_not_converged", "solver_exception"]
+    assert np.all(cmd.action == 0)
+    # solver_fallback=stop
+    lay = layer(primary=FakeShield(raises=True), solver_fallback="stop")
+    (cmd,) = tick(lay, 0.0)
+    assert cmd.decision == "stop" and cmd.reasons == ["solver_exception"]
+    # a non-finite action is never published
+    lay = layer(primary=FakeShield(action=[math.nan, 0.0]), solver_fallback="stop")
+    (cmd,) = tick(lay, 0.0)
+    assert cmd.reasons == ["solver_nonfinite"] and np.all(np.isfinite(cmd.action))
+
+
+def test_a_solve_over_the_time_budget_is_not_used():
+    clock = Clock()
+    budget = CFG.shield.time_budget_s
+    slow = FakeShield(delay_s=budget * 1.5, clock=clock)
+    lay = layer(primary=slow, tuned=FakeShield(gain=0.25, delay_s=budget / 10, clock=clock), clock=clock)
+    (cmd,) = tick(lay, 0.0)
+    assert cmd.decision == "tuned" and cmd.reasons == ["solver_over_budget"]
+    assert cmd.solve_s == pytest.approx(budget * 1.6)
+    lay = layer("tuned", primary=FakeShield(delay_s=budget * 1.5, clock=clock), clock=clock)
+    (cmd,) = tick(lay, 0.0)
+    assert cmd.decision == "stop" and cmd.reasons == ["solver_over_budget"]
+
+
+def test_tuned_infeasible_plan_is_published_with_its_reason():
+    tu = FakeShield(gain=0.5, status="fallback", reason="infeasible: clearance cannot be kept")
+    lay = layer("tuned", primary=tu)
+    (cmd,) = tick(lay, 0.0)
+    assert cmd.decision == "optimal" and cmd.reasons == ["tuned_infeasible"]
+    np.testing.assert_allclose(cmd.action, [0.2, 0.1])
+
+
+def test_passthrough_clips_and_ignores_weights():
+    lay = layer("passthrough")
+    (cmd,) = tick(lay, 0.0, a=(2.0, -5.0))
+    assert cmd.decision == "passthrough" and cmd.action.tolist() == [CFG.robot.v_max_mps, -CFG.robot.omega_max_radps]
+
+
+# ----------------------------------------------------------------------------- sources and the watchdog
+
+def test_malformed_scan_and_stale_odom_stop_at_the_tick_with_error():
+    lay = layer()
+    lay.put_odom(0.0)
+    assert lay.put_scan(0.0, scan(sectors=None)) is None
+    lay.put_task(0.001, np.array([0.4, 0.0]))
+    (cmd,) = [c for c in [lay.put_weights(0.002, GOOD_W)] if c]
+    assert cmd.decision == "stop" and cmd.reasons == ["scan_invalid"] and cmd.level == safety.ERROR
+    (cmd,) = tick(lay, 1.0, odom=False)  # last odom 1 s old
+    assert cmd.decision == "stop" and cmd.reasons == ["odom_stale"] and np.all(cmd.action == 0)
+    level, msg, values = lay.diagnostics(1.01)
+    assert level == safety.ERROR and "odom" in msg and values["source_odom"] == "odom_stale"
+
+
+def test_scan_that_stops_arriving_stops_the_robot_for_a_bounded_time():
+    lay = layer(scan_timeout_s=0.5, stop_publish_duration_s=1.0, watchdog_rate_hz=20.0)
+    t = 0.0
+    for k in range(3):
+        tick(lay, k * DT)
+        t = k * DT
+    last_scan = t
+    published = []
+    now = t
+    while now < t + 3.0:
+        now += 0.05
+        lay.put_odom(now)
+        c = lay.watchdog(now)
+        if c is not None:
+            published.append((now, c))
+    first = published[0][0]
+    assert last_scan + 0.5 < first <= last_scan + 0.5 + 0.05 + 1e-9  # within a watchdog period of the timeout
+    assert all(c.decision == "stop" and c.reasons == ["scan_stale"] and np.all(c.action == 0) for _, c in published)
+    assert published[-1][0] - first == pytest.approx(1.0, abs=0.051)  # then silent
+    level, msg, _ = lay.diagnostics(now)
+    assert level == safety.ERROR and "scan" in msg
+
+
+def test_task_timeout_decelerates_within_limits_then_stops_then_silence():
+    p = dict(velocity_timeout_s=0.5, decel_v_mps2=1.0, decel_omega_radps2=1.0, stop_publish_duration_s=0.5,
+             watchdog_rate_hz=20.0)
+    lay = layer("passthrough", **p)
+    for k in range(3):
+        tick(lay, k * DT, a=(0.5, 0.8))
+    t_last_task = 2 * DT + 0.002
+    out = []
+    now = 2 * DT
+    while now < 3.0:
+        now = round(now + 0.05, 6)
+        lay.put_odom(now)
+        lay.put_scan(now, scan(int(now * 1e9)))  # the sensors keep going
+        c = lay.watchdog(now)
+        if c is not None:
+            out.append((now, c.action.copy(), c.decision))
+    assert t_last_task + 0.5 < out[0][0] <= t_last_task + 0.5 + 0.05 + 1e-9
+    acts = np.array([a for _, a, _ in out])
+    prev = np.array([0.5, 0.8])
+    for a in acts:
+        assert np.all(np.abs(prev - a) <= 0.05 * 1.0 + 1e-9) and np.all(np.abs(a) <= np.abs(prev) + 1e-12)
+        prev = a
+    assert all(d == "decelerate" for _, _, d in out)
+    zero_at = next(t for t, a, _ in out if np.allclose(a, 0))
+    assert zero_at - out[0][0] == pytest.approx(0.75, abs=0.051)  # 0.8 rad/s at 1 rad/s²
+    assert out[-1][0] - zero_at == pytest.approx(0.5, abs=0.051)
+
+
+def test_nothing_is_published_before_the_loop_was_ever_active():
+    lay = layer()
+    for k in range(100):
+        assert lay.watchdog(k * 0.05) is None
+    level, msg, _ = lay.diagnostics(5.0)
+    assert level == safety.ERROR and "scan: no message" in msg
+
+
+def test_a_starved_watchdog_does_not_judge_at_once():
+    lay = layer()
+    tick(lay, 0.0)
+    assert lay.watchdog(0.05) is None
+    assert lay.watchdog(0.9) is None and lay.counts["watchdog_late"] == 1  # 0.85 s late
+    cmd = lay.watchdog(0.95)
+    assert cmd is not None and set(cmd.reasons) == {"scan_stale", "odom_stale"}
+
+
+# ----------------------------------------------------------------------------- episode boundaries, pairing
+
+def test_terminal_observation_is_skipped_and_reset_drops_the_warm_start():
+    sh = FakeShield()
+    lay = layer("tuned", primary=sh)
+    tick(lay, 0.0, stamp_ns=100)
+    lay.event(0.1, "collision", 2e-7)
+    lay.put_odom(0.1)
+    assert lay.put_scan(0.1, scan(200, sectors=OBST * 0.1)) is None  # terminal: dropped
+    lay.event(0.1, "reset", 2e-7)
+    assert sh.resets == 1
+    assert lay.put_scan(0.1, scan(200)) is None  # reset observation, same stamp
+    cmd = lay.put_task(0.11, np.array([0.4, 0.0]))
+    assert cmd is not None and np.array_equal(cmd.obstacles, OBST)
+    # the event may be processed after its scan: the pending scan is taken back
+    lay.put_scan(0.3, scan(400, sectors=OBST * 0.1))
+    lay.event(0.3, "stuck", 4e-7)
+    lay.put_scan(0.3, scan(400))
+    cmd = lay.put_task(0.31, np.array([0.4, 0.0]))
+    assert np.array_equal(cmd.obstacles, OBST)
+    assert lay.diagnostics(0.4)[2]["terminal_skipped_total"] == 2
+
+
+def test_a_task_command_older_than_the_scan_is_not_paired_with_it():
+    lay = layer("passthrough")
+    lay.put_odom(0.0)
+    assert lay.put_task(0.0, np.array([0.3, 0.0])) is None
+    assert lay.put_scan(0.01, scan(1)) is None  # the leftover command is older than this scan
+    assert lay.counts["unpaired"] == 1
+    assert lay.put_task(0.02, np.array([0.1, 0.0])).action[0] == pytest.approx(0.1)
+
+
+# ----------------------------------------------------------------------------- with the real shields
+
+def test_real_shields_behind_the_layer_solve_and_stay_in_bounds():
+    from dynshield_ros.core.shield import DynamicShield, TunedShield
+
+    lay = safety.SafetyLayer(CFG, safety.SafetyParams(), DynamicShield(CFG), TunedShield(CFG))
+    (cmd,) = tick(lay, 0.0, a=(0.5, 0.0), w=[1, 1, 0, 0, 0, 0])
+    assert cmd.decision == "optimal" and cmd.reasons == [] and cmd.result.status == "optimal"
+    np.testing.assert_allclose(cmd.action, [0.5, 0.0], atol=1e-3)  # no obstacle weight: a_RL
+    _, _, values = lay.diagnostics(0.1)
+    assert values["solve_ms_median"] > 0 and math.isfinite(values["solve_ms_p99"])

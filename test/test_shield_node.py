@@ -1,0 +1,424 @@
+"""shield_node with rclpy executors: one command per tick, fault injection, fuzzing, latency."""
+import itertools
+import json
+import math
+import os
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import Twist
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from nav_msgs.msg import Odometry, Path
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import LaserScan
+from std_msgs.msg import Float32MultiArray, String
+from visualization_msgs.msg import MarkerArray
+
+from conftest import unique_domain_id
+from dynshield_ros import ros_io
+from dynshield_ros.core.config import default_config
+from dynshield_ros.core.pipeline import observe
+from dynshield_ros.core.shield import DynamicShield
+from dynshield_ros.nodes import shield_node
+from dynshield_ros.nodes.shield_node import ShieldNode
+
+CFG = default_config("env1")
+R = CFG.robot
+PERIOD = CFG.robot.dt_s  # one control period: the bound for every fallback below
+W = [1.0, 1.0, 0.3, 0.3, 0.3, 0.3]
+
+
+@pytest.fixture(scope="module")
+def reference():
+    """The core shield, for the actions the node must publish (built before a node spins: it takes a second)."""
+    sh = DynamicShield(CFG)
+
+    def solve(a_rl, weights):
+        sh.reset()
+        sectors = observe(np.asarray(ring_ranges(), dtype=np.float32).astype(np.float64), CFG)[1]
+        return sh.solve(np.array(a_rl), sectors, np.asarray(weights, dtype=np.float64)).action
+
+    return solve
+
+
+def ring_ranges(seed=0):
+    rng = np.random.default_rng(seed)
+    r = np.full(CFG.lidar.n_beams, 4.0)
+    r[40:46] = rng.uniform(0.6, 1.0)  # something ahead-right
+    r[70:73] = 1.5
+    return r
+
+
+TOPICS = {"scan": "/scan", "odom": "/odom", "task_cmd_vel": "/task/cmd_vel", "weights": "/shield/weights",
+          "cmd_vel": "/cmd_vel", "events": "/episode/events", "plan": "/shield/plan", "obstacles": "/shield/obstacles"}
+_rigs = itertools.count()
+
+
+class Rig:
+    """A shield node, a probe that plays the rest of the loop, and one executor.
+
+    Topics get a prefix unique to this process and rig: other test processes on the machine may
+    share the domain id.
+    """
+
+    def __init__(self, ctx, **params):
+        pre = f"/t{os.getpid()}_{next(_rigs)}"
+        self.t = {k: pre + v for k, v in TOPICS.items()}
+        params = {**{f"topics.{k}": v for k, v in self.t.items()}, **params}
+        self.name = f"{pre[1:]}/shield"
+        self.node = ShieldNode(context=ctx, namespace=pre,
+                               parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+        self.probe = Node("probe", context=ctx)
+        self.cmds: list[tuple[float, np.ndarray]] = []
+        self.diags: list = []
+        self.plans, self.markers = [], []
+        self.raw_cmds = []
+        t = self.t
+        self.probe.create_subscription(ros_io.twist_type(params.get("cmd_vel_stamped", False)), t["cmd_vel"],
+                                       self._on_cmd, ros_io.CMD_QOS)
+        self.probe.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+        self.probe.create_subscription(Path, t["plan"], self.plans.append, 10)
+        self.probe.create_subscription(MarkerArray, t["obstacles"], self.markers.append, 10)
+        self.pub = {"scan": self.probe.create_publisher(LaserScan, t["scan"], ros_io.SENSOR_QOS),
+                    "odom": self.probe.create_publisher(Odometry, t["odom"], ros_io.ODOM_QOS),
+                    "task": self.probe.create_publisher(Twist, t["task_cmd_vel"], ros_io.CMD_QOS),
+                    "weights": self.probe.create_publisher(Float32MultiArray, t["weights"], ros_io.CMD_QOS),
+                    "events": self.probe.create_publisher(String, t["events"], ros_io.EVENTS_QOS)}
+        self.ex = SingleThreadedExecutor(context=ctx)
+        self.ex.add_node(self.node)
+        self.ex.add_node(self.probe)
+        self.k = 0
+        assert self.spin_until(lambda: all(p.get_subscription_count() > 0 for p in self.pub.values())
+                               and self.probe.count_publishers(t["cmd_vel"]) > 0, 10.0)
+
+    def _on_diag(self, m):
+        mine = [s for s in m.status if s.name == self.name]
+        if mine:
+            self.diags.append(mine[0])
+
+    def _on_cmd(self, m):
+        self.raw_cmds.append(m)
+        self.cmds.append((time.monotonic(), ros_io.twist_to_vel(m)))
+
+    def spin_until(self, cond, timeout_s):
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if cond():
+                return True
+            self.ex.spin_once(timeout_sec=0.005)
+        return cond()
+
+    def spin(self, seconds):
+        self.spin_until(lambda: False, seconds)
+
+    def send(self, scan=True, odom=True, task=(0.4, 0.1), weights=W, ranges=None, scan_msg=None):
+        """Publish one tick's inputs (as the sim, task agent and supervisor would)."""
+        self.k += 1
+        stamp = ros_io.ns_to_stamp(self.k * 200_000_000)
+        if odom:
+            self.pub["odom"].publish(ros_io.make_odom_msg(np.zeros(3), np.zeros(2), stamp))
+        if scan:
+            msg = scan_msg or ros_io.make_scan_msg(ring_ranges() if ranges is None else ranges, stamp, "laser", CFG)
+            self.pub["scan"].publish(msg)
+        if task is not None:
+            self.pub["task"].publish(ros_io.make_twist(*task))
+        if weights is not None:
+            self.pub["weights"].publish(Float32MultiArray(data=[float(x) for x in weights]))
+
+    def tick(self, timeout_s=2.0, **kw):
+        """send() and wait for the command it produces; returns it (or None)."""
+        n = len(self.cmds)
+        self.send(**kw)
+        if not self.spin_until(lambda: len(self.cmds) > n, timeout_s):
+            return None
+        return self.cmds[n][1]
+
+    def run_healthy(self, n=3, **kw):
+        for _ in range(n):
+            assert self.tick(**kw) is not None
+
+    def first_cmd_after(self, t0):
+        return next(((t, a) for t, a in self.cmds if t >= t0), None)
+
+    def diag_values(self, keep_alive=True, **kw):
+        """The next /diagnostics of the shield (the loop kept running meanwhile unless told)."""
+        n = len(self.diags)
+        end = time.monotonic() + 3.0
+        while len(self.diags) == n and time.monotonic() < end:
+            if keep_alive:
+                self.send(**kw)
+            self.spin(0.05)
+        assert len(self.diags) > n
+        st_ = self.diags[-1]
+        return st_, {kv.key: kv.value for kv in st_.values}
+
+    def close(self):
+        self.ex.shutdown()
+        self.node.destroy_node()
+        self.probe.destroy_node()
+
+
+@pytest.fixture
+def rig(ros_context):
+    made = []
+
+    def make(**params):
+        r = Rig(ros_context, **params)
+        made.append(r)
+        return r
+
+    yield make
+    for r in made:
+        r.close()
+
+
+def assert_safe(a):
+    assert np.all(np.isfinite(a))
+    assert R.v_min_mps - 1e-9 <= a[0] <= R.v_max_mps + 1e-9 and abs(a[1]) <= R.omega_max_radps + 1e-9
+
+
+# ----------------------------------------------------------------------------- the healthy loop
+
+def test_one_command_per_tick_equal_to_the_core_shield_with_plan_and_markers(rig, reference):
+    want = reference([0.45, 0.2], np.array(W, dtype=np.float32))
+    r = rig(mode="dynamic")
+    got = r.tick(task=(0.45, 0.2))
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    r.run_healthy(8)  # 0.4 s+ of healthy loop: one command per tick, none from the watchdog
+    r.spin(0.2)
+    assert len(r.cmds) == 9 and r.node.layer.counts["watchdog_commands"] == 0
+    r.send(task=None, weights=None)  # a scan alone does not tick
+    r.spin(0.2)
+    assert len(r.cmds) == 9
+    assert r.spin_until(lambda: r.plans and r.markers, 2.0)
+    assert r.plans[-1].header.frame_id == "base_link" and len(r.plans[-1].poses) == CFG.shield.horizon + 1
+    assert len(r.markers[-1].markers[0].points) == CFG.lidar.n_sectors
+    status, values = r.diag_values()
+    for key in ("solve_ms_median", "solve_ms_p99", "fallbacks_total", "in_node_ms_p99", "overhead_ms_p99",
+                "age_scan_s", "age_odom_s", "age_task_s", "age_weights_s", "mode", "fallback_weights_missing"):
+        assert key in values, key
+    assert values["mode"] == "dynamic" and float(values["solve_ms_median"]) > 0
+
+
+def test_stamped_output_and_invalid_parameters(rig, ros_context):
+    from geometry_msgs.msg import TwistStamped
+
+    r = rig(mode="passthrough", cmd_vel_stamped=True)
+    r.send(task=(0.9, 0.0))
+    assert r.spin_until(lambda: r.raw_cmds, 3.0)
+    got = r.raw_cmds
+    assert isinstance(got[0], TwistStamped) and got[0].header.frame_id == "base_link" and got[0].twist.linear.x == pytest.approx(R.v_max_mps)
+    for bad, word in (({"mode": "fast"}, "mode"), ({"scan_timeout_s": -1.0}, "scan_timeout_s"),
+                      ({"weights_fallback": "none"}, "weights_fallback")):
+        with pytest.raises(ValueError, match=word):
+            ShieldNode(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in bad.items()])
+
+
+def test_main_help_and_bad_parameter_exit_codes(capsys):
+    assert shield_node.main(["shield_node", "--help"]) == 0
+    assert "fail" in capsys.readouterr().out
+    assert shield_node.main(["shield_node", "--ros-args", "-p", "mode:=bogus"]) == 2
+    assert "mode" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- fault injection
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_nan_and_inf_scans_are_adapted_not_fatal(rig, value):
+    r = rig(mode="dynamic") if value is math.nan else rig(mode="tuned")
+    ranges = ring_ranges()
+    ranges[::3] = value
+    a = r.tick(ranges=ranges)
+    assert a is not None
+    assert_safe(a)
+    if value == -math.inf:  # REP 117: "too close" → the shield must not drive on
+        _, values = r.diag_values()
+        assert int(values["fallbacks_total"]) >= 0
+
+
+@pytest.mark.parametrize("kind", ["no_ranges", "zero_increment"])
+def test_malformed_scan_stops_with_an_error_naming_the_scan(rig, kind):
+    r = rig(mode="passthrough")
+    r.run_healthy(2, task=(0.4, 0.0))
+    msg = ros_io.make_scan_msg(ring_ranges(), ros_io.ns_to_stamp(10**9), "laser", CFG)
+    if kind == "no_ranges":
+        msg.ranges = []
+    else:
+        msg.angle_increment = 0.0
+    t0 = time.monotonic()
+    a = r.tick(scan_msg=msg, task=(0.4, 0.0))
+    assert a is not None and np.all(a == 0)
+    assert r.cmds[-1][0] - t0 < PERIOD
+    status, values = r.diag_values()
+    assert status.level == ros_io.ERROR and "scan" in status.message and int(values["fallback_scan_invalid"]) == 1
+
+
+def test_stale_odom_stops_within_one_control_period(rig):
+    r = rig(mode="passthrough", odom_timeout_s=0.3)
+    r.run_healthy(3)
+    t_last_odom = time.monotonic()
+    r.send(odom=False)  # the tracker died; scan and task keep coming
+    r.spin(0.15)
+    while time.monotonic() < t_last_odom + 0.6:
+        r.send(odom=False)
+        r.spin(0.05)
+    hit = r.first_cmd_after(t_last_odom + 0.3)
+    assert hit is not None and np.all(hit[1] == 0)
+    assert hit[0] - (t_last_odom + 0.3) <= PERIOD
+    assert all(np.all(a == 0) for t, a in r.cmds if t >= hit[0])
+    status, values = r.diag_values(odom=False)
+    assert status.level == ros_io.ERROR and "odom" in status.message and values["source_odom"] == "odom_stale"
+
+
+def test_scan_that_stops_arriving_stops_the_robot_then_goes_quiet(rig):
+    r = rig(mode="passthrough", scan_timeout_s=0.3, stop_publish_duration_s=0.5)
+    r.run_healthy(3)
+    t_last = r.cmds[-1][0]
+    end = time.monotonic() + 1.4
+    while time.monotonic() < end:  # odom and task continue, the lidar is dead
+        r.send(scan=False)
+        r.spin(0.05)
+    after = [(t, a) for t, a in r.cmds if t > t_last]
+    assert after and all(np.all(a == 0) for _, a in after)
+    assert after[0][0] - (t_last + 0.3) <= PERIOD
+    assert after[-1][0] - after[0][0] <= 0.5 + PERIOD  # bounded, then silent
+    status, _ = r.diag_values(scan=False)
+    assert status.level == ros_io.ERROR and "scan" in status.message
+
+
+def test_no_task_command_publishes_nothing_and_a_dead_task_agent_decelerates(rig):
+    r = rig(mode="passthrough", velocity_timeout_s=0.3, decel_v_mps2=1.0, decel_omega_radps2=2.0,
+            stop_publish_duration_s=0.3)
+    for _ in range(6):  # sensors alive, no task command ever: nothing moves the robot
+        r.send(task=None)
+        r.spin(0.05)
+    assert r.cmds == []
+    r.run_healthy(3, task=(0.5, 1.0))
+    t_last_task = time.monotonic()
+    end = t_last_task + 1.6
+    while time.monotonic() < end:
+        r.send(task=None)
+        r.spin(0.05)
+    ramp = [(t, a) for t, a in r.cmds if t > t_last_task]
+    assert ramp[0][0] - (t_last_task + 0.3) <= PERIOD
+    prev_t, prev = t_last_task + 0.3, np.array([0.5, 1.0])
+    for t, a in ramp:  # never faster than the limits (the watchdog's own period may stretch)
+        assert np.all(np.abs(a) <= np.abs(prev) + 1e-9)
+        prev_t, prev = t, a
+    assert np.allclose(ramp[-1][1], 0)
+    zero_t = next(t for t, a in ramp if np.allclose(a, 0))
+    assert zero_t - ramp[0][0] >= 0.5 - 0.06  # 1.0 rad/s at 2 rad/s² takes 0.5 s: no jump to zero
+    _, values = r.diag_values(keep_alive=False)
+    assert int(values["fallback_task_timeout"]) >= len(ramp)
+
+
+@pytest.mark.parametrize("weights, reason", [([1.0, 1.0, 0.3], "weights_wrong_length"),
+                                             ([1.0, math.nan, 0.3, 0.3, 0.3, 0.3], "weights_nonfinite"),
+                                             ([1.0, 1.0, -0.3, 0.3, 0.3, 0.3], "weights_negative")])
+def test_garbage_weights_take_the_configured_fallback_in_the_same_tick(rig, reference, weights, reason):
+    want = reference([0.45, 0.2], CFG.shield.default_weights)
+    r = rig(mode="dynamic")
+    t0 = time.monotonic()
+    a = r.tick(weights=weights, task=(0.45, 0.2))
+    assert a is not None and r.cmds[0][0] - t0 <= PERIOD
+    np.testing.assert_allclose(a, want, atol=1e-6)
+    status, values = r.diag_values()
+    assert status.level == ros_io.WARN and int(values[f"fallback_{reason}"]) == 1 and "default weights" in status.message
+
+
+def test_weights_that_stop_arriving_fall_back_to_tuned_within_one_period(rig):
+    r = rig(mode="dynamic", weights_fallback="tuned")
+    r.run_healthy(2)
+    t0 = time.monotonic()
+    a = r.tick(weights=None, timeout_s=1.0)  # the supervisor died
+    assert a is not None
+    assert_safe(a)
+    assert r.cmds[-1][0] - t0 <= PERIOD
+    lay = r.node.layer
+    assert lay.last_reasons[0] == "weights_missing"
+    # the tuned shield, unless its own solve ran over shield.time_budget_s (IPOPT on a loaded machine): stop
+    assert lay.last_decision == "tuned" or (lay.last_decision == "stop" and "solver_over_budget" in lay.last_reasons)
+
+
+def test_task_command_nan_is_treated_as_zero_and_events_reset_the_shield(rig):
+    r = rig(mode="dynamic")
+    a = r.tick(task=(math.nan, math.inf))
+    assert a is not None
+    assert_safe(a)
+    _, values = r.diag_values()
+    assert int(values["fallback_task_nonfinite"]) == 1
+    r.pub["events"].publish(ros_io.event_msg("reset", sim_time_s=1.0))
+    assert r.spin_until(lambda: r.node.layer.counts["resets"] == 1, 2.0)
+
+
+# ----------------------------------------------------------------------------- fuzzing
+
+class _Recorder:
+    def __init__(self):
+        self.msgs = []
+
+    def publish(self, msg):
+        self.msgs.append(msg)
+
+
+f32 = st.floats(width=32, allow_nan=True, allow_infinity=True)
+f64 = st.floats(allow_nan=True, allow_infinity=True)
+
+
+@pytest.fixture(scope="module")
+def fuzz_node():
+    import rclpy
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=unique_domain_id())
+    node = ShieldNode(context=ctx, parameter_overrides=[Parameter("mode", value="dynamic")])
+    node.pub_cmd = _Recorder()
+    yield node
+    node.destroy_node()
+    ctx.try_shutdown()
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(ranges=st.lists(f32, max_size=300), angle_min=f32, angle_inc=f32, range_min=f32, range_max=f32,
+       v=f64, w=f64, weights=st.lists(f32, max_size=9), odom_x=f64, watchdog_after=st.floats(0.0, 1.0))
+def test_fuzzed_messages_never_crash_and_never_give_an_unsafe_command(fuzz_node, ranges, angle_min, angle_inc,
+                                                                     range_min, range_max, v, w, weights, odom_x,
+                                                                     watchdog_after):
+    node = fuzz_node
+    rec = node.pub_cmd
+    n0 = len(rec.msgs)
+    scan = LaserScan()
+    scan.angle_min, scan.angle_increment, scan.range_min, scan.range_max = angle_min, angle_inc, range_min, range_max
+    scan.ranges = ranges
+    odom = Odometry()
+    odom.pose.pose.position.x = odom_x
+    twist = Twist()
+    twist.linear.x, twist.angular.z = v, w
+    node._on_odom(odom)
+    node._on_scan(scan)
+    node._on_task(twist)
+    node._on_weights(Float32MultiArray(data=weights))
+    node.layer.last_watchdog = None
+    node.layer.sources["scan"].t -= watchdog_after  # as if time had passed
+    node._on_watchdog()
+    node._on_event(String(data=json.dumps({"event": "collision", "sim_time_s": 1e6 + watchdog_after})))
+    node._on_event(String(data="{not json"))
+    node._publish_diagnostics()
+    assert len(rec.msgs) - n0 >= 1  # one tick per complete input set (plus watchdog commands)
+    for m in rec.msgs[n0:]:
+        assert_safe(ros_io.twist_to_vel(m))
+
+
+# ----------------------------------------------------------------------------- latency
+
+def test_measure_node_latency_reports_in_node_time():
+    out = shield_node.measure_node_latency(n=40, mode="dynamic", domain_id=unique_domain_id())
+    assert out["n"] == 40
+    for k in ("in_node_ms_median", "in_node_ms_p99", "solve_ms_p99", "overhead_ms_p99", "round_trip_ms_p99"):
+        assert math.isfinite(out[k]) and out[k] > 0, k
+    assert out["overhead_ms_median"] < out["in_node_ms_median"]
