@@ -267,8 +267,8 @@ def test_scan_that_stops_arriving_stops_the_robot_for_a_bounded_time():
 
 
 def test_task_timeout_decelerates_within_limits_then_stops_then_silence():
-    p = dict(velocity_timeout_s=0.5, decel_v_mps2=1.0, decel_omega_radps2=1.0, stop_publish_duration_s=0.5,
-             watchdog_rate_hz=20.0)
+    p = {"velocity_timeout_s": 0.5, "decel_v_mps2": 1.0, "decel_omega_radps2": 1.0, "stop_publish_duration_s": 0.5,
+         "watchdog_rate_hz": 20.0}
     lay = layer("passthrough", **p)
     for k in range(3):
         tick(lay, k * DT, a=(0.5, 0.8))

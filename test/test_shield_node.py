@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import unique_domain_id
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Twist
 from hypothesis import HealthCheck, given, settings
@@ -19,7 +20,6 @@ from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Float32MultiArray, String
 from visualization_msgs.msg import MarkerArray
 
-from conftest import unique_domain_id
 from dynshield_ros import ros_io
 from dynshield_ros.core.config import default_config
 from dynshield_ros.core.pipeline import observe
@@ -198,7 +198,7 @@ def test_one_command_per_tick_equal_to_the_core_shield_with_plan_and_markers(rig
     assert r.spin_until(lambda: r.plans and r.markers, 2.0)
     assert r.plans[-1].header.frame_id == "base_link" and len(r.plans[-1].poses) == CFG.shield.horizon + 1
     assert len(r.markers[-1].markers[0].points) == CFG.lidar.n_sectors
-    status, values = r.diag_values()
+    _, values = r.diag_values()
     for key in ("solve_ms_median", "solve_ms_p99", "fallbacks_total", "in_node_ms_p99", "overhead_ms_p99",
                 "age_scan_s", "age_odom_s", "age_task_s", "age_weights_s", "mode", "fallback_weights_missing"):
         assert key in values, key
@@ -230,15 +230,12 @@ def test_main_help_and_bad_parameter_exit_codes(capsys):
 
 @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
 def test_nan_and_inf_scans_are_adapted_not_fatal(rig, value):
-    r = rig(mode="dynamic") if value is math.nan else rig(mode="tuned")
+    r = rig(mode="dynamic") if math.isnan(value) else rig(mode="tuned")
     ranges = ring_ranges()
     ranges[::3] = value
     a = r.tick(ranges=ranges)
     assert a is not None
     assert_safe(a)
-    if value == -math.inf:  # REP 117: "too close" → the shield must not drive on
-        _, values = r.diag_values()
-        assert int(values["fallbacks_total"]) >= 0
 
 
 @pytest.mark.parametrize("kind", ["no_ranges", "zero_increment"])
@@ -306,10 +303,10 @@ def test_no_task_command_publishes_nothing_and_a_dead_task_agent_decelerates(rig
         r.spin(0.05)
     ramp = [(t, a) for t, a in r.cmds if t > t_last_task]
     assert ramp[0][0] - (t_last_task + 0.3) <= PERIOD
-    prev_t, prev = t_last_task + 0.3, np.array([0.5, 1.0])
-    for t, a in ramp:  # never faster than the limits (the watchdog's own period may stretch)
+    prev = np.array([0.5, 1.0])
+    for _, a in ramp:  # monotone toward zero (the watchdog's own period may stretch under load)
         assert np.all(np.abs(a) <= np.abs(prev) + 1e-9)
-        prev_t, prev = t, a
+        prev = a
     assert np.allclose(ramp[-1][1], 0)
     zero_t = next(t for t, a in ramp if np.allclose(a, 0))
     assert zero_t - ramp[0][0] >= 0.5 - 0.06  # 1.0 rad/s at 2 rad/s² takes 0.5 s: no jump to zero

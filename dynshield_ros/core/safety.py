@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -177,7 +177,7 @@ class TerminalFilter:
 
     def event(self, kind: str, sim_time_s: float | None) -> None:
         if kind in TERMINAL_EVENTS and sim_time_s is not None and math.isfinite(sim_time_s):
-            self.stamp_ns = int(round(sim_time_s * 1e9))
+            self.stamp_ns = round(sim_time_s * 1e9)
 
     def is_terminal(self, stamp_ns: int | None) -> bool:
         """True (once) for the terminal scan's stamp; the next scan with it is the reset observation."""
@@ -275,7 +275,7 @@ class GuardedShield:
 
     def __init__(self, cfg: Config, mode: str, primary, tuned, solver_fallback: str, policy: FallbackPolicy,
                  clock=None):
-        import time  # noqa: PLC0415
+        import time
 
         self.cfg, self.mode, self.primary, self.tuned = cfg, mode, primary, tuned
         self.solver_fallback = solver_fallback

@@ -45,12 +45,12 @@ class ShieldNode(Node):
         self.cfg = ros_io.declare_config(self, ("robot", "lidar", "shield"))
         self.params = self._declare_safety_params()
         d = ros_io.describe
-        p = lambda n, v, text, *r: self._declare(n, v, d(n, text, *r))  # noqa: E731
+        p = lambda n, v, text, *r: self._declare(n, v, d(n, text, *r))
         self.stamped = bool(p("cmd_vel_stamped", False, "publish /cmd_vel as TwistStamped"))
         self.yaw_offset = float(p("lidar_yaw_offset_rad", 0.0, "lidar mounting yaw in base_link", -3.1416, 3.1416))
         self.base_frame = p("frames.base", "base_link", "frame of /cmd_vel, /shield/plan and /shield/obstacles")
         self.publish_viz = bool(p("publish_plan", True, "publish /shield/plan and /shield/obstacles"))
-        topic = lambda name, default: p(f"topics.{name}", default, f"topic of {default}")  # noqa: E731
+        topic = lambda name, default: p(f"topics.{name}", default, f"topic of {default}")
 
         mode = self.params.mode
         primary = make_shield(mode, self.cfg)
@@ -193,12 +193,12 @@ def measure_node_latency(n: int = 500, mode: str = "dynamic", seed: int = 0, dom
     the scan → /cmd_vel received by the driver (includes DDS delivery both ways).
     Runs in its own rclpy Context on `domain_id` (default: one derived from the pid).
     """
-    import os  # noqa: PLC0415
+    import os
 
-    import rclpy  # noqa: PLC0415
-    from geometry_msgs.msg import Twist  # noqa: PLC0415
-    from rclpy.executors import SingleThreadedExecutor  # noqa: PLC0415
-    from rclpy.parameter import Parameter  # noqa: PLC0415
+    import rclpy
+    from geometry_msgs.msg import Twist
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
 
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     ctx = rclpy.Context()
@@ -256,7 +256,7 @@ def measure_node_latency(n: int = 500, mode: str = "dynamic", seed: int = 0, dom
                 w = np.concatenate([np.exp(rng.uniform(np.log(s.r0_min), np.log(s.r0_max), 2)),
                                     rng.uniform(0, s.w_max, cfg.lidar.n_sectors)])
                 pubs["weights"].publish(Float32MultiArray(data=[float(x) for x in w]))
-            if not spin_until(lambda: len(got) > k, max(deadline - time.monotonic(), 0.0)):
+            if not spin_until(lambda k=k: len(got) > k, max(deadline - time.monotonic(), 0.0)):
                 break
             round_trip.append(got[k] - t_send)
         out = {"mode": mode, "n": len(round_trip), "fallbacks": lay.counts["fallbacks"]}
