@@ -44,6 +44,7 @@ class RosbotSimNode(Node):
             "cmd_timeout_s", 0.5, d("cmd_timeout_s", "realtime: a command older than this is treated as zero", 0.01, 10.0)).value)
         self.stamped = bool(self.declare_parameter("cmd_vel_stamped", False, d("cmd_vel_stamped", "subscribe TwistStamped instead of Twist")).value)
         self.goal_every_tick = bool(self.declare_parameter("goal_every_tick", False, d("goal_every_tick", "publish /goal_pose every step, not only when it changes (lockstep graphs)")).value)
+        self.min_scan_subscribers = int(self.declare_parameter("min_scan_subscribers", 0, d("min_scan_subscribers", "publish the first observation only once /scan has this many subscribers and /cmd_vel a publisher", 0, 100)).value)
         self.max_episodes = int(self.declare_parameter("max_episodes", 0, d("max_episodes", "stop stepping after this many episodes; 0 = never", 0, 10**9)).value)
         topic = lambda name, default: self.declare_parameter(f"topics.{name}", default, d(f"topics.{name}", f"topic for {name}")).value  # noqa: E731
         frame = lambda name, default: self.declare_parameter(f"frames.{name}", default, d(f"frames.{name}", f"frame id of {name}")).value  # noqa: E731
@@ -66,13 +67,33 @@ class RosbotSimNode(Node):
         self.cmd_wall = -math.inf
         self.waiting_since = None  # lockstep: wall time the latest scan was published
         self._last_goal = None
-        self._publish(self.world.reset(None if self.seed < 0 else self.seed))
+        self.cmd_topic = self.get_parameter("topics.cmd_vel").value
+        self._first = self.world.reset(None if self.seed < 0 else self.seed)
         self.episodes = 1
+        self._started_at = None
+        self._start_timer = self.create_timer(0.05, self._maybe_start)
+        if self.min_scan_subscribers == 0:
+            self._maybe_start()
         if self.mode == "realtime":
             self.create_timer(self.cfg.robot.dt_s, self._on_realtime_tick)
         else:
             self.create_timer(min(0.01, self.lockstep_timeout_s / 4), self._on_lockstep_timer)
         self.create_timer(1.0, self._publish_diagnostics)
+
+    def _maybe_start(self) -> None:
+        """Publish the first observation once the loop's nodes are connected (then 0.5 s to settle)."""
+        ready = self.pub_scan.get_subscription_count() >= self.min_scan_subscribers and \
+            (self.min_scan_subscribers == 0 or self.count_publishers(self.cmd_topic) > 0)
+        if not ready:
+            return
+        now = time.monotonic()
+        if self._started_at is None and self.min_scan_subscribers:
+            self._started_at = now
+            return
+        if self._started_at is not None and now - self._started_at < 0.5:
+            return
+        self._start_timer.cancel()
+        self._publish(self._first)
 
     # ----- time ---------------------------------------------------------------------------------
     def close(self) -> None:
@@ -91,10 +112,12 @@ class RosbotSimNode(Node):
             vel = np.zeros(2)
         self.cmd = self.world.clip_command(float(vel[0]), float(vel[1]))
         self.cmd_wall = time.monotonic()
-        if self.mode == "lockstep" and self.waiting_since is not None:
+        if self.mode == "lockstep" and self.waiting_since is not None and self._start_timer.is_canceled():
             self._advance(self.cmd)
 
     def _on_realtime_tick(self) -> None:
+        if not self._start_timer.is_canceled():
+            return
         fresh = time.monotonic() - self.cmd_wall <= self.cmd_timeout_s
         self._advance(self.cmd if fresh else np.zeros(2))
 
@@ -126,10 +149,11 @@ class RosbotSimNode(Node):
         stamp = ros_io.ns_to_stamp(ns)
         self.pub_clock.publish(Clock(clock=stamp))
         for e in res.events:
+            extra = {"obstacles": self.world.obstacles()} if e == "reset" else {}
             self.pub_events.publish(ros_io.event_msg(e, sim_time_s=ns * 1e-9, step=res.step,
                                                      episode=self.world.episode,
                                                      pose=[round(float(x), 4) for x in res.pose],
-                                                     goal=[round(float(x), 4) for x in res.goal]))
+                                                     goal=[round(float(x), 4) for x in res.goal], **extra))
         goal = tuple(np.round(res.goal, 9))
         if goal != self._last_goal or self.goal_every_tick:
             self.pub_goal.publish(ros_io.make_goal_msg(res.goal, stamp, self.frames["odom"]))
