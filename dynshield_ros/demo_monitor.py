@@ -84,6 +84,8 @@ class Monitor(Node):
         ev = json.loads(m.data)
         self.events.append({k: v for k, v in ev.items() if k != "obstacles"})
         kind = ev.get("event")
+        if kind in ("collision", "stuck", "time_limit") and len(ev.get("pose", [])) >= 2:
+            self.poses.append((self.episodes, ev["pose"][0], ev["pose"][1]))  # the final pose has no /odom
         if kind == "reset":
             self.episodes += 1
             self.obstacles[self.episodes] = ev.get("obstacles", {})

@@ -14,10 +14,11 @@ _counter = itertools.count()
 
 
 def unique_domain_id() -> int:
-    """A domain id unique to this test process and call (xdist workers get disjoint ranges)."""
+    """A domain id for one test: xdist workers get disjoint ranges, and within a range the id
+    depends on the process id, so concurrent pytest runs on one machine rarely meet."""
     worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
-    w = int("".join(c for c in worker if c.isdigit()) or 0)
-    return 10 + (w * 40 + next(_counter) % 40) % 200
+    w = int("".join(c for c in worker if c.isdigit()) or 0) % 2
+    return 1 + 115 * w + (os.getpid() * 7 + next(_counter)) % 115
 
 
 @pytest.fixture

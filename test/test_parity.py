@@ -56,9 +56,10 @@ def test_node_graph_matches_in_process_loop(ros_context, tmp_path, mode):
         return cls(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
 
     nodes = [mk(RosbotSimNode, mode="lockstep", seed=SEED, goal_every_tick=True,
-                min_scan_subscribers=4 if mode == "dynamic" else 3, lockstep_timeout_s=30.0),
+                min_scan_subscribers=3 if mode == "dynamic" else 2, lockstep_timeout_s=30.0),
              mk(TaskPolicyNode, policy_path=f"{folder}/task.pt", goal_per_tick=True),
-             mk(shield_node.ShieldNode, mode=mode)]
+             # the time budget is the node tests' subject; here a slow shared machine must not stop the robot
+             mk(shield_node.ShieldNode, mode=mode, **{"shield.time_budget_s": 1.0})]
     if mode == "dynamic":
         nodes.append(mk(SupervisorNode, policy_path=f"{folder}/supervisor.pt"))
     probe = Node("probe", context=ros_context)

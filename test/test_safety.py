@@ -313,25 +313,14 @@ def test_a_starved_watchdog_does_not_judge_at_once():
 
 # ----------------------------------------------------------------------------- episode boundaries, pairing
 
-def test_terminal_observation_is_skipped_and_reset_drops_the_warm_start():
+def test_reset_event_drops_the_warm_start():
     sh = FakeShield()
     lay = layer("tuned", primary=sh)
     tick(lay, 0.0, stamp_ns=100)
     lay.event(0.1, "collision", 2e-7)
-    lay.put_odom(0.1)
-    assert lay.put_scan(0.1, scan(200, sectors=OBST * 0.1)) is None  # terminal: dropped
+    assert sh.resets == 0
     lay.event(0.1, "reset", 2e-7)
-    assert sh.resets == 1
-    assert lay.put_scan(0.1, scan(200)) is None  # reset observation, same stamp
-    cmd = lay.put_task(0.11, np.array([0.4, 0.0]))
-    assert cmd is not None and np.array_equal(cmd.obstacles, OBST)
-    # the event may be processed after its scan: the pending scan is taken back
-    lay.put_scan(0.3, scan(400, sectors=OBST * 0.1))
-    lay.event(0.3, "stuck", 4e-7)
-    lay.put_scan(0.3, scan(400))
-    cmd = lay.put_task(0.31, np.array([0.4, 0.0]))
-    assert np.array_equal(cmd.obstacles, OBST)
-    assert lay.diagnostics(0.4)[2]["terminal_skipped_total"] == 2
+    assert sh.resets == 1 and lay.diagnostics(0.2)[2]["resets_total"] == 1
 
 
 def test_a_task_command_older_than_the_scan_is_not_paired_with_it():

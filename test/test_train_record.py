@@ -14,7 +14,7 @@ from std_msgs.msg import Float32MultiArray, String
 from dynshield_ros import ros_io
 from dynshield_ros.core.config import default_config, from_dict
 from dynshield_ros.core.train import Trainer, train_config_from
-from dynshield_ros.recording import read_info, read_messages
+from dynshield_ros.recording import RecordingError, read_info, read_messages
 from dynshield_ros.train_record import TrainingRecorder
 
 SMALL = dict(start_steps=1000, update_after=1000, metrics_every=50, checkpoint_every=0, buffer_size=2000,
@@ -69,6 +69,10 @@ def test_killed_trainer_keeps_complete_episodes(tmp_path):
         assert info.topics["/scan"].count > 0
     leftovers = list(rec.glob("*.tmp"))
     for tmp in leftovers:  # the episode in progress, cut by the kill: readable up to the cut
-        with pytest.warns(Warning):
-            list(read_messages(tmp))
+        if os.path.getsize(tmp) < 8:  # killed before the header was out: a clear error, nothing to read
+            with pytest.raises(RecordingError, match="not an MCAP file"):
+                list(read_messages(tmp))
+        else:
+            with pytest.warns(Warning):
+                list(read_messages(tmp))
     assert all(os.path.getsize(p) > 0 for p in done)

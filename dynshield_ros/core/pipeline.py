@@ -73,7 +73,9 @@ def supervisor_step(policy, scan01: np.ndarray, a_rl_vel: np.ndarray, a_prev_vel
     """Supervisor: obs (112, or 114 with the goal) → (obs, action in [-1, 1]^(2+M), weights)."""
     obs = spaces.supervisor_obs(scan01, a_rl_vel, a_prev_vel, sectors, cfg, goal_feat)
     a = policy.act(obs, deterministic=deterministic) if action is None else np.asarray(action)
-    return obs, a, spaces.supervisor_action_to_weights(a, cfg)
+    # float32, as /shield/weights (Float32MultiArray) carries them: trainer and graph agree exactly
+    weights = spaces.supervisor_action_to_weights(a, cfg).astype(np.float32).astype(np.float64)
+    return obs, a, weights
 
 
 def shield_step(shield, a_rl_vel: np.ndarray, sectors: np.ndarray, weights: np.ndarray | None, cfg: Config):

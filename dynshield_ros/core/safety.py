@@ -29,11 +29,9 @@ Pairing. The task command and the weights carry no stamp; they belong to the new
 they arrived after it (they are computed from it). One that arrived before the newest scan is a
 leftover of an earlier tick and is not paired with it (counted as `unpaired`).
 
-Episode boundaries (simulation). The simulator publishes the observation that ends an episode
-and then the reset observation, both with the same stamp, and announces both on /episode/events
-(the terminal event before its scan). The in-process loop never acts on the terminal
-observation, so the layer drops that scan (`skip_terminal_observation`); the next task command
-pairs with the reset observation. On "reset" the shield's warm start is dropped.
+Episode boundaries (simulation). The simulator publishes no scan for the state that ends an
+episode (nothing acts on it, as in the in-process loop); the next scan is the reset observation.
+On "reset" (/episode/events) the shield's warm start is dropped, as the trainer does.
 
 All times are seconds of a monotonic clock passed in by the caller; velocities are (v [m/s],
 ω [rad/s]) in base_link.
@@ -58,7 +56,6 @@ LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR"}
 MODES = ("dynamic", "tuned", "passthrough")
 WEIGHTS_FALLBACKS = ("default_weights", "tuned")
 SOLVER_FALLBACKS = ("tuned", "stop")
-TERMINAL_EVENTS = ("collision", "stuck", "time_limit")
 
 # Every reason a published command can carry, with its level (diagnostics count each one).
 REASONS = {
@@ -100,8 +97,6 @@ class SafetyParams:
     """After a fault, the watchdog publishes zero velocity this long, then stays silent."""
     watchdog_rate_hz: float = 50.0
     """Rate of the watchdog that detects stale inputs and late weights between ticks."""
-    skip_terminal_observation: bool = True
-    """Do not act on the scan that ends an episode (/episode/events: collision, stuck, time_limit)."""
 
 
 RANGES: dict[str, tuple[float, float]] = {
@@ -163,29 +158,7 @@ class ScanInput:
     problem: str = ""
     """Why the scan is malformed ("" when valid)."""
     stamp_ns: int | None = None
-    """header.stamp of the scan (identifies the terminal observation)."""
-
-
-class TerminalFilter:
-    """Recognises the simulator's terminal observation: the first scan stamped with the sim time of
-    a terminal event (collision, stuck, time_limit). The reset observation that follows has the same
-    stamp and passes. Usable by any node of the loop that should not act on it."""
-
-    def __init__(self) -> None:
-        self.stamp_ns: int | None = None
-        self.skipped = 0
-
-    def event(self, kind: str, sim_time_s: float | None) -> None:
-        if kind in TERMINAL_EVENTS and sim_time_s is not None and math.isfinite(sim_time_s):
-            self.stamp_ns = round(sim_time_s * 1e9)
-
-    def is_terminal(self, stamp_ns: int | None) -> bool:
-        """True (once) for the terminal scan's stamp; the next scan with it is the reset observation."""
-        if self.stamp_ns is None or stamp_ns is None or abs(stamp_ns - self.stamp_ns) > 1000:
-            return False
-        self.stamp_ns = None
-        self.skipped += 1
-        return True
+    """header.stamp of the scan (stamps the published command, plan and markers)."""
 
 
 # ----------------------------------------------------------------------------- fallback policy
@@ -404,7 +377,6 @@ class SafetyLayer:
         self.stopped_at: float | None = None   # when the ramp reached zero
         self.last_action = self.policy.stop()
         self.last_watchdog: float | None = None
-        self.terminal = TerminalFilter()
         # what the diagnostics report
         self.counts: dict[str, int] = {"ticks": 0, "commands": 0, "watchdog_commands": 0, "fallbacks": 0,
                                        "unpaired": 0, "resets": 0, "watchdog_late": 0}
@@ -419,8 +391,6 @@ class SafetyLayer:
     # ----- inputs -------------------------------------------------------------------------------
     def put_scan(self, now: float, scan: ScanInput) -> Command | None:
         self.sources["scan"].put(now, scan.problem if scan.sectors is None else "")
-        if self.p.skip_terminal_observation and self.terminal.is_terminal(scan.stamp_ns):
-            return None
         self.sync.put("scan", scan, now)
         return self._maybe_tick(now)
 
@@ -441,15 +411,10 @@ class SafetyLayer:
         return self._maybe_tick(now)
 
     def event(self, now: float, kind: str, sim_time_s: float | None = None) -> None:
-        """/episode/events: "reset" drops the shield's warm start; a terminal event marks its scan."""
+        """/episode/events: "reset" drops the shield's warm start."""
         if kind == "reset":
             self.shield.reset()
             self.counts["resets"] += 1
-        elif kind in TERMINAL_EVENTS and self.p.skip_terminal_observation:
-            self.terminal.event(kind, sim_time_s)
-            pending = self.sync.slots["scan"]
-            if pending.fresh and self.terminal.is_terminal(pending.value.stamp_ns):
-                pending.fresh = False  # the scan arrived before its event: take it back
 
     def reset(self) -> None:
         self.shield.reset()
@@ -609,7 +574,6 @@ class SafetyLayer:
             "fallbacks_total": self.counts["fallbacks"],
             **{f"fallback_{r}": n for r, n in self.reason_counts.items()},
             **{f"{k}_total": v for k, v in self.counts.items() if k != "fallbacks"},
-            "terminal_skipped_total": self.terminal.skipped,
             **{f"age_{n}_s": s.age(now) for n, s in self.sources.items()},
             **{f"source_{n}": (s.fault(now) or ("ok",))[0] for n, s in self.sources.items()
                if n in ("scan", "odom", "task") or self.mode == "dynamic"},

@@ -292,7 +292,8 @@ class World:
             ranges = np.where(np.isfinite(ranges), np.clip(noisy, l.range_min_m, l.range_max_m), ranges)
         if l.dropout_prob > 0:
             ranges[self.noise_rng.random(ranges.shape) < l.dropout_prob] = np.nan
-        return ranges
+        # float32, as a LaserScan carries them: the trainer and the node graph see the same scan
+        return ranges.astype(np.float32).astype(np.float64)
 
     def state_dict(self) -> dict:
         """Everything that determines the future of this world (for exact resume)."""

@@ -45,6 +45,7 @@ class RosbotSimNode(Node):
         self.stamped = bool(self.declare_parameter("cmd_vel_stamped", False, d("cmd_vel_stamped", "subscribe TwistStamped instead of Twist")).value)
         self.goal_every_tick = bool(self.declare_parameter("goal_every_tick", False, d("goal_every_tick", "publish /goal_pose every step, not only when it changes (lockstep graphs)")).value)
         self.min_scan_subscribers = int(self.declare_parameter("min_scan_subscribers", 0, d("min_scan_subscribers", "publish the first observation only once /scan has this many subscribers and /cmd_vel a publisher", 0, 100)).value)
+        self.reset_settle_s = float(self.declare_parameter("reset_settle_s", 0.01, d("reset_settle_s", "wall time between the 'reset' event and the new episode's first observation", 0.0, 1.0)).value)
         self.max_episodes = int(self.declare_parameter("max_episodes", 0, d("max_episodes", "stop stepping after this many episodes; 0 = never", 0, 10**9)).value)
         topic = lambda name, default: self.declare_parameter(f"topics.{name}", default, d(f"topics.{name}", f"topic for {name}")).value  # noqa: E731
         frame = lambda name, default: self.declare_parameter(f"frames.{name}", default, d(f"frames.{name}", f"frame id of {name}")).value  # noqa: E731
@@ -67,6 +68,7 @@ class RosbotSimNode(Node):
         self.cmd_wall = -math.inf
         self.waiting_since = None  # lockstep: wall time the latest scan was published
         self._last_goal = None
+        self._pending_reset = None
         self.cmd_topic = self.get_parameter("topics.cmd_vel").value
         self._first = self.world.reset(None if self.seed < 0 else self.seed)
         self.episodes = 1
@@ -127,6 +129,8 @@ class RosbotSimNode(Node):
 
     # ----- stepping -----------------------------------------------------------------------------
     def _advance(self, cmd: np.ndarray) -> None:
+        if self._pending_reset is not None:  # the new episode's first observation is not out yet
+            return
         if self.max_episodes and self.episodes > self.max_episodes:
             return
         self.waiting_since = None
@@ -136,24 +140,39 @@ class RosbotSimNode(Node):
             if e in self.counts:
                 self.counts[e] += 1
         if res.terminated or res.truncated:
-            self._publish(res)
+            # The state that ends the episode is announced on /episode/events (with its pose) but
+            # not published as an observation: nothing acts on it (as in the in-process loop), and
+            # every tick then has exactly one /odom, /goal_pose and /scan.
+            self._publish(res, observation=False)
             self.episodes += 1
             if self.max_episodes and self.episodes > self.max_episodes:
                 return
-            self._publish(self.world.reset())
+            reset = self.world.reset()
+            self._publish(reset, observation=False)  # the "reset" event first, then after a
+            self._pending_reset = reset              # moment the new episode's first observation
+            self._reset_timer = self.create_timer(self.reset_settle_s, self._publish_reset_observation)
         else:
             self._publish(res)
 
-    def _publish(self, res: StepResult) -> None:
+    def _publish_reset_observation(self) -> None:
+        """Nodes drop per-episode state (the shield's warm start) on "reset"; giving the event a
+        head start over the observation keeps a lockstep run deterministic."""
+        self.destroy_timer(self._reset_timer)
+        res, self._pending_reset = self._pending_reset, None
+        self._publish(res, events=False)
+
+    def _publish(self, res: StepResult, events: bool = True, observation: bool = True) -> None:
         ns = self.sim_time_ns()
         stamp = ros_io.ns_to_stamp(ns)
         self.pub_clock.publish(Clock(clock=stamp))
-        for e in res.events:
+        for e in res.events if events else ():
             extra = {"obstacles": self.world.obstacles()} if e == "reset" else {}
             self.pub_events.publish(ros_io.event_msg(e, sim_time_s=ns * 1e-9, step=res.step,
                                                      episode=self.world.episode,
                                                      pose=[round(float(x), 4) for x in res.pose],
                                                      goal=[round(float(x), 4) for x in res.goal], **extra))
+        if not observation:
+            return
         goal = tuple(np.round(res.goal, 9))
         if goal != self._last_goal or self.goal_every_tick:
             self.pub_goal.publish(ros_io.make_goal_msg(res.goal, stamp, self.frames["odom"]))

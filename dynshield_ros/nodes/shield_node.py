@@ -62,7 +62,7 @@ class ShieldNode(Node):
         self.pub_plan = self.create_publisher(Path, topic("plan", "/shield/plan"), 10)
         self.pub_obstacles = self.create_publisher(MarkerArray, topic("obstacles", "/shield/obstacles"), 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        # events first: a terminal event must be seen before the scan it marks (same executor batch)
+        # events first: a reset is handled before the reset observation's scan in the same batch
         self.create_subscription(String, topic("events", "/episode/events"), self._on_event, ros_io.EVENTS_QOS)
         self.create_subscription(LaserScan, topic("scan", "/scan"), self._on_scan, ros_io.SENSOR_QOS)
         self.create_subscription(Odometry, topic("odom", "/odom"), self._on_odom, ros_io.ODOM_QOS)
