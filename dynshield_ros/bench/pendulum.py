@@ -53,6 +53,7 @@ def train_seed(seed: int, steps: int, random_steps: int, lr: float, threads: int
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="dynshield bench pendulum", description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--first-seed", type=int, default=0, help="seeds are first-seed .. first-seed + seeds - 1")
     p.add_argument("--steps", type=int, default=20_000)
     p.add_argument("--random-steps", type=int, default=1000, help="uniform random actions before learning")
     p.add_argument("--lr", type=float, default=1e-3)
@@ -60,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, default=1, help="seeds trained in parallel processes")
     p.add_argument("--log-every", type=int, default=10, help="print every this many episodes (0: never)")
     args = p.parse_args(argv)
-    work = [(s, args.steps, args.random_steps, args.lr, args.threads, args.log_every) for s in range(args.seeds)]
+    work = [(s, args.steps, args.random_steps, args.lr, args.threads, args.log_every) for s in range(args.first_seed, args.first_seed + args.seeds)]
     t0 = time.perf_counter()
     if args.jobs > 1:
         with mp.get_context("spawn").Pool(args.jobs) as pool:
