@@ -3,7 +3,7 @@
 Closed loop (as in use): the robot drives among M world obstacle points with the shield's action;
 each point is re-drawn 0.3–5 m away when it leaves that ring; a_RL and the supervisor's action
 follow a random walk in [-1, 1]. The shield is warm started from its previous plan. The IPOPT
-reference (CasADi nlpsol, tol 1e-10) is timed on a subset of the same problems, one start (speed
+reference (CasADi nlpsol, tol 1e-10) is timed, after the loop, on every k-th of the same problems, one start (speed
 baseline: `speedup_vs_ipopt_one_start`) and multi-start (the optimum: `speedup_vs_ipopt_reference`).
 Agreement: independent random problems (issue 3 item 2), cold shield vs multi-start reference.
 The 1-minute load average at start and end is recorded (the development machine is shared).
@@ -62,26 +62,32 @@ def _stats(times_s) -> dict:
 
 
 def _run_closed_loop(shield, cfg, n: int, seed: int, weights: bool, ref=None, ref_every: int = 0):
+    """Closed-loop timing; every `ref_every`-th problem is kept and the IPOPT reference is timed on
+    those afterwards (interleaving IPOPT would evict the shield's code and data from the caches)."""
     gen = _closed_loop_problems(cfg, n, seed)
     prob = next(gen)
-    times, fallbacks, ref_once, ref_multi = [], 0, [], []
+    times, fallbacks, kept, iters = [], 0, [], []
     for i in range(n):
         a, o, w = prob
         res = shield.solve(a, o, w) if weights else shield.solve(a, o)
         times.append(res.solve_time_s)
+        iters.append(res.info.get("total_iterations", res.iterations))
         fallbacks += res.status != "optimal"
         if ref is not None and ref_every and i % ref_every == 0:
-            t0 = time.perf_counter()
-            ref.solve_dynamic_once(a, o, w)
-            ref_once.append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            ref.solve_dynamic(a, o, w)
-            ref_multi.append(time.perf_counter() - t0)
+            kept.append(prob)
         try:
             prob = gen.send(res.action)
         except StopIteration:
             break
-    out = {**_stats(times), "fallbacks": fallbacks}
+    ref_once, ref_multi = [], []
+    for a, o, w in kept:
+        t0 = time.perf_counter()
+        ref.solve_dynamic_once(a, o, w)
+        ref_once.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        ref.solve_dynamic(a, o, w)
+        ref_multi.append(time.perf_counter() - t0)
+    out = {**_stats(times), "fallbacks": fallbacks, "iterations_median": float(np.median(iters))}
     return out, ref_once, ref_multi
 
 

@@ -84,6 +84,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import string
 import subprocess
 import tempfile
 import time
@@ -499,7 +500,6 @@ CASADI_SYMBOL_EXPORT int $name(const double* p, double* U, int K, int n_polish, 
 
 def _driver_source(name: str, fns: dict, lb: np.ndarray, ub: np.ndarray, n_trials: int = 4,
                    eps_active: float = 0.05, armijo: float = 1e-4) -> str:
-    import string  # noqa: PLC0415
     arr = lambda a: ", ".join(repr(float(x)) for x in a)  # noqa: E731
     return string.Template(_DRIVER_C).substitute(
         n=len(lb), lb=arr(lb), ub=arr(ub), eact=arr(eps_active * (ub - lb)), name=name,
