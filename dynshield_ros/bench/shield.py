@@ -123,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ref-every", type=int, default=20, help="time the IPOPT reference on every k-th problem")
     p.add_argument("--horizons", type=int, nargs="+", default=[10, 20])
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--node-ticks", type=int, default=1000, help="ticks of the in-node latency measurement (0: skip)")
     args = p.parse_args(argv)
     from ..core.shield import DynamicShield, IpoptReference, TunedShield  # noqa: PLC0415
 
@@ -153,6 +154,10 @@ def main(argv: list[str] | None = None) -> int:
         out[f"T{T}"] = entry
         print(f"T={T}: {json.dumps(entry)}", flush=True)
     out["load_avg_1m_end"] = round(os.getloadavg()[0], 2)
-    out["in_node_latency"] = None  # shield_node not built yet (issue 3 item 7)
+    if args.node_ticks > 0:  # issue 3 item 7: scan callback → /cmd_vel publish inside shield_node
+        from ..nodes.shield_node import measure_node_latency  # noqa: PLC0415
+
+        out["in_node_latency"] = measure_node_latency(n=args.node_ticks, mode="dynamic", seed=args.seed)
+        print(f"in-node latency: {json.dumps(out['in_node_latency'])}", flush=True)
     print(json.dumps(out))
     return 0
