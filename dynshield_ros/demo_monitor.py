@@ -35,6 +35,7 @@ class Monitor(Node):
         self.weights: list[tuple[float, list[float]]] = []
         self.cmd: list[tuple[float, float, float]] = []
         self.shield_diag: dict[str, str] = {}
+        self.shield_diag_count = 0
         self.events: list[dict] = []
         self.alive = True
         sub = self.create_subscription
@@ -112,6 +113,7 @@ class Monitor(Node):
         for st in m.status:
             if "shield" in st.name:
                 self.shield_diag = {kv.key: kv.value for kv in st.values}
+                self.shield_diag_count += 1
 
     def finish(self) -> str:
         return self.rec.end_episode([e for e in self.events if e.get("event") != "reset"],
@@ -224,6 +226,10 @@ def run_graph(args, start_processes, stop_processes) -> dict:
                 err = dead[0].stderr.read().decode(errors="replace")[-3000:] if dead[0].stderr else ""
                 reason = f"a node exited with code {dead[0].returncode}: {err.strip()}"
                 break
+        # the shield's statistics come at 1 Hz on /diagnostics: take one that covers the whole run
+        seen, end = mon.shield_diag_count, time.monotonic() + 2.5
+        while mon.shield_diag_count == seen and time.monotonic() < end and not reason.startswith("a node"):
+            ex.spin_once(timeout_sec=0.05)
     except KeyboardInterrupt:
         reason = "interrupted"
     finally:

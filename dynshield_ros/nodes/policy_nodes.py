@@ -49,11 +49,13 @@ INPUTS = {
 class PolicyNode(Node):
     """What both policy nodes share: parameters, policy loading, the tick gate, diagnostics.
 
-    Subclasses define AGENT, `input_spec()` → (per-tick inputs, latest inputs), `expected_layout()`,
+    Subclasses define AGENT, OUTPUT, `input_spec()` → (per-tick inputs, latest inputs), `expected_layout()`,
     `compute(values)` and `publish(out)`.
     """
 
     AGENT = ""
+    OUTPUT: tuple = ()
+    """(message type, topic parameter, default topic) of what the node publishes."""
 
     def __init__(self, name: str, **kwargs):
         super().__init__(name, **kwargs)
@@ -75,6 +77,10 @@ class PolicyNode(Node):
                    "task": float(p("task_timeout_s", 0.5, "max age of /task/cmd_vel", 0.01, 60.0)),
                    "cmd": float(p("cmd_vel_timeout_s", 1.0, "max age of /cmd_vel (a_prev)", 0.01, 60.0))}
         self.policy = self._load_policy()
+        # the output exists before any input is subscribed: whoever waits for our subscriptions
+        # (the lockstep simulator) finds the publisher already there
+        msg_type, param, default = self.OUTPUT
+        self.pub = self.create_publisher(msg_type, p(f"topics.{param}", default, "output topic"), ros_io.CMD_QOS)
         per_tick, latest = self.input_spec()
         self.sync = TickSync(per_tick, latest, max_age)
         for name in per_tick + latest:
@@ -82,7 +88,6 @@ class PolicyNode(Node):
             topic = p(f"topics.{param}", default, f"topic of the {name} input")
             self.create_subscription(msg_type or ros_io.twist_type(self.stamped), topic,
                                      lambda m, n=name: self._put(n, m), qos)
-        self.topic = lambda param, default: p(f"topics.{param}", default, "output topic")  # noqa: E731
         self.stats = {"published": 0, "stale": 0, "bad_input": 0}
         self.infer_ms: list[float] = []
         self.last_problem = ""
@@ -147,10 +152,10 @@ class PolicyNode(Node):
 
 class TaskPolicyNode(PolicyNode):
     AGENT = "task"
+    OUTPUT = (Twist, "task_cmd_vel", "/task/cmd_vel")
 
     def __init__(self, **kwargs):
         super().__init__("task_policy", **kwargs)
-        self.pub = self.create_publisher(Twist, self.topic("task_cmd_vel", "/task/cmd_vel"), ros_io.CMD_QOS)
 
     def input_spec(self):
         # the pose comes from /odom, so /odom is always per-tick (pose and scan of one tick)
@@ -174,10 +179,10 @@ class TaskPolicyNode(PolicyNode):
 
 class SupervisorNode(PolicyNode):
     AGENT = "supervisor"
+    OUTPUT = (Float32MultiArray, "weights", "/shield/weights")
 
     def __init__(self, **kwargs):
         super().__init__("supervisor", **kwargs)
-        self.pub = self.create_publisher(Float32MultiArray, self.topic("weights", "/shield/weights"), ros_io.CMD_QOS)
 
     @property
     def with_goal(self) -> bool:
