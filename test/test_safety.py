@@ -327,9 +327,17 @@ def test_a_task_command_older_than_the_scan_is_not_paired_with_it():
     lay = layer("passthrough")
     lay.put_odom(0.0)
     assert lay.put_task(0.0, np.array([0.3, 0.0])) is None
-    assert lay.put_scan(0.01, scan(1)) is None  # the leftover command is older than this scan
+    assert lay.put_scan(0.1, scan(1)) is None  # the leftover command is older than this scan
     assert lay.counts["unpaired"] == 1
-    assert lay.put_task(0.02, np.array([0.1, 0.0])).action[0] == pytest.approx(0.1)
+    assert lay.put_task(0.12, np.array([0.1, 0.0])).action[0] == pytest.approx(0.1)
+
+
+def test_a_task_command_that_overtook_its_scan_is_paired_with_it():
+    lay = layer("passthrough")
+    lay.put_odom(0.0)
+    assert lay.put_task(0.100, np.array([0.3, 0.0])) is None  # computed from the scan below, arrived first
+    cmd = lay.put_scan(0.101, scan(1))
+    assert cmd is not None and cmd.action[0] == pytest.approx(0.3) and lay.counts["unpaired"] == 0
 
 
 # ----------------------------------------------------------------------------- with the real shields

@@ -25,9 +25,10 @@ while the loop is healthy — and only for a bounded time (`stop_publish_duratio
 stop_pub_timeout), and only once the loop has been active (a command published or a task
 command received): a node that never drove the robot has nothing to stop.
 
-Pairing. The task command and the weights carry no stamp; they belong to the newest scan if
-they arrived after it (they are computed from it). One that arrived before the newest scan is a
-leftover of an earlier tick and is not paired with it (counted as `unpaired`).
+Pairing. The task command and the weights carry no stamp; they are computed from a scan, so they
+belong to the newest scan. Topics race, so one may reach this node a little before that scan does;
+one that arrived more than `pair_window_s` before the newest scan is a leftover of an earlier tick
+(a scan was lost) and is not paired with it (counted as `unpaired`).
 
 Episode boundaries (simulation). The simulator publishes no scan for the state that ends an
 episode (nothing acts on it, as in the in-process loop); the next scan is the reset observation.
@@ -93,6 +94,8 @@ class SafetyParams:
     """Deceleration limit of v when the task command times out (Nav2 velocity_smoother default)."""
     decel_omega_radps2: float = 3.2
     """Deceleration limit of ω when the task command times out."""
+    pair_window_s: float = 0.05
+    """A task command or weights may arrive up to this long before the scan they answer."""
     stop_publish_duration_s: float = 2.0
     """After a fault, the watchdog publishes zero velocity this long, then stays silent."""
     watchdog_rate_hz: float = 50.0
@@ -103,7 +106,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "scan_timeout_s": (0.01, 60.0), "odom_timeout_s": (0.01, 60.0), "velocity_timeout_s": (0.01, 60.0),
     "weights_timeout_s": (0.01, 60.0), "weights_wait_s": (0.0, 10.0), "decel_v_mps2": (0.01, 100.0),
     "decel_omega_radps2": (0.01, 100.0), "stop_publish_duration_s": (0.0, 3600.0),
-    "watchdog_rate_hz": (1.0, 1000.0),
+    "watchdog_rate_hz": (1.0, 1000.0), "pair_window_s": (0.0, 1.0),
 }
 CHOICES: dict[str, tuple[str, ...]] = {"mode": MODES, "weights_fallback": WEIGHTS_FALLBACKS,
                                        "solver_fallback": SOLVER_FALLBACKS}
@@ -426,7 +429,7 @@ class SafetyLayer:
         if not sl["scan"].fresh:
             return
         for n in self.sync.per_tick[1:]:
-            if sl[n].fresh and sl[n].t < sl["scan"].t:
+            if sl[n].fresh and sl[n].t < sl["scan"].t - self.p.pair_window_s:
                 sl[n].fresh = False
                 self.counts["unpaired"] += 1
 
