@@ -23,7 +23,7 @@ from .recording import EpisodeRecorder
 
 
 class Monitor(Node):
-    def __init__(self, recording_path: str, **kwargs):
+    def __init__(self, recording_path: str, need_weights: bool = True, **kwargs):
         super().__init__("demo_monitor", **kwargs)
         self.rec = EpisodeRecorder()
         self.rec.begin_episode(recording_path, {"source": "dynshield demo"})
@@ -40,7 +40,6 @@ class Monitor(Node):
         self.alive = True
         sub = self.create_subscription
         sub(Clock, "/clock", self._on_clock, 10)
-        sub(LaserScan, "/scan", lambda m: self._write("/scan", m, ros_io.stamp_to_ns(m.header.stamp)), ros_io.SENSOR_QOS)
         sub(Odometry, "/odom", self._on_odom, ros_io.ODOM_QOS)
         sub(PoseStamped, "/goal_pose", self._on_goal, ros_io.GOAL_QOS)
         sub(Twist, "/task/cmd_vel", lambda m: self._write("/task/cmd_vel", m, self.clock_ns), ros_io.CMD_QOS)
@@ -48,6 +47,18 @@ class Monitor(Node):
         sub(Twist, "/cmd_vel", self._on_cmd, ros_io.CMD_QOS)
         sub(String, "/episode/events", self._on_event, ros_io.EVENTS_QOS)
         sub(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+        # The simulator starts once /scan has all its subscribers, this monitor included: subscribe
+        # /scan only when every other topic has its publisher, so the recording misses nothing.
+        self._needed = ["/odom", "/goal_pose", "/task/cmd_vel", "/cmd_vel", "/episode/events"] + \
+            (["/shield/weights"] if need_weights else [])
+        self._scan_timer = self.create_timer(0.05, self._subscribe_scan_when_ready)
+
+    def _subscribe_scan_when_ready(self) -> None:
+        if not all(self.count_publishers(t) > 0 for t in self._needed):
+            return
+        self._scan_timer.cancel()
+        self.create_subscription(LaserScan, "/scan", lambda m: self._write("/scan", m, ros_io.stamp_to_ns(m.header.stamp)),
+                                 ros_io.SENSOR_QOS)
 
     @property
     def steps(self) -> int:
@@ -197,7 +208,7 @@ def run_graph(args, start_processes, stop_processes) -> dict:
     os.makedirs(args.out, exist_ok=True)
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
-    mon = Monitor(os.path.join(args.out, "demo.mcap"), context=ctx)
+    mon = Monitor(os.path.join(args.out, "demo.mcap"), need_weights=args.supervisor, context=ctx)
     procs, nodes = [], []
     if args.in_process:
         nodes = _in_process_nodes(args, ctx)
