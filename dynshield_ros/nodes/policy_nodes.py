@@ -76,6 +76,10 @@ class PolicyNode(Node):
                    "odom": float(p("odom_timeout_s", 0.5, "max age of /odom", 0.01, 60.0)),
                    "task": float(p("task_timeout_s", 0.5, "max age of /task/cmd_vel", 0.01, 60.0)),
                    "cmd": float(p("cmd_vel_timeout_s", 1.0, "max age of /cmd_vel (a_prev)", 0.01, 60.0))}
+        threads = int(p("torch_threads", 1, "torch threads for inference (1: no thread-pool wake-ups for a tiny network)", 1, 64))
+        import torch  # noqa: PLC0415
+
+        torch.set_num_threads(threads)
         self.policy = self._load_policy()
         # the output exists before any input is subscribed: whoever waits for our subscriptions
         # (the lockstep simulator) finds the publisher already there
