@@ -13,6 +13,7 @@ from dynshield_ros.core.config import default_config
 CFG = default_config()
 M = CFG.lidar.n_sectors
 V_MAX, W_MAX = CFG.robot.v_max_mps, CFG.robot.omega_max_radps
+finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False)
 
 
 @pytest.fixture(scope="module")
@@ -124,20 +125,84 @@ def test_sx_backend_runs_the_same_algorithm(dyn):
         np.testing.assert_allclose(r1.plan_actions, r2.plan_actions, atol=1e-6)
 
 
-def test_tuned_satisfies_constraints_when_reference_feasible(tuned, ref):
+def random_tuned_problem(rng: np.random.Generator, near: bool):
+    a = np.array([rng.uniform(CFG.robot.v_min_mps, V_MAX), rng.uniform(-W_MAX, W_MAX)])
+    d, b = rng.uniform(0.25, 1.2, M) if near else rng.uniform(0.3, 5.0, M), rng.uniform(-np.pi, np.pi, M)
+    return a, np.stack([d * np.cos(b), d * np.sin(b)], axis=1)
+
+
+def test_tuned_barrier_derivatives_equal_casadi_ad():
+    T, r, s = 6, CFG.robot, CFG.shield
+    fns = S._sx_tuned_barrier_functions(T, M, r.dt_s, r.radius_m, s.tuned_clearance_m, s.tuned_r0, s.r_diag,
+                                        S.TunedShield.RHO)
+    x, p = ca.SX.sym("x", 2 * T + M), ca.SX.sym("p", 3 + 2 * M)
+    phi = fns["cost"](x, p)
+    H, g = ca.hessian(phi, x)
+    ad = ca.Function("a", [x, p], [phi, g, H])
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        u = rng.uniform(np.tile([0, -1], T), np.tile([0.5, 1], T))
+        P = np.concatenate([[0.2, 0.1], rng.uniform(-1.0, 1.0, 2 * M), [10 ** rng.uniform(-6, -1)]])
+        viol = np.array(fns["aux"](np.concatenate([u, np.zeros(M)]), P)).reshape(-1)[2:]
+        xx = np.concatenate([u, S.TunedShield.RHO * np.maximum(viol, 0) + rng.uniform(1e-3, 1.0, M)])
+        got = [np.array(v) for v in fns["fgh"](xx, P)]
+        want = [np.array(v) for v in ad(xx, P)]
+        scale = max(1.0, np.abs(want[2]).max())
+        np.testing.assert_allclose(got[0], want[0], rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(got[1], want[1], rtol=1e-8, atol=1e-8 * scale)
+        np.testing.assert_allclose(got[2], want[2], rtol=1e-8, atol=1e-9 * scale)
+        assert np.linalg.eigvalsh(np.array(fns["hgn"](xx, P))).min() > -1e-9 * scale  # Gauss–Newton is PSD
+
+
+def test_tuned_satisfies_constraints_and_matches_reference_when_feasible(tuned, ref):
+    """Issue 3 item 2 for the tuned shield: whenever the reference finds the hard OCP feasible, the
+    predicted states keep the clearance (1e-3) and the cost is the reference's (1e-4·(1+|J_ref|));
+    obstacles over the full range and near the robot (where the constraints are active)."""
     rng = np.random.default_rng(11)
-    checked = 0
-    for _ in range(25):
-        a, o, _w = random_problem(rng)
+    checked, active = 0, 0
+    for i in range(18):
+        a, o = random_tuned_problem(rng, near=i % 2 == 1)
+        tuned.reset()
         res = tuned.solve(a, o)
         j_ref, plan_ref = ref.solve_tuned(a, o)
+        assert CFG.robot.v_min_mps <= res.action[0] <= V_MAX and abs(res.action[1]) <= W_MAX
         if plan_ref is None:
+            assert res.status == "fallback" and res.reason.startswith("infeasible"), i
             continue
         checked += 1
-        assert S.tuned_violation(res.trajectory, o, CFG) <= 1e-3
-        assert res.status == "optimal"
-        assert res.cost <= j_ref + 1e-4 * (1 + abs(j_ref)) + 0.01 * abs(j_ref)
-    assert checked >= 10
+        active += S.tuned_violation(S.rollout(np.tile(S._Bounds(CFG, tuned.T).clip(a), (tuned.T, 1)),
+                                              CFG.robot.dt_s), o, CFG) > 0
+        assert S.tuned_violation(res.trajectory, o, CFG) <= 1e-6, i
+        assert res.status == "optimal", (i, res.reason)
+        assert res.cost <= j_ref + 1e-4 * (1 + abs(j_ref)), (i, res.cost, j_ref)
+        assert res.cost == pytest.approx(S.dynamic_cost(res.plan_actions, a, o, np.r_[CFG.shield.tuned_r0, np.zeros(M)],
+                                                        CFG), abs=1e-7)
+    assert checked >= 12 and active >= 3  # a_RL held would collide: the constraints matter
+    assert "ipopt_rescue" not in res.info and tuned.backend in ("compiled-c", "ipopt")
+
+
+def test_tuned_closed_loop_warm_started_matches_ipopt_backend(tuned):
+    """In use the shield is warm started from its shifted plan: along a closed-loop run its result
+    is feasible and never worse than the IPOPT backend (elastic NLP, 3 starts) on the same problem."""
+    if tuned.backend != "compiled-c":
+        pytest.skip("no C compiler: the IPOPT backend is the shield")
+    ip = S.TunedShield(CFG, backend="ipopt")
+    rng = np.random.default_rng(21)
+    world = rng.uniform(-2.0, 2.0, (M, 2)) + np.array([1.5, 0.0])
+    pose = np.zeros(3)
+    tuned.reset()
+    for _ in range(30):
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        d = world - pose[:2]
+        o = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
+        a = np.array([V_MAX, rng.uniform(-0.3, 0.3)])
+        res = tuned.solve(a, o)
+        ip.reset()
+        want = ip.solve(a, o)
+        assert res.info.get("violation_m", 0.0) <= max(1e-6, want.info["violation_m"] + 1e-6)
+        assert res.cost <= want.cost + 1e-4 * (1 + abs(want.cost)) + 0.01 * abs(want.cost)
+        v, w = res.action
+        pose = pose + CFG.robot.dt_s * np.array([v * np.cos(pose[2]), v * np.sin(pose[2]), w])
 
 
 def test_tuned_infeasible_falls_back_with_reason(tuned):
@@ -146,6 +211,44 @@ def test_tuned_infeasible_falls_back_with_reason(tuned):
     assert res.status == "fallback" and res.reason.startswith("infeasible")
     assert np.all(np.isfinite(res.action))
     assert 0.0 <= res.action[0] <= V_MAX and abs(res.action[1]) <= W_MAX
+
+
+def test_tuned_infeasible_is_the_minimum_violation_plan(tuned):
+    """The fallback minimises the elastic objective J + ρ Σ_j s_j: no worse than IPOPT on it."""
+    if tuned.backend != "compiled-c":
+        pytest.skip("no C compiler: the IPOPT backend is the shield")
+    ip = S.TunedShield(CFG, backend="ipopt")
+    rng = np.random.default_rng(5)
+    n = 0
+    while n < 6:
+        a, o = random_tuned_problem(rng, near=True)
+        o[0] *= rng.uniform(0.5, 1.0) * 0.3 / np.linalg.norm(o[0])  # inside the clearance
+        tuned.reset(), ip.reset()
+        res, want = tuned.solve(a, o), ip.solve(a, o)
+        if want.status != "fallback":
+            continue
+        n += 1
+        assert res.status == "fallback" and res.reason.startswith("infeasible")
+        assert res.cost <= want.cost + 1e-4 * (1 + abs(want.cost)) + 0.01 * abs(want.cost)
+        assert res.info["violation_m"] <= want.info["violation_m"] + 1e-3
+
+
+@settings(max_examples=30, deadline=None)
+@given(a=st.tuples(finite, finite), obs=st.lists(st.tuples(finite, finite), min_size=M, max_size=M))
+def test_tuned_outputs_finite_and_bounded(tuned, a, obs):
+    res = tuned.solve(np.array(a), np.array(obs))
+    assert np.all(np.isfinite(res.action)) and np.all(np.isfinite(res.trajectory)) and np.isfinite(res.cost)
+    assert CFG.robot.v_min_mps <= res.action[0] <= V_MAX and -W_MAX <= res.action[1] <= W_MAX
+    assert np.all(res.plan_actions[:, 0] <= V_MAX) and np.all(np.abs(res.plan_actions[:, 1]) <= W_MAX)
+    assert res.status in ("optimal", "fallback")
+
+
+def test_tuned_warm_start_is_the_shifted_plan_and_reset_drops_it(tuned):
+    a, o = random_tuned_problem(np.random.default_rng(8), near=True)
+    res = tuned.solve(a, o)
+    np.testing.assert_allclose(tuned._warm.reshape(-1, 2), np.vstack([res.plan_actions[1:], res.plan_actions[-1:]]))
+    tuned.reset()
+    assert tuned._warm is None
 
 
 @pytest.mark.parametrize("a_rl", [(0.3, 0.2), (0.7, -2.0), (-0.2, 0.5), (0.0, 0.0)])
@@ -180,7 +283,6 @@ def test_larger_r0_follows_a_rl_more_closely(dyn):
     assert dev[-1] < 0.25 * dev[0]
 
 
-finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False)
 
 
 @settings(max_examples=60, deadline=None)

@@ -6,6 +6,9 @@ follow a random walk in [-1, 1]. The shield is warm started from its previous pl
 reference (CasADi nlpsol, tol 1e-10) is timed, after the loop, on every k-th of the same problems, one start (speed
 baseline: `speedup_vs_ipopt_one_start`) and multi-start (the optimum: `speedup_vs_ipopt_reference`).
 Agreement: independent random problems (issue 3 item 2), cold shield vs multi-start reference.
+The tuned shield is timed in closed loop too (and its IPOPT backend, `tuned_ipopt`), and checked
+cold against the reference's hard-constraint solve on random problems with obstacles 0.3–5 m and
+0.25–1.2 m (`tuned_agreement`: constraint violations, statuses, cost gaps, IPOPT rescues).
 The 1-minute load average at start and end is recorded (the development machine is shared).
 Last printed line: one JSON object.
 """
@@ -115,11 +118,53 @@ def _agreement(shield, ref, cfg, n: int, seed: int) -> dict:
             "worst_rel_gap": round(worst, 6), "misses": misses[:20]}
 
 
+def _tuned_agreement(shield, ref, cfg, n: int, seed: int, d_range=(0.3, 5.0)) -> dict:
+    """Cold tuned shield vs the multi-start hard-constraint IPOPT reference on random problems."""
+    rng = np.random.default_rng(seed)
+    r, M = cfg.robot, cfg.lidar.n_sectors
+    from ..core.shield import tuned_violation  # noqa: PLC0415
+    feasible = within = worse1 = viol_1e3 = not_optimal = infeasible_fallback = 0
+    worst, worst_viol, misses = 0.0, 0.0, []
+    rescues0 = getattr(shield, "rescues", 0)
+    for i in range(n):
+        a = np.array([rng.uniform(r.v_min_mps, r.v_max_mps), rng.uniform(-r.omega_max_radps, r.omega_max_radps)])
+        d, b = rng.uniform(*d_range, M), rng.uniform(-math.pi, math.pi, M)
+        o = np.stack([d * np.cos(b), d * np.sin(b)], axis=1)
+        shield.reset()
+        res = shield.solve(a, o)
+        j_ref, plan_ref = ref.solve_tuned(a, o)
+        if plan_ref is None:
+            infeasible_fallback += res.status == "fallback" and res.reason.startswith("infeasible")
+            continue
+        feasible += 1
+        v = tuned_violation(res.trajectory, o, cfg)
+        worst_viol = max(worst_viol, v)
+        viol_1e3 += v > 1e-3
+        not_optimal += res.status != "optimal"
+        gap = res.cost - j_ref
+        ok = gap <= 1e-4 * (1 + abs(j_ref))
+        within += ok
+        worse1 += gap > 0.01 * abs(j_ref) + 1e-4
+        worst = max(worst, gap / max(abs(j_ref), 1e-9))
+        if not ok:
+            misses.append({"problem": i, "gap": round(gap, 8), "j_ref": round(j_ref, 6)})
+    return {"n": n, "obstacle_range_m": list(d_range), "reference_feasible": feasible,
+            "violation_over_1e-3": viol_1e3, "worst_violation_m": worst_viol, "not_optimal_status": not_optimal,
+            "within_1e-4_rate": round(within / max(feasible, 1), 5), "worse_than_1pct": worse1,
+            "worst_rel_gap": round(worst, 8), "reference_infeasible": n - feasible,
+            "infeasible_with_fallback_status": infeasible_fallback,
+            "ipopt_rescues": getattr(shield, "rescues", 0) - rescues0, "misses": misses[:20]}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="dynshield bench shield", description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=2000, help="closed-loop problems per shield and horizon")
     p.add_argument("--n-agree", type=int, default=2000, help="random problems for the agreement check (0: skip)")
     p.add_argument("--n-tuned", type=int, default=300, help="closed-loop problems for the tuned shield")
+    p.add_argument("--n-tuned-ipopt", type=int, default=100,
+                   help="closed-loop problems for the tuned shield's IPOPT backend (0: skip)")
+    p.add_argument("--n-agree-tuned", type=int, default=300,
+                   help="random problems for the tuned shield's check against the reference, per obstacle range (0: skip)")
     p.add_argument("--ref-every", type=int, default=20, help="time the IPOPT reference on every k-th problem")
     p.add_argument("--horizons", type=int, nargs="+", default=[10, 20])
     p.add_argument("--seed", type=int, default=0)
@@ -131,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
     out = {"bench": "shield", "machine": platform.node(), "cpus": os.cpu_count(),
            "load_avg_1m_start": round(os.getloadavg()[0], 2),
            "solver": "multi-start projected Newton + stop/go polish, loop in compiled C",
-           "tuned_solver": "IPOPT elastic, multi-start",
+           "tuned_solver": "multi-start primal log-barrier on the elastic OCP, projected Newton, loop in compiled C; "
+                           "'tuned_ipopt' = the IPOPT backend (elastic NLP, 3 starts)",
            "reference": "IPOPT (CasADi nlpsol, SX, tol 1e-10); 'ipopt_one_start' = one solve from a_RL held, "
                         "'ipopt_reference_multistart' = best of 16 arcs + 8 random starts (the agreement reference)"}
     for T in args.horizons:
@@ -141,14 +187,25 @@ def main(argv: list[str] | None = None) -> int:
         build_s = time.perf_counter() - t0
         ref = IpoptReference(cfg)
         d_stats, once, multi = _run_closed_loop(dyn, cfg, args.n, args.seed, True, ref, args.ref_every)
+        t0 = time.perf_counter()
         tuned = TunedShield(cfg)
+        t_build_s = time.perf_counter() - t0
         t_stats, _, _ = _run_closed_loop(tuned, cfg, args.n_tuned, args.seed, False)
+        t_stats = {**t_stats, "backend": tuned.backend, "starts": tuned.K, "ipopt_rescues": tuned.rescues,
+                   "build_s": round(t_build_s, 2)}
         entry = {"dynamic": {**d_stats, "backend": dyn.backend, "starts": dyn.K, "polish_rounds": dyn.n_polish,
                              "build_s": round(build_s, 2)},
                  "tuned": t_stats, "ipopt_one_start": _stats(once), "ipopt_reference_multistart": _stats(multi)}
         entry["speedup_vs_ipopt_one_start"] = round(entry["ipopt_one_start"]["median_ms"] / d_stats["median_ms"], 2)
         entry["speedup_vs_ipopt_reference"] = round(
             entry["ipopt_reference_multistart"]["median_ms"] / d_stats["median_ms"], 2)
+        if args.n_tuned_ipopt > 0:
+            tuned_ipopt = TunedShield(cfg, backend="ipopt")
+            entry["tuned_ipopt"], _, _ = _run_closed_loop(tuned_ipopt, cfg, args.n_tuned_ipopt, args.seed, False)
+            entry["tuned_speedup_vs_ipopt"] = round(entry["tuned_ipopt"]["median_ms"] / t_stats["median_ms"], 2)
+        if args.n_agree_tuned > 0:
+            entry["tuned_agreement"] = [_tuned_agreement(tuned, ref, cfg, args.n_agree_tuned, args.seed + 2),
+                                        _tuned_agreement(tuned, ref, cfg, args.n_agree_tuned, args.seed + 3, (0.25, 1.2))]
         if T == args.horizons[0] and args.n_agree > 0:
             entry["agreement"] = _agreement(dyn, ref, cfg, args.n_agree, args.seed + 1)
         out[f"T{T}"] = entry

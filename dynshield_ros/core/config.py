@@ -101,6 +101,12 @@ class ShieldConfig:
     n_polish: int = 3
     """Dynamic shield: rounds of polish after the starts (the best plan's speed profile moved one
     step later / earlier, re-solved; repeated while it improves)."""
+    tuned_n_starts: int = 6
+    """Tuned shield: initial guesses of its multi-start barrier method (warm start first)."""
+    tuned_mu0: float = 1e-2
+    """Tuned shield: first barrier parameter μ of a cold start."""
+    tuned_mu0_warm: float = 1e-3
+    """Tuned shield: first barrier parameter μ of the warm start (shifted previous plan)."""
 
 
 @dataclass(frozen=True)
@@ -181,6 +187,9 @@ def validate(cfg: Config) -> Config:
         (s.time_budget_s > 0, f"shield.time_budget_s={s.time_budget_s}: expected > 0"),
         (s.n_starts >= 1, f"shield.n_starts={s.n_starts}: expected >= 1"),
         (s.n_polish >= 0, f"shield.n_polish={s.n_polish}: expected >= 0"),
+        (s.tuned_n_starts >= 1, f"shield.tuned_n_starts={s.tuned_n_starts}: expected >= 1"),
+        (s.tuned_mu0 > 0, f"shield.tuned_mu0={s.tuned_mu0}: expected > 0"),
+        (s.tuned_mu0_warm > 0, f"shield.tuned_mu0_warm={s.tuned_mu0_warm}: expected > 0"),
     ]
     for ok, msg in checks:
         if not ok:

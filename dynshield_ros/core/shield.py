@@ -164,6 +164,18 @@ def tuned_violation(trajectory: np.ndarray, obstacles: np.ndarray, cfg: Config) 
     return float(max(0.0, np.max(need - np.linalg.norm(p - o, axis=-1))))
 
 
+def _tuned_elastic_cost(plan_actions: np.ndarray, a_rl: np.ndarray, obstacles: np.ndarray, cfg: Config,
+                        rho: float) -> float:
+    """J + ρ Σ_j max(0, max_k ((radius+δ)² − ‖p_k − o_j‖²)) (the tuned shield's elastic objective)."""
+    a = np.asarray(plan_actions, dtype=np.float64).reshape(-1, 2)
+    r0, r = cfg.shield.tuned_r0, cfg.shield.r_diag
+    j = r0[0] * (a_rl[0] - a[0, 0]) ** 2 + r0[1] * (a_rl[1] - a[0, 1]) ** 2 + float(np.sum(np.asarray(r) * a[1:] ** 2))
+    p = rollout(a, cfg.robot.dt_s)[1:, None, :2]
+    d2 = np.sum((p - np.asarray(obstacles, dtype=np.float64)[None]) ** 2, axis=-1)
+    need2 = (cfg.robot.radius_m + cfg.shield.tuned_clearance_m) ** 2
+    return float(j + rho * np.sum(np.maximum(np.max(need2 - d2, axis=0), 0.0)))
+
+
 # ---------------------------------------------------------------- symbolic OCP pieces (CasADi SX)
 
 def _sx_dynamic_cost(u: ca.SX, p: ca.SX, T: int, M: int, dt: float, rad: float, eps: float, r_diag) -> ca.SX:
@@ -244,6 +256,29 @@ def _sx_dynamic_derivatives(u: ca.SX, p: ca.SX, T: int, M: int, dt: float, rad: 
             ex[1][k] += rad_b - t * nx * ny
             ex[2][k] += rad_c + t * (1 - ny * ny)
 
+    n = 2 * T
+    grad = [ca.SX(0)] * n
+    grad[0] = -2 * r0[0] * (arl[0] - v[0])
+    grad[1] = -2 * r0[1] * (arl[1] - om[0])
+    for i in range(1, T):
+        grad[2 * i] = 2 * r_diag[0] * v[i]
+        grad[2 * i + 1] = 2 * r_diag[1] * om[i]
+    hessian = _sx_chain(T, dt, cs, sn, px, py, gx, gy, grad)
+    diag = [2 * r0[0], 2 * r0[1]] + [2 * r_diag[i % 2] for i in range(2, n)]
+    return f, grad, hessian(ex, True, diag), hessian(gn, False, diag)
+
+
+def _sx_chain(T: int, dt: float, cs, sn, px, py, gx, gy, grad: list):
+    """Chain rule through the unicycle for a term Σ_k q_k(p_k) of the objective.
+
+    gx, gy: ∂q_k/∂p_k (index k = 1..T of lists of length T+2). Adds Σ_k (∂p_k/∂u)ᵀ ∇q_k to `grad`
+    (2T, in place) and returns hessian(phi, second_order, diag): the 2T×2T matrix
+    Σ_k (∂p_k/∂u)ᵀ Φ_k (∂p_k/∂u) [+ Σ_k ∇q_k · ∂²p_k/∂u² when second_order] + diag(diag), for
+    phi = (A, B, C) the per-point 2×2 matrices Φ_k = [[A_k, B_k], [B_k, C_k]].
+    See _sx_dynamic_derivatives for the formulas.
+    """
+    zeros = lambda: [ca.SX(0)] * (T + 2)  # noqa: E731
+    n = 2 * T
     # suffix sums Σ_{k ≥ q}, q = 1..T (index T+1 holds 0)
     SGx, SGy, gp, gRp = zeros(), zeros(), zeros(), zeros()
     for k in range(T, 0, -1):
@@ -252,18 +287,11 @@ def _sx_dynamic_derivatives(u: ca.SX, p: ca.SX, T: int, M: int, dt: float, rad: 
         gp[k] = gp[k + 1] + gx[k] * px[k] + gy[k] * py[k]
         gRp[k] = gRp[k + 1] - gx[k] * py[k] + gy[k] * px[k]
 
-    n = 2 * T
-    grad = [ca.SX(0)] * n
-    grad[0] = -2 * r0[0] * (arl[0] - v[0])
-    grad[1] = -2 * r0[1] * (arl[1] - om[0])
-    for i in range(1, T):
-        grad[2 * i] = 2 * r_diag[0] * v[i]
-        grad[2 * i + 1] = 2 * r_diag[1] * om[i]
     for i in range(T):
         grad[2 * i] += dt * (cs[i] * SGx[i + 1] + sn[i] * SGy[i + 1])
         grad[2 * i + 1] += dt * (gRp[i + 1] - (-SGx[i + 1] * py[i + 1] + SGy[i + 1] * px[i + 1]))
 
-    def hessian(phi, second_order: bool):
+    def hessian(phi, second_order: bool, diag):
         A, B, C = phi
         SA, SB, SC = zeros(), zeros(), zeros()
         s0, s1x, s1y, Qa, Qb, Qc = zeros(), zeros(), zeros(), zeros(), zeros(), zeros()
@@ -305,14 +333,11 @@ def _sx_dynamic_derivatives(u: ca.SX, p: ca.SX, T: int, M: int, dt: float, rad: 
                 if second_order and l < i:
                     val += dt2 * (-sn[i] * SGx[i + 1] + cs[i] * SGy[i + 1])
                 H[2 * i][2 * l + 1] = H[2 * l + 1][2 * i] = val
-        H[0][0] += 2 * r0[0]
-        H[1][1] += 2 * r0[1]
-        for i in range(1, T):
-            H[2 * i][2 * i] += 2 * r_diag[0]
-            H[2 * i + 1][2 * i + 1] += 2 * r_diag[1]
+        for i in range(n):
+            H[i][i] += diag[i]
         return H
 
-    return f, grad, hessian(ex, True), hessian(gn, False)
+    return hessian
 
 
 def _build_dynamic_functions(T: int, M: int, dt: float, rad: float, eps: float, r_diag) -> dict:
@@ -890,32 +915,315 @@ def _sx_tuned_nlp(T: int, M: int, dt: float, rad: float, clearance: float, r0, r
 _IPOPT_QUIET = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0}
 
 
+def _sx_tuned_barrier_functions(T: int, M: int, dt: float, rad: float, clearance: float, r0, r_diag,
+                                rho: float) -> dict:
+    """The compiled pieces of TunedShield's barrier method on the elastic OCP (module docstring).
+
+    x = (u (2T), σ (M)), σ_j = ρ·s_j the scaled slacks; p = (a_RL (2), obstacles (2M), μ).
+    c_kj = ‖p_k − o_j‖² − (radius+δ)² + σ_j/ρ > 0 and σ_j > 0 (the barrier's domain), and
+
+        φ_μ(x) = J(u) + Σ_j σ_j − μ Σ_j log σ_j − μ Σ_{k,j} log c_kj.
+
+    fgh (x, p) → (φ_μ, ∇φ_μ, ∇²φ_μ) with the u-block by the structured chain rule (_sx_chain);
+    hgn (x, p) → the positive semi-definite Gauss–Newton matrix (μ/c² ∇c∇cᵀ + μ/σ² + 2R);
+    cost (x, p) → φ_μ (NaN or +inf outside the domain); aux (x, p) → (E, J, v_1..v_M) with
+    v_j = max_k ((radius+δ)² − ‖p_k − o_j‖²) and E = J + ρ Σ_j max(v_j, 0) the elastic objective.
+    """
+    n = 2 * T
+    x = ca.SX.sym("x", n + M)
+    p = ca.SX.sym("p", 3 + 2 * M)
+    u, sg, arl, mu = x[:n], x[n:], p[0:2], p[2 + 2 * M]
+    need2 = (rad + clearance) ** 2
+    v, om, cs, sn, px, py = _sx_positions(u, T, dt)
+    J = r0[0] * (arl[0] - v[0]) ** 2 + r0[1] * (arl[1] - om[0]) ** 2
+    for i in range(1, T):
+        J += r_diag[0] * v[i] ** 2 + r_diag[1] * om[i] ** 2
+    zeros = lambda: [ca.SX(0)] * (T + 2)  # noqa: E731
+    gx, gy = zeros(), zeros()
+    ex = [zeros(), zeros(), zeros()]
+    gn = [zeros(), zeros(), zeros()]
+    hx = [zeros() for _ in range(M)]  # ∂²φ/∂σ_j∂p_k
+    hy = [zeros() for _ in range(M)]
+    g_s = [1 - mu / sg[j] for j in range(M)]
+    h_ss = [mu / sg[j] ** 2 for j in range(M)]
+    phi = J + ca.sum1(sg)
+    viol = [None] * M
+    for j in range(M):
+        phi -= mu * ca.log(sg[j])
+    for k in range(1, T + 1):
+        for j in range(M):
+            dx, dy = px[k] - p[2 + 2 * j], py[k] - p[3 + 2 * j]
+            d2 = dx * dx + dy * dy
+            viol[j] = need2 - d2 if viol[j] is None else ca.fmax(viol[j], need2 - d2)
+            c = d2 - need2 + sg[j] / rho
+            phi -= mu * ca.log(c)
+            lam = mu / c                 # multiplier estimate of c_kj ≥ 0
+            l2 = lam / c
+            gx[k] += -2 * lam * dx
+            gy[k] += -2 * lam * dy
+            a, b, cc = 4 * l2 * dx * dx, 4 * l2 * dx * dy, 4 * l2 * dy * dy
+            gn[0][k] += a
+            gn[1][k] += b
+            gn[2][k] += cc
+            ex[0][k] += a - 2 * lam
+            ex[1][k] += b
+            ex[2][k] += cc - 2 * lam
+            hx[j][k] += 2 * l2 * dx / rho
+            hy[j][k] += 2 * l2 * dy / rho
+            g_s[j] -= lam / rho
+            h_ss[j] += l2 / (rho * rho)
+    grad = [ca.SX(0)] * n
+    grad[0] = -2 * r0[0] * (arl[0] - v[0])
+    grad[1] = -2 * r0[1] * (arl[1] - om[0])
+    for i in range(1, T):
+        grad[2 * i] = 2 * r_diag[0] * v[i]
+        grad[2 * i + 1] = 2 * r_diag[1] * om[i]
+    hessian = _sx_chain(T, dt, cs, sn, px, py, gx, gy, grad)
+    cross = []
+    for j in range(M):
+        col = [ca.SX(0)] * n
+        _sx_chain(T, dt, cs, sn, px, py, hx[j], hy[j], col)
+        cross.append(ca.vertcat(*col))
+    cross = ca.horzcat(*cross)                    # n × M
+    Hss = ca.diag(ca.vertcat(*h_ss))
+    diag = [2 * r0[0], 2 * r0[1]] + [2 * r_diag[i % 2] for i in range(2, n)]
+
+    def full(Huu):
+        return ca.densify(ca.blockcat([[ca.blockcat(Huu), cross], [cross.T, Hss]]))
+
+    E = J + rho * sum(ca.fmax(vj, 0) for vj in viol)
+    tag = f"T{T}_M{M}"
+    return {
+        "fgh": ca.Function(f"tshield_fgh_{tag}", [x, p], [phi, ca.vertcat(*grad, *g_s), full(hessian(ex, True, diag))]),
+        "hgn": ca.Function(f"tshield_hgn_{tag}", [x, p], [full(hessian(gn, False, diag))]),
+        "cost": ca.Function(f"tshield_cost_{tag}", [x, p], [phi]),
+        "aux": ca.Function(f"tshield_aux_{tag}", [x, p], [ca.vertcat(E, J, *viol)]),
+    }
+
+
+# TunedShield's driver, in C, after the helpers of _DRIVER_C (bounds, clip, reduce, Cholesky).
+_TUNED_C = r"""
+#define TS_NU $nu
+#define TS_M $m
+#define TS_MU $mu_idx
+static const double ts_rho = $rho;
+
+/* Projected Newton on φ_μ from x (box on u, σ free) for at most max_iter − *it iterations:
+   1 = ‖x − P(x − ∇φ)‖∞ ≤ tol, 3 = no measurable decrease (near tol), 4 = no decrease (far from it),
+   0 = iterations used up, −1 = non-finite values. The same step as ds_start (ε-active set, reduced
+   Newton matrix, Gauss–Newton matrix where that is not positive definite, backtracking Armijo
+   search with the step scale carried over); φ_μ is NaN/inf outside the barrier's domain, so a
+   trial point outside it is rejected like one without decrease. */
+static int ts_inner(const double* p, double* x, int* it, int max_iter, double tol, int* gn,
+                    casadi_int* iw, casadi_real* w) {
+  double f, fc, g[DS_N], H[DS_N * DS_N], R[DS_N * DS_N], d[DS_N], xm[DS_N], mg[DS_N];
+  int act[DS_N];
+  const casadi_real* arg[2];
+  casadi_real* res[3];
+  double scale = 1.0;
+  while (*it < max_iter) {
+    arg[0] = x; arg[1] = p; res[0] = &f; res[1] = g; res[2] = H;
+    $fgh(arg, res, iw, w, 0);
+    if (!isfinite(f)) return -1;
+    double pg = 0.0;
+    for (int k = 0; k < DS_N; ++k) {
+      if (!isfinite(g[k])) return -1;
+      pg = fmax(pg, fabs(x[k] - ds_clip(x[k] - g[k], k)));
+    }
+    if (pg <= tol) return 1;
+    for (int k = 0; k < DS_N; ++k) {
+      const double e = fmin(ds_eact[k], pg);
+      act[k] = (x[k] <= ds_lb[k] + e && g[k] > 0) || (x[k] >= ds_ub[k] - e && g[k] < 0);
+      mg[k] = -g[k];
+    }
+    ds_reduce(H, act, R);
+    if (!ds_chol(R, 1)) {
+      ++*gn;
+      arg[0] = x; arg[1] = p; res[0] = H;
+      $hgn(arg, res, iw, w, 0);
+      ds_reduce(H, act, R);
+      ds_chol(R, 0);
+    }
+    ds_chol_solve(R, mg, d);
+    double slope = 0.0;
+    for (int k = 0; k < DS_N; ++k) if (!act[k]) slope += g[k] * d[k];
+    double s_next = scale * $shrink;
+    int ok = 0;
+    for (int m = 0; m < $n_trials && !ok; ++m) {
+      const double alpha = scale * pow(0.5, m);
+      double lin = 0.0;
+      for (int k = 0; k < DS_N; ++k) {
+        xm[k] = ds_clip(x[k] + alpha * d[k], k);
+        if (act[k]) lin += g[k] * (x[k] - xm[k]);
+      }
+      arg[0] = xm; arg[1] = p; res[0] = &fc;
+      $cost(arg, res, iw, w, 0);
+      if (f - fc >= $armijo * (-alpha * slope + lin)) { ok = 1; s_next = fmin(1.0, 2.0 * alpha); }
+    }
+    if (s_next < 1e-12) return pg <= 1e3 * tol ? 3 : 4;
+    if (ok) memcpy(x, xm, sizeof(xm));
+    scale = s_next;
+    ++*it;
+  }
+  return 0;
+}
+
+/* One start from the controls in row i of X: σ_j set so that every c_kj ≥ μ_0/ρ, then barrier
+   problems for μ = μ_0, …, μ_final (μ ← max(μ_final, min(κ μ, μ^θ))), each solved to
+   ‖·‖∞ ≤ max(tol, 10 μ), the last to tol. Status 1/3 as ts_inner at μ_final, 2 = reached the
+   basin of a minimum found before (checked once μ ≤ dup_mu), 0 = iterations used up or failed.
+   F[i] = elastic objective E and J[i] = J at the last point (inf if not finite). */
+static void ts_start(double* p, double* X, int i, int* minima, int* n_min, int max_iter, double tol,
+                     double dup, double mu0, double mu_final, double dup_mu, double* F, double* J,
+                     int* iters, int* status, int* gn, casadi_int* iw, casadi_real* w) {
+  double* x = X + (long)i * DS_N;
+  double aux[2 + TS_M];
+  const casadi_real* arg[2];
+  casadi_real* res[1];
+  F[i] = INFINITY; J[i] = INFINITY; iters[i] = 0; status[i] = 0;
+  for (int k = 0; k < TS_NU; ++k) x[k] = ds_clip(x[k], k);
+  arg[0] = x; arg[1] = p; res[0] = aux;
+  $aux(arg, res, iw, w, 0);
+  for (int j = 0; j < TS_M; ++j) x[TS_NU + j] = ts_rho * fmax(aux[2 + j], 0.0) + mu0;
+  double mu = mu0;
+  for (;;) {
+    p[TS_MU] = mu;
+    const int last = mu <= mu_final * (1.0 + 1e-9);
+    const int r = ts_inner(p, x, &iters[i], max_iter, last ? tol : fmax(tol, 10.0 * mu), gn, iw, w);
+    if (r < 0) return;
+    if (r == 0) break;
+    if (last) { status[i] = (r == 1 || r == 3) ? r : 0; break; }
+    if (mu <= dup_mu) {
+      for (int m = 0; m < *n_min; ++m) {
+        const double* xm = X + (long)minima[m] * DS_N;
+        double dist = 0.0;
+        for (int k = 0; k < TS_NU; ++k) dist = fmax(dist, fabs(xm[k] - x[k]));
+        if (dist < dup) { status[i] = 2; return; }
+      }
+    }
+    mu = fmax(mu_final, fmin($mu_linear * mu, pow(mu, $mu_power)));
+  }
+  arg[0] = x; arg[1] = p; res[0] = aux;
+  $aux(arg, res, iw, w, 0);
+  if (isfinite(aux[0]) && isfinite(aux[1])) { F[i] = aux[0]; J[i] = aux[1]; }
+  if (status[i] == 1 || status[i] == 3) minima[(*n_min)++] = i;
+}
+
+/* K starts in the rows of X (K × (2T+M); the controls set, σ overwritten). Returns the row with the
+   lowest elastic objective among the converged starts, else among all finite ones, else −1.
+   p[2+2M] (μ) is used as scratch. warm: row 0 is a warm start and begins at mu0_warm. */
+CASADI_SYMBOL_EXPORT int $name(double* p, double* X, int K, int warm, int max_iter, double tol, double dup,
+                               double mu0, double mu0_warm, double mu_final, double dup_mu, double* F,
+                               double* J, int* iters, int* status, int* gn_count, casadi_int* iw, casadi_real* w) {
+  int n_min = 0, best = -1, any = -1, gn = 0;
+  int minima[K + 1];
+  for (int i = 0; i < K; ++i) {
+    ts_start(p, X, i, minima, &n_min, max_iter, tol, dup, (warm && i == 0) ? mu0_warm : mu0, mu_final,
+             dup_mu, F, J, iters, status, &gn, iw, w);
+    if (!isfinite(F[i])) continue;
+    const int conv = status[i] == 1 || status[i] == 3;
+    if (conv && (best < 0 || F[i] < F[best] - 1e-12 * (1.0 + fabs(F[best])))) best = i;
+    if (any < 0 || F[i] < F[any]) any = i;
+  }
+  *gn_count = gn;
+  return best >= 0 ? best : any;
+}
+"""
+
+
+def _tuned_driver_source(name: str, fns: dict, lb: np.ndarray, ub: np.ndarray, M: int, rho: float,
+                         n_trials: int = 4, eps_active: float = 0.05, armijo: float = 1e-4,
+                         mu_linear: float = 0.2, mu_power: float = 1.5) -> str:
+    """_DRIVER_C's helpers (up to its driver) for x = (u, σ) with σ unbounded, then _TUNED_C."""
+    big = 1e300
+    lbx = np.concatenate([lb, np.full(M, -big)])
+    ubx = np.concatenate([ub, np.full(M, big)])
+    eact = np.concatenate([eps_active * (ub - lb), np.zeros(M)])
+    arr = lambda a: ", ".join(repr(float(x)) for x in a)  # noqa: E731
+    helpers = _DRIVER_C[:_DRIVER_C.index("/* One start:")]
+    helpers = string.Template(helpers).substitute(n=len(lbx), lb=arr(lbx), ub=arr(ubx), eact=arr(eact))
+    return helpers + string.Template(_TUNED_C).substitute(
+        nu=len(lb), m=M, mu_idx=2 + 2 * M, rho=repr(float(rho)), name=name, fgh=fns["fgh"].name(),
+        hgn=fns["hgn"].name(), cost=fns["cost"].name(), aux=fns["aux"].name(), shrink=repr(0.5 ** n_trials),
+        n_trials=n_trials, armijo=repr(armijo), mu_linear=repr(mu_linear), mu_power=repr(mu_power))
+
+
 class TunedShield:
     """The classic MPC shield (Eq. mpc): hard clearance constraints, fixed R0 = shield.tuned_r0.
 
-    Solved with IPOPT (CasADi nlpsol, SX expanded) on the elastic formulation of the module
-    docstring, from a few starts (warm start, a_RL held, turning left/right at a_RL's speed).
+    Solves the elastic formulation of the module docstring (the hard OCP where it is feasible, the
+    minimum-violation plan where it is not). backend "compiled-c": a multi-start primal log-barrier
+    method whose barrier problems are solved by DynamicShield's projected Newton step, all in C
+    (see the module docstring); a start that fails, or a result that violates the clearance although
+    the stop plan keeps it, is re-solved by IPOPT (info["ipopt_rescue"]). backend "ipopt" (and
+    "auto" without a C compiler): IPOPT on the elastic NLP from min(n_starts, 3) starts.
     """
 
     RHO = 1e4
     """L1 penalty on the per-obstacle slacks (elastic / minimum-violation fallback)."""
 
-    def __init__(self, cfg: Config, horizon: int | None = None, n_starts: int = 3, tol: float = 1e-8):
+    def __init__(self, cfg: Config, horizon: int | None = None, n_starts: int | None = None, tol: float = 1e-8,
+                 backend: str = "auto", max_iter: int = 200, mu0: float | None = None,
+                 mu0_warm: float | None = None, mu_final: float = 1e-9, duplicate_tol: float = 1e-2,
+                 duplicate_mu: float = 1e-3):
         s, r = cfg.shield, cfg.robot
+        if backend not in ("auto", "ipopt"):
+            raise ValueError(f"backend={backend!r}: expected 'auto' or 'ipopt'")
         self.cfg = cfg
         self.T = int(horizon or s.horizon)
         self.M = cfg.lidar.n_sectors
-        self.K = n_starts
+        self.K = int(n_starts or s.tuned_n_starts)
         self.bounds = _Bounds(cfg, self.T)
         self.r0 = tuple(s.tuned_r0)
-        nlp = _sx_tuned_nlp(self.T, self.M, r.dt_s, r.radius_m, s.tuned_clearance_m, self.r0, s.r_diag, self.RHO)
-        self._solver = ca.nlpsol("tuned_shield", "ipopt", nlp,
-                                 {**_IPOPT_QUIET, "ipopt.tol": tol, "ipopt.max_iter": 300})
-        self._lbx = np.concatenate([self.bounds.lb, np.zeros(self.M)])
-        self._ubx = np.concatenate([self.bounds.ub, np.full(self.M, np.inf)])
-        self._guesses = _StartGuesses(self.bounds, self.T, self.K)
+        self.max_iter, self.tol, self.mu_final = max_iter, tol, mu_final
+        self.mu0 = float(s.tuned_mu0 if mu0 is None else mu0)
+        self.mu0_warm = float(s.tuned_mu0_warm if mu0_warm is None else mu0_warm)
+        self.duplicate_tol, self.duplicate_mu = duplicate_tol, duplicate_mu
+        self._need = r.radius_m + s.tuned_clearance_m
         self._warm: np.ndarray | None = None
+        self._solver = None  # IPOPT, built when first needed
+        self._c_solve = None
         self.backend = "ipopt"
+        if backend == "auto":
+            self._bind_compiled()
+        self._guesses = _StartGuesses(self.bounds, self.T, self.K if self._c_solve else min(self.K, 3))
+        self.rescues = 0
+        """Solves handed to IPOPT by the compiled backend since construction."""
+
+    # -- compiled barrier method
+    def _bind_compiled(self) -> None:
+        import ctypes  # noqa: PLC0415
+        s, r = self.cfg.shield, self.cfg.robot
+        fns = _sx_tuned_barrier_functions(self.T, self.M, r.dt_s, r.radius_m, s.tuned_clearance_m, self.r0,
+                                          s.r_diag, self.RHO)
+        name = f"tshield_solve_T{self.T}_M{self.M}"
+        so = compile_library(name, list(fns.values()),
+                             _tuned_driver_source(name, fns, self.bounds.lb, self.bounds.ub, self.M, self.RHO))
+        if so is None:
+            return
+        assert all(f.sz_arg() <= 2 and f.sz_res() <= 3 for f in fns.values())
+        self._lib = ctypes.CDLL(so)
+        fn = self._lib[name]
+        fn.restype = ctypes.c_int
+        P, I, D = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
+        fn.argtypes = [P, P, I, I, I, D, D, D, D, D, D, P, P, P, P, P, P, P]
+        n = 2 * self.T
+        self._X = np.zeros((self.K, n + self.M))
+        self._U = np.zeros((self.K, n))
+        self._F = np.zeros(self.K)
+        self._J = np.zeros(self.K)
+        self._iters = np.zeros(self.K, dtype=np.int32)
+        self._status = np.zeros(self.K, dtype=np.int32)
+        self._gn = np.zeros(1, dtype=np.int32)
+        self._P = np.zeros(3 + 2 * self.M)
+        self._w = np.zeros(max(f.sz_w() for f in fns.values()) + 1)
+        self._iw = np.zeros(max(f.sz_iw() for f in fns.values()) + 1, dtype=np.int64)
+        tail = (self.max_iter, self.tol, self.duplicate_tol, self.mu0, self.mu0_warm, self.mu_final,
+                self.duplicate_mu, self._F.ctypes.data, self._J.ctypes.data, self._iters.ctypes.data,
+                self._status.ctypes.data, self._gn.ctypes.data, self._iw.ctypes.data, self._w.ctypes.data)
+        head = (self._P.ctypes.data, self._X.ctypes.data, self.K)
+        self._c_solve = lambda warm: fn(*head, int(warm), *tail)
+        self.backend = "compiled-c"
 
     def reset(self) -> None:
         """Forget the warm start (new episode)."""
@@ -925,11 +1233,59 @@ class TunedShield:
         """a_RL (2,) physical (v, ω); obstacles (M, 2) in base_link [m]; `weights` is ignored."""
         t0 = time.perf_counter()
         a, o = _check_inputs(a_rl, obstacles, self.M)
+        if self._c_solve is None:
+            return self._solve_ipopt(a, o, t0, {})
+        n = 2 * self.T
+        warm = self._warm is not None
+        self._P[:2], self._P[2:2 + 2 * self.M] = a, o.reshape(-1)
+        self._X[:, :n] = self._guesses.fill(self._U, a, self._warm)
+        best = self._c_solve(warm)
+        st = self._status
+        counts = np.bincount(st, minlength=4).tolist()
+        info = {"total_iterations": int(self._iters.sum()), "starts": self.K, "starts_converged": counts[1] + counts[3],
+                "starts_in_known_basin": counts[2], "gauss_newton_steps": int(self._gn[0]), "backend": self.backend}
+        if best < 0:
+            return self._rescue(a, o, t0, info, "no start gave a finite plan")
+        plan = np.minimum(np.maximum(self._X[best, :n], self.bounds.lb), self.bounds.ub).reshape(self.T, 2)
+        traj = rollout(plan, self.cfg.robot.dt_s)
+        viol = tuned_violation(traj, o, self.cfg)
+        if viol > 1e-6 and float(np.min(np.linalg.norm(o, axis=1))) >= self._need:
+            # the stop plan keeps the clearance: the OCP is feasible, this local solution is not
+            return self._rescue(a, o, t0, info, f"violation {viol:.2e} m on a feasible problem")
+        info["best_start"] = int(best)
+        return self._result(plan, traj, float(self._F[best]), viol, o, int(self._iters[best]), t0, info)
+
+    def _result(self, plan, traj, cost, viol, o, iters, t0, info) -> ShieldResult:
+        self._warm = np.concatenate([plan[1:], plan[-1:]]).reshape(-1)
+        status, reason = "optimal", ""
+        if viol > 1e-6:
+            d0 = np.linalg.norm(o, axis=1)
+            j = int(np.argmin(d0 - self._need))
+            status = "fallback"
+            reason = (f"infeasible: clearance {self._need:.3f} m cannot be kept (obstacle {j} at {d0[j]:.3f} m); "
+                      f"minimum-violation plan, worst violation {viol:.3f} m")
+        info["violation_m"] = viol
+        return ShieldResult(plan[0].copy(), traj, plan, cost, status, reason, iters, time.perf_counter() - t0, info)
+
+    def _rescue(self, a, o, t0, info, why: str) -> ShieldResult:
+        self.rescues += 1
+        info["ipopt_rescue"] = why
+        return self._solve_ipopt(a, o, t0, info)
+
+    # -- IPOPT on the elastic NLP (backend "ipopt", and the compiled backend's rescue)
+    def _solve_ipopt(self, a, o, t0, info: dict) -> ShieldResult:
+        s, r = self.cfg.shield, self.cfg.robot
+        if self._solver is None:
+            nlp = _sx_tuned_nlp(self.T, self.M, r.dt_s, r.radius_m, s.tuned_clearance_m, self.r0, s.r_diag, self.RHO)
+            self._solver = ca.nlpsol("tuned_shield", "ipopt", nlp,
+                                     {**_IPOPT_QUIET, "ipopt.tol": self.tol, "ipopt.max_iter": 300})
+            self._lbx = np.concatenate([self.bounds.lb, np.zeros(self.M)])
+            self._ubx = np.concatenate([self.bounds.ub, np.full(self.M, np.inf)])
+            self._ipopt_guesses = _StartGuesses(self.bounds, self.T, min(self.K, 3))
         p = np.concatenate([a, o.reshape(-1)])
-        need = self.cfg.robot.radius_m + self.cfg.shield.tuned_clearance_m
         best = None
         total_iter = 0
-        for u0 in self._guesses(a, self._warm):
+        for u0 in self._ipopt_guesses(a, self._warm):
             x0 = np.concatenate([u0, np.full(self.M, 0.1)])
             sol = self._solver(x0=x0, p=p, lbx=self._lbx, ubx=self._ubx, lbg=0.0, ubg=np.inf)
             st = self._solver.stats()
@@ -940,26 +1296,19 @@ class TunedShield:
             f = float(sol["f"])
             if best is None or f < best[0]:
                 best = (f, x, int(st.get("iter_count", 0)))
+        info = {**info, "total_iterations": info.get("total_iterations", 0) + total_iter,
+                "backend": info.get("backend", "ipopt")}
         if best is None:
             self._warm = None
             plan = np.tile(self.bounds.stop(), (self.T, 1))
-            return ShieldResult(plan[0].copy(), rollout(plan, self.cfg.robot.dt_s), plan, float("nan"), "fallback",
+            return ShieldResult(plan[0].copy(), rollout(plan, r.dt_s), plan, float("nan"), "fallback",
                                 "solver failure: no finite IPOPT solution; stopping", 0,
-                                time.perf_counter() - t0, {"total_iterations": total_iter, "backend": self.backend})
-        f, x, it = best
+                                time.perf_counter() - t0, info)
+        _, x, it = best
         plan = self.bounds.clip(x[:2 * self.T].reshape(self.T, 2))
-        traj = rollout(plan, self.cfg.robot.dt_s)
-        viol = tuned_violation(traj, o, self.cfg)
-        self._warm = np.concatenate([plan[1:], plan[-1:]]).reshape(-1)
-        status, reason = "optimal", ""
-        if viol > 1e-6:
-            d0 = np.linalg.norm(o, axis=1)
-            j = int(np.argmin(d0 - need))
-            status = "fallback"
-            reason = (f"infeasible: clearance {need:.3f} m cannot be kept (obstacle {j} at {d0[j]:.3f} m); "
-                      f"minimum-violation plan, worst violation {viol:.3f} m")
-        return ShieldResult(plan[0].copy(), traj, plan, f, status, reason, it, time.perf_counter() - t0,
-                            {"total_iterations": total_iter, "violation_m": viol, "backend": self.backend})
+        traj = rollout(plan, r.dt_s)
+        cost = _tuned_elastic_cost(plan, a, o, self.cfg, self.RHO)  # IPOPT's slacks may be −1e-8 (bound relaxation)
+        return self._result(plan, traj, cost, tuned_violation(traj, o, self.cfg), o, it, t0, info)
 
 
 # ---------------------------------------------------------------- the IPOPT reference
