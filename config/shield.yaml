@@ -12,6 +12,7 @@ shield:
   time_budget_s: 0.05
   n_starts: 10            # dynamic shield: initial guesses of the multi-start Newton solver
   n_polish: 3             # dynamic shield: polish rounds (speed profile moved one step later/earlier)
-  tuned_n_starts: 6       # tuned shield: initial guesses of the multi-start barrier method
+  tuned_n_starts: 4       # tuned shield: initial guesses of the multi-start barrier method
+  tuned_n_starts_inside: 8  # tuned shield: starts when an obstacle is inside the clearance
   tuned_mu0: 0.01         # tuned shield: first barrier parameter of a cold start
   tuned_mu0_warm: 0.001   # tuned shield: first barrier parameter of the warm start

@@ -101,8 +101,10 @@ class ShieldConfig:
     n_polish: int = 3
     """Dynamic shield: rounds of polish after the starts (the best plan's speed profile moved one
     step later / earlier, re-solved; repeated while it improves)."""
-    tuned_n_starts: int = 6
+    tuned_n_starts: int = 4
     """Tuned shield: initial guesses of its multi-start barrier method (warm start first)."""
+    tuned_n_starts_inside: int = 8
+    """Tuned shield: initial guesses when an obstacle is inside the clearance (the OCP may be infeasible)."""
     tuned_mu0: float = 1e-2
     """Tuned shield: first barrier parameter μ of a cold start."""
     tuned_mu0_warm: float = 1e-3
@@ -188,6 +190,7 @@ def validate(cfg: Config) -> Config:
         (s.n_starts >= 1, f"shield.n_starts={s.n_starts}: expected >= 1"),
         (s.n_polish >= 0, f"shield.n_polish={s.n_polish}: expected >= 0"),
         (s.tuned_n_starts >= 1, f"shield.tuned_n_starts={s.tuned_n_starts}: expected >= 1"),
+        (s.tuned_n_starts_inside >= 1, f"shield.tuned_n_starts_inside={s.tuned_n_starts_inside}: expected >= 1"),
         (s.tuned_mu0 > 0, f"shield.tuned_mu0={s.tuned_mu0}: expected > 0"),
         (s.tuned_mu0_warm > 0, f"shield.tuned_mu0_warm={s.tuned_mu0_warm}: expected > 0"),
     ]

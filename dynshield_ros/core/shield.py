@@ -36,7 +36,9 @@ time: the OCP is then infeasible. The *fallback* is the minimum-violation plan: 
 action moves the robot out of the clearance as fast as the bounds allow while following a_RL as far
 as possible. It is returned with status "fallback" and reason "infeasible: …". When the hard OCP is
 feasible the same elastic problem returns the hard optimum (ρ exceeds the multipliers; verified
-against the IPOPT reference in test_shield.py), status "optimal".
+against the IPOPT reference in test_shield.py), status "optimal". Feasibility is decided on the
+returned plan: worst violation ≤ 1e-6 m → "optimal", else "fallback" (if every ‖o_j‖ ≥ radius + δ
+the stop plan is feasible, so a violating plan there is the solver's failure and goes to IPOPT).
 
 How DynamicShield is solved (chosen by measurement; the numbers are below).
 The OCP is non-convex with several local minima (pass an obstacle left or right, stop or go, turn on
@@ -64,6 +66,36 @@ same file (`_DRIVER_C`), compiled once with gcc -O2 and cached on disk (`$DYNSHI
 ~/.cache/dynshield_ros, keyed by a hash of the source), called once per solve through ctypes.
 Without a C compiler the same algorithm runs in Python (`_py_multistart`) on CasADi's SX virtual
 machine (≈ 200× slower, same results to rounding; a test holds them together).
+
+How TunedShield is solved (backend "compiled-c"). A multi-start *primal log-barrier method* on the
+elastic problem: with scaled slacks σ_j = ρ·s_j, x = (u, σ) minimises
+
+    φ_μ(x) = J(u) + Σ_j σ_j − μ Σ_j log σ_j − μ Σ_{k,j} log c_kj,  c_kj = ‖p_k − o_j‖² − (radius+δ)² + σ_j/ρ,
+
+over the action box, for μ = μ_0, …, 1e-9 (μ ← min(0.2 μ, μ^1.5)). Every start is strictly inside
+the barrier's domain from the outset (σ_j is set from the start's violation), so every iterate, and
+the returned plan, satisfies the elastic constraints; at the end s_j ≈ μ/ρ, i.e. the hard
+constraints hold to ≈ 1e-13 m² when the problem is feasible. Each barrier problem is solved by
+DynamicShield's projected Newton step (ε-active set on the action box, reduced Newton matrix, the
+Gauss–Newton matrix μ/c²∇c∇cᵀ + μ/σ² + 2R where it is not positive definite, backtracking Armijo
+search), plus a fraction-to-the-boundary rule on σ and a Newton-decrement stop (−½ gᵀd ≤ μ per
+barrier problem, ≤ 1e-13·(1+|φ|) for the last). ∇φ_μ, ∇²φ_μ use the same structured chain rule
+through the unicycle as DynamicShield's (`_sx_chain`; the (u, σ) cross terms are Jᵀv products);
+checked against CasADi AD in the tests. Starts (`shield.tuned_n_starts`): the shifted previous plan
+(begins at μ = `tuned_mu0_warm`), a_RL held, stop, arcs (begin at `tuned_mu0`); a start stops when it
+reaches the basin of an earlier start's minimum (once μ ≤ 1e-3) or after 50 Newton iterations; the
+lowest elastic objective wins. With an obstacle inside the clearance (the OCP may be infeasible; the
+multipliers of the elastic problem are then ≈ ρ and the primal barrier converges slowly)
+`tuned_n_starts_inside` starts and 200 iterations each: ≈ 6 / 12 ms median / p99 at T = 10, against
+IPOPT's elastic solve from 3 starts on 200 such problems: lower objective on 43, > 1 % higher on 3. The whole loop is C next to the CasADi-generated functions
+(`_TUNED_C`, compiled and cached like DynamicShield's). If no start gives a finite plan, or the
+plan violates the clearance although the stop plan keeps it, IPOPT re-solves (`info["ipopt_rescue"]`,
+`TunedShield.rescues`; 0 in the bench's samples). Without a C compiler TunedShield is IPOPT
+(elastic NLP, 3 starts). Measured (closed loop as in `dynshield bench shield`, load ≈ 3–5):
+T = 10 ≈ 0.5 / 1.3 ms median / p99 (IPOPT backend 35 / 63 ms), T = 20 ≈ 1.6 / 5 ms (IPOPT 98 /
+268 ms); against the hard-constraint IPOPT reference (16 arcs + 8 random starts) on 600 cold random
+problems (obstacles 0.3–5 m and 0.25–1.2 m): no violation, no wrong status, worst cost gap
+1.4e-7·(1+|J_ref|).
 
 Measured on the 2-core development machine, shared with two training runs (load average 3.5–5),
 T = 10, M = 4, random problems of issue 3 (median / p99 per solve):
@@ -1014,7 +1046,7 @@ static const double ts_rho = $rho;
    Newton matrix, Gauss–Newton matrix where that is not positive definite, backtracking Armijo
    search with the step scale carried over); φ_μ is NaN/inf outside the barrier's domain, so a
    trial point outside it is rejected like one without decrease. */
-static int ts_inner(const double* p, double* x, int* it, int max_iter, double tol, int* gn,
+static int ts_inner(const double* p, double* x, int* it, int max_iter, double tol, double dec_tol, int* gn,
                     casadi_int* iw, casadi_real* w) {
   double f, fc, g[DS_N], H[DS_N * DS_N], R[DS_N * DS_N], d[DS_N], xm[DS_N], mg[DS_N];
   int act[DS_N];
@@ -1036,6 +1068,7 @@ static int ts_inner(const double* p, double* x, int* it, int max_iter, double to
       act[k] = (x[k] <= ds_lb[k] + e && g[k] > 0) || (x[k] >= ds_ub[k] - e && g[k] < 0);
       mg[k] = -g[k];
     }
+
     ds_reduce(H, act, R);
     if (!ds_chol(R, 1)) {
       ++*gn;
@@ -1047,10 +1080,15 @@ static int ts_inner(const double* p, double* x, int* it, int max_iter, double to
     ds_chol_solve(R, mg, d);
     double slope = 0.0;
     for (int k = 0; k < DS_N; ++k) if (!act[k]) slope += g[k] * d[k];
-    double s_next = scale * $shrink;
+    /* Newton decrement: φ_μ − min φ_μ ≈ −slope/2 on the free variables */
+    if (-0.5 * slope <= dec_tol * (1.0 + fabs(f))) return 1;
+    /* fraction to the boundary σ_j > 0 (the c_kj are left to the backtracking) */
+    double amax = scale;
+    for (int j = TS_NU; j < DS_N; ++j) if (d[j] < 0.0) amax = fmin(amax, -$tau * x[j] / d[j]);
+    double s_next = amax * $shrink;
     int ok = 0;
     for (int m = 0; m < $n_trials && !ok; ++m) {
-      const double alpha = scale * pow(0.5, m);
+      const double alpha = amax * pow(0.5, m);
       double lin = 0.0;
       for (int k = 0; k < DS_N; ++k) {
         xm[k] = ds_clip(x[k] + alpha * d[k], k);
@@ -1089,7 +1127,8 @@ static void ts_start(double* p, double* X, int i, int* minima, int* n_min, int m
   for (;;) {
     p[TS_MU] = mu;
     const int last = mu <= mu_final * (1.0 + 1e-9);
-    const int r = ts_inner(p, x, &iters[i], max_iter, last ? tol : fmax(tol, 10.0 * mu), gn, iw, w);
+    const int r = ts_inner(p, x, &iters[i], max_iter, last ? tol : fmax(tol, 10.0 * mu),
+                           last ? $dec_final : $dec_stage * mu, gn, iw, w);
     if (r < 0) return;
     if (r == 0) break;
     if (last) { status[i] = (r == 1 || r == 3) ? r : 0; break; }
@@ -1133,7 +1172,8 @@ CASADI_SYMBOL_EXPORT int $name(double* p, double* X, int K, int warm, int max_it
 
 def _tuned_driver_source(name: str, fns: dict, lb: np.ndarray, ub: np.ndarray, M: int, rho: float,
                          n_trials: int = 4, eps_active: float = 0.05, armijo: float = 1e-4,
-                         mu_linear: float = 0.2, mu_power: float = 1.5) -> str:
+                         mu_linear: float = 0.2, mu_power: float = 1.5, tau: float = 0.995,
+                         dec_stage: float = 1.0, dec_final: float = 1e-13) -> str:
     """_DRIVER_C's helpers (up to its driver) for x = (u, σ) with σ unbounded, then _TUNED_C."""
     big = 1e300
     lbx = np.concatenate([lb, np.full(M, -big)])
@@ -1145,7 +1185,8 @@ def _tuned_driver_source(name: str, fns: dict, lb: np.ndarray, ub: np.ndarray, M
     return helpers + string.Template(_TUNED_C).substitute(
         nu=len(lb), m=M, mu_idx=2 + 2 * M, rho=repr(float(rho)), name=name, fgh=fns["fgh"].name(),
         hgn=fns["hgn"].name(), cost=fns["cost"].name(), aux=fns["aux"].name(), shrink=repr(0.5 ** n_trials),
-        n_trials=n_trials, armijo=repr(armijo), mu_linear=repr(mu_linear), mu_power=repr(mu_power))
+        n_trials=n_trials, armijo=repr(armijo), mu_linear=repr(mu_linear), mu_power=repr(mu_power), tau=repr(tau),
+        dec_stage=repr(dec_stage), dec_final=repr(dec_final))
 
 
 class TunedShield:
@@ -1157,15 +1198,20 @@ class TunedShield:
     (see the module docstring); a start that fails, or a result that violates the clearance although
     the stop plan keeps it, is re-solved by IPOPT (info["ipopt_rescue"]). backend "ipopt" (and
     "auto" without a C compiler): IPOPT on the elastic NLP from min(n_starts, 3) starts.
+    `cost` is the elastic objective J + ρ Σ_j s_j of the plan (= J when status is "optimal").
+
+    >>> sh = TunedShield(default_config())
+    >>> res = sh.solve(np.array([0.4, 0.0]), obstacles)   # obstacles (M, 2) in base_link
+    >>> res.action, res.status                             # "fallback" + reason when infeasible
     """
 
     RHO = 1e4
     """L1 penalty on the per-obstacle slacks (elastic / minimum-violation fallback)."""
 
     def __init__(self, cfg: Config, horizon: int | None = None, n_starts: int | None = None, tol: float = 1e-8,
-                 backend: str = "auto", max_iter: int = 200, mu0: float | None = None,
+                 backend: str = "auto", max_iter: int = 50, mu0: float | None = None,
                  mu0_warm: float | None = None, mu_final: float = 1e-9, duplicate_tol: float = 1e-2,
-                 duplicate_mu: float = 1e-3):
+                 duplicate_mu: float = 1e-3, n_starts_inside: int | None = None):
         s, r = cfg.shield, cfg.robot
         if backend not in ("auto", "ipopt"):
             raise ValueError(f"backend={backend!r}: expected 'auto' or 'ipopt'")
@@ -1173,6 +1219,8 @@ class TunedShield:
         self.T = int(horizon or s.horizon)
         self.M = cfg.lidar.n_sectors
         self.K = int(n_starts or s.tuned_n_starts)
+        self.K_hard = max(self.K, int(n_starts_inside or s.tuned_n_starts_inside))
+        self.max_iter_hard = max(max_iter, 4 * max_iter)
         self.bounds = _Bounds(cfg, self.T)
         self.r0 = tuple(s.tuned_r0)
         self.max_iter, self.tol, self.mu_final = max_iter, tol, mu_final
@@ -1186,7 +1234,9 @@ class TunedShield:
         self.backend = "ipopt"
         if backend == "auto":
             self._bind_compiled()
-        self._guesses = _StartGuesses(self.bounds, self.T, self.K if self._c_solve else min(self.K, 3))
+        if self._c_solve is not None:
+            self._guesses = {False: _StartGuesses(self.bounds, self.T, self.K),
+                             True: _StartGuesses(self.bounds, self.T, self.K_hard)}
         self.rescues = 0
         """Solves handed to IPOPT by the compiled backend since construction."""
 
@@ -1208,21 +1258,22 @@ class TunedShield:
         P, I, D = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
         fn.argtypes = [P, P, I, I, I, D, D, D, D, D, D, P, P, P, P, P, P, P]
         n = 2 * self.T
-        self._X = np.zeros((self.K, n + self.M))
-        self._U = np.zeros((self.K, n))
-        self._F = np.zeros(self.K)
-        self._J = np.zeros(self.K)
-        self._iters = np.zeros(self.K, dtype=np.int32)
-        self._status = np.zeros(self.K, dtype=np.int32)
+        k = self.K_hard
+        self._X = np.zeros((k, n + self.M))
+        self._U = {False: np.zeros((self.K, n)), True: np.zeros((k, n))}
+        self._F = np.zeros(k)
+        self._J = np.zeros(k)
+        self._iters = np.zeros(k, dtype=np.int32)
+        self._status = np.zeros(k, dtype=np.int32)
         self._gn = np.zeros(1, dtype=np.int32)
         self._P = np.zeros(3 + 2 * self.M)
         self._w = np.zeros(max(f.sz_w() for f in fns.values()) + 1)
         self._iw = np.zeros(max(f.sz_iw() for f in fns.values()) + 1, dtype=np.int64)
-        tail = (self.max_iter, self.tol, self.duplicate_tol, self.mu0, self.mu0_warm, self.mu_final,
+        tail = (self.tol, self.duplicate_tol, self.mu0, self.mu0_warm, self.mu_final,
                 self.duplicate_mu, self._F.ctypes.data, self._J.ctypes.data, self._iters.ctypes.data,
                 self._status.ctypes.data, self._gn.ctypes.data, self._iw.ctypes.data, self._w.ctypes.data)
-        head = (self._P.ctypes.data, self._X.ctypes.data, self.K)
-        self._c_solve = lambda warm: fn(*head, int(warm), *tail)
+        head = (self._P.ctypes.data, self._X.ctypes.data)
+        self._c_solve = lambda k, warm, max_iter: fn(*head, k, int(warm), max_iter, *tail)
         self.backend = "compiled-c"
 
     def reset(self) -> None:
@@ -1238,11 +1289,16 @@ class TunedShield:
         n = 2 * self.T
         warm = self._warm is not None
         self._P[:2], self._P[2:2 + 2 * self.M] = a, o.reshape(-1)
-        self._X[:, :n] = self._guesses.fill(self._U, a, self._warm)
-        best = self._c_solve(warm)
-        st = self._status
+        # an obstacle inside the clearance: the stop plan is infeasible and the OCP may be too; the
+        # elastic problem's landscape is then steep (ρ) and rugged: more starts, more iterations
+        hard = bool(np.min(np.einsum("ij,ij->i", o, o)) < self._need ** 2)
+        k = self.K_hard if hard else self.K
+        self._X[:k, :n] = self._guesses[hard].fill(self._U[hard], a, self._warm)
+        best = self._c_solve(k, warm, self.max_iter_hard if hard else self.max_iter)
+        st = self._status[:k]
         counts = np.bincount(st, minlength=4).tolist()
-        info = {"total_iterations": int(self._iters.sum()), "starts": self.K, "starts_converged": counts[1] + counts[3],
+        info = {"total_iterations": int(self._iters[:k].sum()), "starts": k, "inside_clearance": hard,
+                "starts_converged": counts[1] + counts[3],
                 "starts_in_known_basin": counts[2], "gauss_newton_steps": int(self._gn[0]), "backend": self.backend}
         if best < 0:
             return self._rescue(a, o, t0, info, "no start gave a finite plan")
