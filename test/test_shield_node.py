@@ -252,7 +252,8 @@ def test_malformed_scan_stops_with_an_error_naming_the_scan(rig, kind):
     assert a is not None and np.all(a == 0)
     assert r.cmds[-1][0] - t0 < PERIOD
     status, values = r.diag_values()
-    assert status.level == ros_io.ERROR and "scan" in status.message and int(values["fallback_scan_invalid"]) == 1
+    # ≥ 1: the watchdog may already have repeated the stop for the still-invalid source
+    assert status.level == ros_io.ERROR and "scan" in status.message and int(values["fallback_scan_invalid"]) >= 1
 
 
 def test_stale_odom_stops_within_one_control_period(rig):
