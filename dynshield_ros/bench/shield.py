@@ -145,13 +145,13 @@ def _tuned_agreement(shield, ref, cfg, n: int, seed: int, d_range=(0.3, 5.0)) ->
         ok = gap <= 1e-4 * (1 + abs(j_ref))
         within += ok
         worse1 += gap > 0.01 * abs(j_ref) + 1e-4
-        worst = max(worst, gap / max(abs(j_ref), 1e-9))
+        worst = max(worst, gap / (1 + abs(j_ref)))
         if not ok:
             misses.append({"problem": i, "gap": round(gap, 8), "j_ref": round(j_ref, 6)})
     return {"n": n, "obstacle_range_m": list(d_range), "reference_feasible": feasible,
             "violation_over_1e-3": viol_1e3, "worst_violation_m": worst_viol, "not_optimal_status": not_optimal,
             "within_1e-4_rate": round(within / max(feasible, 1), 5), "worse_than_1pct": worse1,
-            "worst_rel_gap": round(worst, 8), "reference_infeasible": n - feasible,
+            "worst_gap_over_1_plus_jref": float(f"{worst:.3g}"), "reference_infeasible": n - feasible,
             "infeasible_with_fallback_status": infeasible_fallback,
             "ipopt_rescues": getattr(shield, "rescues", 0) - rescues0, "misses": misses[:20]}
 
