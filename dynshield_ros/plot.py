@@ -36,6 +36,8 @@ def collect(runs_dir: str) -> dict[tuple[str, str], list[dict]]:
     out: dict[tuple[str, str], list[dict]] = {}
     for path in sorted(glob(os.path.join(runs_dir, "*", "*", "*", "metrics.csv"))):
         seed_dir = os.path.dirname(path)
+        if not os.path.basename(seed_dir).isdigit():  # e.g. a run moved aside as <seed>.stale-<time>
+            continue
         method_dir = os.path.dirname(seed_dir)
         env, method = os.path.basename(os.path.dirname(method_dir)), os.path.basename(method_dir)
         m = read_metrics(path)

@@ -60,6 +60,8 @@ def claims(data: dict) -> list[tuple[str, str, bool | None, str]]:
 def _run_time(runs: str) -> list[str]:
     lines = []
     for path in sorted(glob(os.path.join(runs, "*", "*", "*", "metrics.csv"))):
+        if not os.path.basename(os.path.dirname(path)).isdigit():
+            continue
         with open(path, encoding="utf-8") as f:
             last = f.read().strip().splitlines()[-1].split(",")
         with open(path, encoding="utf-8") as f:

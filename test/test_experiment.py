@@ -24,8 +24,19 @@ def test_local_sweep_then_rerun_skips_finished(tmp_path, capsys):
     assert os.path.exists(tmp_path / "results" / "figure.png")
     summary = (tmp_path / "results" / "summary.md").read_text()
     assert "| sac |" in summary and "| sac_pid |" in summary
-    again = _run(tmp_path, capsys, "--workers", "2")
+    again = _run(tmp_path, capsys, "--workers", "2", "--export", str(tmp_path / "export"))
     assert again["trained"] == 0  # everything finished: nothing retrained
+    assert (tmp_path / "export" / "env1" / "sac_pid" / "0" / "metrics.csv").exists()
+    assert not (tmp_path / "export" / "env1" / "sac_pid" / "0" / "checkpoint.pt").exists()
+
+
+def test_a_run_without_checkpoint_is_moved_aside_not_deleted(tmp_path, capsys):
+    out = tmp_path / "runs" / "env1" / "sac" / "0"
+    out.mkdir(parents=True)
+    (out / "metrics.csv").write_text("step\n1\n")
+    _run(tmp_path, capsys, "--workers", "1")
+    stale = list((tmp_path / "runs" / "env1" / "sac").glob("0.stale-*"))
+    assert len(stale) == 1 and (stale[0] / "metrics.csv").read_text() == "step\n1\n"
 
 
 def test_interrupted_sweep_resumes_unfinished_run(tmp_path, capsys):
