@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
             pub_scan.publish(ros_io.make_scan_msg(res.ranges, stamp, "laser", cfg))
             end = t0 + 0.5
             while len(got) == n and time.perf_counter() < end:
-                rclpy.spin_once(node, timeout_sec=0.001)
+                rclpy.spin_once(node, timeout_sec=0.05)  # returns as soon as a message is in
             if len(got) == n:
                 lost += 1
                 v = np.zeros(2)
