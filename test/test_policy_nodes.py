@@ -112,7 +112,8 @@ def test_layout_mismatch_is_refused_naming_the_field(graph, tmp_path):
         make(TaskPolicyNode, policy_path=str(tmp_path / "missing.pt"))
 
 
-def test_supervisor_node_weights_match_core(graph, policies):
+def _supervisor_tick(graph, policies, task_cmd):
+    """A supervisor node fed one tick (task command first, then odom and scan)."""
     make, probe, ex = graph
     node = make(SupervisorNode, policy_path=f"{policies}/supervisor.pt")
     ex.add_node(node)
@@ -122,9 +123,14 @@ def test_supervisor_node_weights_match_core(graph, policies):
     po = probe.create_publisher(type(odom), "/odom", ros_io.ODOM_QOS)
     pt = probe.create_publisher(Twist, "/task/cmd_vel", ros_io.CMD_QOS)
     assert spin_until(ex, lambda: ps.get_subscription_count() and po.get_subscription_count() and pt.get_subscription_count())
-    pt.publish(ros_io.make_twist(0.3, -0.2))  # arrives before the scan: still paired with it
+    pt.publish(ros_io.make_twist(*task_cmd))  # arrives before the scan: still paired with it
     po.publish(odom)
     ps.publish(scan)
+    return node, out, res, ex
+
+
+def test_supervisor_node_weights_match_core(graph, policies):
+    node, out, res, ex = _supervisor_tick(graph, policies, (0.3, -0.2))
     assert spin_until(ex, lambda: len(out.msgs) == 1)
     w = np.array(out.msgs[0].data)
     assert w.shape == (2 + CFG.lidar.n_sectors,)
@@ -137,17 +143,6 @@ def test_supervisor_node_weights_match_core(graph, policies):
 
 
 def test_nan_task_command_gives_no_weights(graph, policies):
-    make, probe, ex = graph
-    node = make(SupervisorNode, policy_path=f"{policies}/supervisor.pt")
-    ex.add_node(node)
-    out = Collector(probe, Float32MultiArray, "/shield/weights", ros_io.CMD_QOS)
-    _, (scan, odom, _goal) = _world_msgs()
-    ps = probe.create_publisher(type(scan), "/scan", ros_io.SENSOR_QOS)
-    po = probe.create_publisher(type(odom), "/odom", ros_io.ODOM_QOS)
-    pt = probe.create_publisher(Twist, "/task/cmd_vel", ros_io.CMD_QOS)
-    assert spin_until(ex, lambda: ps.get_subscription_count() and po.get_subscription_count() and pt.get_subscription_count())
-    pt.publish(ros_io.make_twist(float("nan"), 0.0))
-    po.publish(odom)
-    ps.publish(scan)
+    node, out, _res, ex = _supervisor_tick(graph, policies, (float("nan"), 0.0))
     spin_until(ex, lambda: node.stats["bad_input"] > 0, timeout_s=2.0)
     assert out.msgs == [] and node.stats["bad_input"] == 1
