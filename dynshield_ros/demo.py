@@ -61,13 +61,17 @@ def graph_nodes(args) -> list[str]:
     return names
 
 
+def node_command(name: str, params: dict) -> list[str]:
+    """The command line that runs executable `name` (MODULES) with ROS parameters, in this Python."""
+    mod, _, fn = MODULES[name].partition(":")
+    code = f"import sys; from {mod} import {fn or 'main'} as m; sys.exit(m())"
+    return [sys.executable, "-c", code, *_ros_args(params)]
+
+
 def start_processes(args, env: dict) -> list[subprocess.Popen]:
     procs = []
     for name in graph_nodes(args):
-        mod = MODULES[name]
-        code = (f"import sys; from {mod.split(':')[0]} import {mod.split(':')[1] if ':' in mod else 'main'} as m; "
-                f"sys.exit(m())")
-        cmd = [sys.executable, "-c", code, *_ros_args(node_params(args, name))]
+        cmd = node_command(name, node_params(args, name))
         procs.append(subprocess.Popen(cmd, env=env, start_new_session=True,
                                       stdout=subprocess.DEVNULL if not args.verbose else None,
                                       stderr=None if args.verbose else subprocess.PIPE))

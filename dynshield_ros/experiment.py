@@ -56,16 +56,14 @@ def run_one(spec: dict) -> dict:
 
 def final_rows(runs: str) -> dict[tuple[str, str], list[dict]]:
     """{(env, method): [last metrics row of each seed]}"""
+    from .plot import iter_runs  # noqa: PLC0415
+
     out: dict[tuple[str, str], list[dict]] = {}
-    for env in sorted(os.listdir(runs)) if os.path.isdir(runs) else []:
-        for method in sorted(os.listdir(os.path.join(runs, env))):
-            for seed in sorted(d for d in os.listdir(os.path.join(runs, env, method)) if d.isdigit()):
-                path = os.path.join(runs, env, method, seed, "metrics.csv")
-                if os.path.exists(path):
-                    with open(path, newline="", encoding="utf-8") as f:
-                        rows = list(csv.DictReader(f))
-                    if rows:
-                        out.setdefault((env, method), []).append({"seed": seed, **rows[-1]})
+    for env, method, seed, path in iter_runs(runs):
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.DictReader(f))
+        if rows:
+            out.setdefault((env, method), []).append({"seed": seed, **rows[-1]})
     return out
 
 

@@ -31,15 +31,21 @@ def read_metrics(path: str) -> dict[str, np.ndarray]:
     return {k: np.array([float(r[k]) if r[k] not in ("", "nan") else np.nan for r in rows]) for k in rows[0]}
 
 
+def iter_runs(runs_dir: str):
+    """(env, method, seed, metrics.csv path) of every run folder <runs>/<env>/<method>/<seed>;
+    folders whose seed is not a number (a run moved aside as <seed>.stale-<time>) are skipped."""
+    for path in sorted(glob(os.path.join(runs_dir, "*", "*", "*", "metrics.csv"))):
+        seed_dir = os.path.dirname(path)
+        method_dir = os.path.dirname(seed_dir)
+        if os.path.basename(seed_dir).isdigit():
+            yield os.path.basename(os.path.dirname(method_dir)), os.path.basename(method_dir), \
+                os.path.basename(seed_dir), path
+
+
 def collect(runs_dir: str) -> dict[tuple[str, str], list[dict]]:
     """{(env, method): [metrics of each seed]}"""
     out: dict[tuple[str, str], list[dict]] = {}
-    for path in sorted(glob(os.path.join(runs_dir, "*", "*", "*", "metrics.csv"))):
-        seed_dir = os.path.dirname(path)
-        if not os.path.basename(seed_dir).isdigit():  # e.g. a run moved aside as <seed>.stale-<time>
-            continue
-        method_dir = os.path.dirname(seed_dir)
-        env, method = os.path.basename(os.path.dirname(method_dir)), os.path.basename(method_dir)
+    for env, method, _seed, path in iter_runs(runs_dir):
         m = read_metrics(path)
         if m:
             out.setdefault((env, method), []).append(m)

@@ -59,16 +59,10 @@ def claims(data: dict) -> list[tuple[str, str, bool | None, str]]:
 
 def _run_time(runs: str) -> list[str]:
     lines = []
-    for path in sorted(glob(os.path.join(runs, "*", "*", "*", "metrics.csv"))):
-        if not os.path.basename(os.path.dirname(path)).isdigit():
-            continue
-        with open(path, encoding="utf-8") as f:
-            last = f.read().strip().splitlines()[-1].split(",")
-        with open(path, encoding="utf-8") as f:
-            header = f.readline().strip().split(",")
-        row = dict(zip(header, last))
-        rel = os.path.relpath(os.path.dirname(path), runs)
-        lines.append(f"| {rel} | {int(float(row['step']))} | {float(row['wall_s']) / 3600:.2f} h |")
+    for (env, method), rows in sorted(final_rows(runs).items()):
+        for row in rows:
+            lines.append(f"| {env}/{method}/{row['seed']} | {int(float(row['step']))} | "
+                         f"{float(row['wall_s']) / 3600:.2f} h |")
     return lines
 
 

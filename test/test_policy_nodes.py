@@ -8,7 +8,6 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float32MultiArray
 
 from dynshield_ros import ros_io
-from dynshield_ros.core import spaces
 from dynshield_ros.core.config import default_config, from_dict
 from dynshield_ros.core.pipeline import observe, supervisor_step, task_step
 from dynshield_ros.core.sac import load_policy

@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
 import time
 
@@ -37,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     from .. import ros_io  # noqa: PLC0415
     from ..core import config as core_config  # noqa: PLC0415
     from ..core.world import World  # noqa: PLC0415
-    from ..demo import MODULES, _ros_args, stop_processes  # noqa: PLC0415
+    from ..demo import node_command, stop_processes  # noqa: PLC0415
     import subprocess  # noqa: PLC0415
 
     cfg = core_config.default_config(args.env)
@@ -56,14 +55,12 @@ def main(argv: list[str] | None = None) -> int:
     names = ["task_policy_node", "shield_node"] + (["supervisor_node"] if args.mode == "dynamic" else [])
     procs = []
     for name in names:
-        mod, _, fn = MODULES[name].partition(":")
         params = {"world.env": args.env}
         if name != "shield_node":
             params["policy_path"] = os.path.join(policy, "task.pt" if name == "task_policy_node" else "supervisor.pt")
         else:
             params["mode"] = args.mode
-        code = f"import sys; from {mod} import {fn or 'main'} as m; sys.exit(m())"
-        procs.append(subprocess.Popen([sys.executable, "-c", code, *_ros_args(params)], start_new_session=True,
+        procs.append(subprocess.Popen(node_command(name, params), start_new_session=True,
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
     rclpy.init()
     node = rclpy.create_node("bench_loop")

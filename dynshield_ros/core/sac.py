@@ -18,7 +18,6 @@ straightforward CleanRL-style implementation (`dynshield_ros.bench.sac.PlainSAC`
 """
 from __future__ import annotations
 
-import collections
 import dataclasses
 import math
 import os
