@@ -11,7 +11,7 @@ import torch
 from dynshield_ros.bench.sac import PlainSAC
 from dynshield_ros.core.config import Config
 from dynshield_ros.core.replay import ReplayBuffer
-from dynshield_ros.core.sac import Actor, Agent, SACConfig, load_policy, lr_factor
+from dynshield_ros.core.sac import Actor, Agent, FusedAdam, SACConfig, load_policy, lr_factor
 from dynshield_ros.core.spaces import layout
 
 torch.set_num_threads(1)  # the tests run in parallel workers on a 2-core machine
@@ -72,6 +72,36 @@ def test_fast_update_matches_plain_reference(variant, compile_):
             for pa_, pb_ in zip(net_a.parameters(), net_b.parameters()):
                 _close(pa_, pb_, "parameters after 3 steps")
     _close(agent.log_alpha.detach(), plain.log_alpha.detach(), "log_alpha after 3 steps")
+
+
+def test_fused_adam_is_torch_adam_and_reads_its_state():
+    torch.manual_seed(0)
+    mine = [torch.randn(5, 3, requires_grad=True), torch.randn(3, requires_grad=True)]
+    ref = [p.detach().clone().requires_grad_(True) for p in mine]
+    opt, ref_opt = FusedAdam(mine, lr=3e-3), torch.optim.Adam(ref, lr=3e-3)
+    for step in range(4):
+        grads = [torch.randn_like(p) for p in mine]
+        for p, q, g in zip(mine, ref, grads):
+            p.grad, q.grad = g.clone(), g.clone()
+        opt.param_groups[0]["lr"] = ref_opt.param_groups[0]["lr"] = 3e-3 / (step + 1)
+        opt.step()
+        ref_opt.step()
+        for p, q in zip(mine, ref):
+            _close(p.detach(), q.detach(), f"Adam step {step}")
+    # a checkpoint written with torch.optim.Adam loads, and continues identically
+    other = FusedAdam([p.detach().clone() for p in ref], lr=1.0)
+    other.load_state_dict(ref_opt.state_dict())
+    assert other.param_groups[0]["lr"] == pytest.approx(3e-3 / 4)
+    for p, g in zip(other.params, [torch.ones_like(p) for p in ref]):
+        p.grad = g
+    for q in ref:
+        q.grad = torch.ones_like(q)
+    other.step()
+    ref_opt.step()
+    for p, q in zip(other.params, ref):
+        _close(p, q.detach(), "after loading torch.optim.Adam's state")
+    with pytest.raises(ValueError, match="parameter 0 has shape"):
+        FusedAdam([torch.zeros(2, 2), torch.zeros(3)], lr=1.0).load_state_dict(ref_opt.state_dict())
 
 
 def test_log_prob_matches_torch_distributions():

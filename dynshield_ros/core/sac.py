@@ -157,10 +157,11 @@ class Actor(nn.Module):
         """Reparameterised action a = tanh(u), u = mean + std·ε, and log π(a|s) (B,)."""
         mean, log_std = self(obs)
         u = mean + log_std.exp() * eps
-        # log N(u; mean, std) with (u − mean)/std = ε, minus log|det da/du| = Σ log(1 − tanh²u),
-        # written as 2·(log 2 − u − softplus(−2u)) which is exact and finite for large |u|.
-        log_prob = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2.0 * math.pi)).sum(-1)
-        log_prob = log_prob - (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)
+        # log N(u; mean, std) = −ε²/2 − log std − log(2π)/2 with (u − mean)/std = ε, minus
+        # log|det da/du| = Σ log(1 − tanh²u) = Σ 2·(log 2 − u − softplus(−2u)), which is exact and
+        # finite for large |u|. The constants are summed once: fewer kernels, the same value.
+        const = self.act_dim * (0.5 * math.log(2.0 * math.pi) + 2.0 * math.log(2.0))
+        log_prob = (2.0 * (u + F.softplus(-2.0 * u)) - log_std - 0.5 * eps.pow(2)).sum(-1) - const
         return torch.tanh(u), log_prob
 
     def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
@@ -221,6 +222,59 @@ def lr_factor(cfg: SACConfig, updates_done: int) -> float:
     return f + (1.0 - f) * 0.5 * (1.0 + math.cos(math.pi * t))
 
 
+class FusedAdam:
+    """torch.optim.Adam(fused=True)'s update, called directly on a fixed parameter list.
+
+    The same kernel and maths as the library optimiser (step count, bias corrections, ε outside the
+    square root, one multi-tensor kernel for all parameters), without the Optimizer machinery,
+    whose Python work per step costs more than the kernel itself at these sizes.
+    `param_groups[0]["lr"]` is read every step (schedules set it); `state_dict()` and
+    `load_state_dict()` use torch.optim.Adam's layout, so either can read the other's state.
+    """
+
+    def __init__(self, params: list[torch.Tensor], lr: float, betas: tuple = (0.9, 0.999), eps: float = 1e-8):
+        self.params = list(params)
+        self.param_groups = [{"lr": float(lr), "betas": tuple(betas), "eps": float(eps), "weight_decay": 0.0,
+                              "amsgrad": False, "maximize": False, "foreach": None, "capturable": False,
+                              "differentiable": False, "fused": True, "decoupled_weight_decay": False,
+                              "params": list(range(len(self.params)))}]
+        self.exp_avg = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
+        # One step count for all parameters (they always step together); float32, as torch keeps it.
+        self.step_count = torch.zeros(())
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    def step(self) -> None:
+        g = self.param_groups[0]
+        self.step_count += 1.0
+        torch._fused_adam_(self.params, [p.grad for p in self.params], self.exp_avg, self.exp_avg_sq, [],
+                           [self.step_count] * len(self.params), lr=g["lr"], beta1=g["betas"][0], beta2=g["betas"][1],
+                           weight_decay=0.0, eps=g["eps"], amsgrad=False, maximize=False)
+
+    def state_dict(self) -> dict:
+        state = {i: {"step": self.step_count.clone(), "exp_avg": m.clone(), "exp_avg_sq": v.clone()}
+                 for i, (m, v) in enumerate(zip(self.exp_avg, self.exp_avg_sq))}
+        return {"state": state, "param_groups": [dict(self.param_groups[0])]}
+
+    def load_state_dict(self, state: dict) -> None:
+        if len(state["state"]) != len(self.params):
+            raise ValueError(f"FusedAdam.load_state_dict: the state has {len(state['state'])} parameters; "
+                             f"this optimiser has {len(self.params)}")
+        with torch.no_grad():
+            for i, p in enumerate(self.params):
+                st = state["state"][i]
+                if st["exp_avg"].shape != p.shape:
+                    raise ValueError(f"FusedAdam.load_state_dict: parameter {i} has shape "
+                                     f"{tuple(st['exp_avg'].shape)} in the state; expected {tuple(p.shape)}")
+                self.exp_avg[i].copy_(st["exp_avg"])
+                self.exp_avg_sq[i].copy_(st["exp_avg_sq"])
+                self.step_count.fill_(float(st["step"]))
+        self.param_groups[0]["lr"] = float(state["param_groups"][0]["lr"])
+
+
 def _as_batch(obs) -> tuple[torch.Tensor, bool]:
     x = torch.as_tensor(np.asarray(obs, dtype=np.float32))
     return (x.unsqueeze(0), True) if x.dim() == 1 else (x, False)
@@ -247,11 +301,11 @@ class Agent:
         self.critic_params = list(self.critic.parameters())
         self.target_params = list(self.critic_target.parameters())
         critic_lr = cfg.lr if cfg.critic_lr is None else cfg.critic_lr
-        self.critic_opt = torch.optim.Adam(self.critic_params, lr=critic_lr, fused=True)
         # Actor and α step together: their losses share no parameters, so one backward and one
         # fused Adam call give the same result as two.
         self.policy_params = self.actor_params + ([self.log_alpha] if cfg.autotune else [])
-        self.actor_opt = torch.optim.Adam(self.policy_params, lr=cfg.lr, fused=True)
+        self.critic_opt = FusedAdam(self.critic_params, lr=critic_lr)
+        self.actor_opt = FusedAdam(self.policy_params, lr=cfg.lr)
         self._base_lrs = [(self.critic_opt, critic_lr), (self.actor_opt, cfg.lr)]
         # λ: a tensor so the actor loss reads it without a host sync.
         self.lagrange = torch.tensor(float(cfg.lambda_init), requires_grad=cfg.variant == "sac_lag")
@@ -299,7 +353,8 @@ class Agent:
                 y_c = b["cost"] + bootstrap * q_next[2]
                 y = torch.cat([y, y_c.unsqueeze(0)])
         q = self.critic(b["obs"], b["act"])
-        return (q - y).pow(2).mean(dim=1).sum(), q
+        # Σ_k mean_B (Q_k − y_k)²: one fused kernel (and one in the backward) instead of four.
+        return F.mse_loss(q, y, reduction="sum") / q.shape[1], q
 
     def _actor_loss_eager(self, obs: torch.Tensor, eps: torch.Tensor, alpha: torch.Tensor,
                           lagrange: torch.Tensor):
@@ -319,7 +374,7 @@ class Agent:
         alpha = self.log_alpha.detach().exp()
 
         critic_loss, q_data = self._critic_loss(b, eps[0], alpha)
-        self.critic_opt.zero_grad(set_to_none=True)
+        self.critic_opt.zero_grad()
         critic_loss.backward()
         self.critic_opt.step()
 
@@ -327,7 +382,7 @@ class Agent:
         actor_loss, log_prob, q_pi = self._actor_loss(b["obs"], eps[1], alpha, self.lagrange.detach())
         # α loss J(α) = E[−α·(log π + H̄)] (Haarnoja et al. 2018, eq. 18), on the same sample.
         alpha_loss = -(self.log_alpha.exp() * (log_prob.detach() + self.target_entropy)).mean()
-        self.actor_opt.zero_grad(set_to_none=True)
+        self.actor_opt.zero_grad()
         (actor_loss + alpha_loss if self.cfg.autotune else actor_loss).backward(inputs=self.policy_params)
         self.actor_opt.step()
 
