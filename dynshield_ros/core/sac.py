@@ -532,6 +532,12 @@ class Policy:
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.metadata, self.sac = metadata, sac
         self.gen = torch.Generator().manual_seed(seed)
+        # The deterministic action tanh(mean(obs)) in float32 numpy: for one observation per tick the
+        # few matrix-vector products cost less than torch's per-call work (tensor wrapping,
+        # inference mode, dispatch), which was most of the node's inference time.
+        layers = [(w.detach().numpy().T.copy(), b.detach().numpy().copy()) for w, b in actor._layers]
+        head_w, head_b = actor.head.weight.detach().numpy(), actor.head.bias.detach().numpy()
+        self._mean_layers = [*layers, (head_w[:act_dim].T.copy(), head_b[:act_dim].copy())]
 
     @property
     def layout(self) -> dict | None:
@@ -539,15 +545,18 @@ class Policy:
 
     def act(self, obs, deterministic: bool = True) -> np.ndarray:
         """obs (obs_dim,) or (B, obs_dim) → action in [-1, 1] with the same batch shape."""
-        x, single = _as_batch(obs)
-        if x.shape[-1] != self.obs_dim:
-            raise ValueError(f"Policy.act: obs has {x.shape[-1]} values; this policy expects {self.obs_dim}")
+        x = np.asarray(obs, dtype=np.float32)
+        if x.ndim not in (1, 2) or x.shape[-1] != self.obs_dim:
+            raise ValueError(f"Policy.act: obs has {x.shape[-1] if x.ndim else 0} values in shape {x.shape}; "
+                             f"this policy expects ({self.obs_dim},) or (B, {self.obs_dim})")
+        if deterministic:
+            for w, b in self._mean_layers[:-1]:
+                x = np.maximum(x @ w + b, 0.0)
+            w, b = self._mean_layers[-1]
+            return np.tanh(x @ w + b)
+        x, single = _as_batch(x)
         with torch.inference_mode():
-            if deterministic:
-                a = self.actor.deterministic(x)
-            else:
-                a = self.actor.sample(x, torch.randn(x.shape[0], self.act_dim, generator=self.gen))[0]
-        a = a.numpy()
+            a = self.actor.sample(x, torch.randn(x.shape[0], self.act_dim, generator=self.gen))[0].numpy()
         return a[0] if single else a
 
 
