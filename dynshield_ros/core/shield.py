@@ -230,6 +230,20 @@ def _sx_dynamic_cost(u: ca.SX, p: ca.SX, T: int, M: int, dt: float, rad: float, 
     return j
 
 
+def _sx_tracking_cost(u: ca.SX, T: int, dt: float, arl, r0, r_diag):
+    """J's control part: R0-weighted distance of the first control to a_RL plus Σ_{i≥1} uᵢᵀ R uᵢ,
+    its gradient (2T,) and constant Hessian diagonal (2T,), and the unicycle's _sx_positions."""
+    traj = _sx_positions(u, T, dt)
+    v, om = traj[0], traj[1]
+    J = r0[0] * (arl[0] - v[0]) ** 2 + r0[1] * (arl[1] - om[0]) ** 2
+    grad = [-2 * r0[0] * (arl[0] - v[0]), -2 * r0[1] * (arl[1] - om[0])]
+    for i in range(1, T):
+        J += r_diag[0] * v[i] ** 2 + r_diag[1] * om[i] ** 2
+        grad += [2 * r_diag[0] * v[i], 2 * r_diag[1] * om[i]]
+    diag = [2 * r0[0], 2 * r0[1]] + [2 * r_diag[i % 2] for i in range(2, 2 * T)]
+    return J, grad, diag, traj
+
+
 def _sx_positions(u: ca.SX, T: int, dt: float):
     """Headings θ_0..θ_{T−1} (cos, sin) and positions p_0..p_T of the Euler unicycle."""
     v = [u[2 * i] for i in range(T)]
@@ -258,10 +272,7 @@ def _sx_dynamic_derivatives(u: ca.SX, p: ca.SX, T: int, M: int, dt: float, rad: 
     """
     arl, r0, w = p[0:2], p[2:4], p[4 + 2 * M:4 + 3 * M]
     c2 = (rad + eps) ** 2
-    v, om, cs, sn, px, py = _sx_positions(u, T, dt)
-    f = r0[0] * (arl[0] - v[0]) ** 2 + r0[1] * (arl[1] - om[0]) ** 2
-    for i in range(1, T):
-        f += r_diag[0] * v[i] ** 2 + r_diag[1] * om[i] ** 2
+    f, grad_J, diag_J, (v, om, cs, sn, px, py) = _sx_tracking_cost(u, T, dt, arl, r0, r_diag)
     zeros = lambda: [ca.SX(0)] * (T + 2)  # noqa: E731
     gx, gy = zeros(), zeros()
     ex = [zeros(), zeros(), zeros()]   # exact Φ_k = [[a, b], [b, c]]
@@ -288,16 +299,9 @@ def _sx_dynamic_derivatives(u: ca.SX, p: ca.SX, T: int, M: int, dt: float, rad: 
             ex[1][k] += rad_b - t * nx * ny
             ex[2][k] += rad_c + t * (1 - ny * ny)
 
-    n = 2 * T
-    grad = [ca.SX(0)] * n
-    grad[0] = -2 * r0[0] * (arl[0] - v[0])
-    grad[1] = -2 * r0[1] * (arl[1] - om[0])
-    for i in range(1, T):
-        grad[2 * i] = 2 * r_diag[0] * v[i]
-        grad[2 * i + 1] = 2 * r_diag[1] * om[i]
+    grad = list(grad_J)
     hessian = _sx_chain(T, dt, cs, sn, px, py, gx, gy, grad)
-    diag = [2 * r0[0], 2 * r0[1]] + [2 * r_diag[i % 2] for i in range(2, n)]
-    return f, grad, hessian(ex, True, diag), hessian(gn, False, diag)
+    return f, grad, hessian(ex, True, diag_J), hessian(gn, False, diag_J)
 
 
 def _sx_chain(T: int, dt: float, cs, sn, px, py, gx, gy, grad: list):
@@ -443,72 +447,86 @@ static void ds_chol_solve(const double* L, const double* b, double* x) {
   }
 }
 
-/* One start: projected Newton from row i of U (overwritten by its last point) until a stationary
-   point (status 1; 3 when it stopped on rounding), the basin of a minimum already in `minima`
-   (status 2) or max_iter (status 0). F[i] = J at the stationary point, else inf. */
-static void ds_start(const double* p, double* U, int i, int* minima, int* n_min, int max_iter, double tol,
-                     double dup, double* F, int* iters, int* status, int* gn, casadi_int* iw, casadi_real* w) {
-  double f, fc, g[DS_N], H[DS_N * DS_N], R[DS_N * DS_N], d[DS_N], um[DS_N], mg[DS_N];
+/* One projected-Newton iteration from x with step scale *scale (carried over between iterations):
+   the ε-active set, the reduced Newton matrix (the Gauss-Newton one where that is not positive
+   definite), and a backtracking Armijo search along the direction, clipped to the box. Variables
+   from first_sigma on are kept positive by a fraction-to-the-boundary rule (τ = tau); φ may be
+   NaN/inf outside its domain, which rejects a trial point like one without decrease.
+   Returns −1: φ or ∇φ not finite at x; 1: ‖x − P(x − ∇φ)‖∞ ≤ tol, or (dec_tol ≥ 0) the Newton
+   decrement −slope/2 ≤ dec_tol·(1 + |φ|); 3 / 4: no measurable decrease with that norm ≤ 1e3·tol /
+   above it; 0: x moved (or the scale shrank) and the iteration may go on. *f_out = φ(x). */
+static int ds_iter(const double* p, double* x, double* scale, double tol, double dec_tol, int first_sigma,
+                   double tau, double* f_out, int* gn, casadi_int* iw, casadi_real* w) {
+  double f, fc, g[DS_N], H[DS_N * DS_N], R[DS_N * DS_N], d[DS_N], xm[DS_N], mg[DS_N];
   int act[DS_N];
   const casadi_real* arg[2];
   casadi_real* res[3];
+  arg[0] = x; arg[1] = p; res[0] = &f; res[1] = g; res[2] = H;
+  $fgh(arg, res, iw, w, 0);
+  *f_out = f;
+  if (!isfinite(f)) return -1;
+  double pg = 0.0;
+  for (int k = 0; k < DS_N; ++k) {
+    if (!isfinite(g[k])) return -1;
+    pg = fmax(pg, fabs(x[k] - ds_clip(x[k] - g[k], k)));
+  }
+  if (pg <= tol) return 1;
+  for (int k = 0; k < DS_N; ++k) {
+    const double e = fmin(ds_eact[k], pg);
+    act[k] = (x[k] <= ds_lb[k] + e && g[k] > 0) || (x[k] >= ds_ub[k] - e && g[k] < 0);
+    mg[k] = -g[k];
+  }
+  ds_reduce(H, act, R);
+  if (!ds_chol(R, 1)) {
+    ++*gn;
+    arg[0] = x; arg[1] = p; res[0] = H;
+    $hgn(arg, res, iw, w, 0);
+    ds_reduce(H, act, R);
+    ds_chol(R, 0);
+  }
+  ds_chol_solve(R, mg, d);
+  double slope = 0.0;
+  for (int k = 0; k < DS_N; ++k) if (!act[k]) slope += g[k] * d[k];
+  if (dec_tol >= 0.0 && -0.5 * slope <= dec_tol * (1.0 + fabs(f))) return 1;
+  double amax = *scale;
+  for (int j = first_sigma; j < DS_N; ++j) if (d[j] < 0.0) amax = fmin(amax, -tau * x[j] / d[j]);
+  double s_next = amax * $shrink;
+  int ok = 0;
+  for (int m = 0; m < $n_trials && !ok; ++m) {
+    const double alpha = amax * pow(0.5, m);
+    double lin = 0.0;
+    for (int k = 0; k < DS_N; ++k) {
+      xm[k] = ds_clip(x[k] + alpha * d[k], k);
+      if (act[k]) lin += g[k] * (x[k] - xm[k]);
+    }
+    arg[0] = xm; arg[1] = p; res[0] = &fc;
+    $cost(arg, res, iw, w, 0);
+    if (f - fc >= $armijo * (-alpha * slope + lin)) { ok = 1; s_next = fmin(1.0, 2.0 * alpha); }
+  }
+  if (s_next < 1e-12) return pg <= 1e3 * tol ? 3 : 4;  /* stationary to rounding, or stuck */
+  if (ok) memcpy(x, xm, sizeof(xm));
+  *scale = s_next;
+  return 0;
+}
+
+/* One start: projected Newton (ds_iter) from row i of U (overwritten by its last point) until a
+   stationary point (status 1; 3 when it stopped on rounding), the basin of a minimum already in
+   `minima` (status 2) or max_iter (status 0). F[i] = J at the stationary point, else inf. */
+static void ds_start(const double* p, double* U, int i, int* minima, int* n_min, int max_iter, double tol,
+                     double dup, double* F, int* iters, int* status, int* gn, casadi_int* iw, casadi_real* w) {
   double* u = U + (long)i * DS_N;
-  double scale = 1.0;
+  double scale = 1.0, f;
   F[i] = INFINITY; iters[i] = 0; status[i] = 0;
   for (int it = 0; it < max_iter; ++it) {
-    int in_basin = 0;
-    for (int m = 0; m < *n_min && !in_basin; ++m) {
+    for (int m = 0; m < *n_min; ++m) {
       const double* um_ = U + (long)minima[m] * DS_N;
       double dist = 0.0;
       for (int k = 0; k < DS_N; ++k) dist = fmax(dist, fabs(um_[k] - u[k]));
-      in_basin = dist < dup;
+      if (dist < dup) { status[i] = 2; return; }
     }
-    if (in_basin) { status[i] = 2; return; }
-    arg[0] = u; arg[1] = p; res[0] = &f; res[1] = g; res[2] = H;
-    $fgh(arg, res, iw, w, 0);
-    double pg = 0.0;
-    for (int k = 0; k < DS_N; ++k) pg = fmax(pg, fabs(u[k] - ds_clip(u[k] - g[k], k)));
-    if (!isfinite(f)) pg = NAN;
-    for (int k = 0; k < DS_N; ++k) if (!isfinite(g[k])) pg = NAN;
-    if (pg <= tol || !isfinite(pg)) {
-      if (isfinite(pg)) { status[i] = 1; F[i] = f; minima[(*n_min)++] = i; }
-      return;
-    }
-    for (int k = 0; k < DS_N; ++k) {
-      const double e = fmin(ds_eact[k], pg);
-      act[k] = (u[k] <= ds_lb[k] + e && g[k] > 0) || (u[k] >= ds_ub[k] - e && g[k] < 0);
-      mg[k] = -g[k];
-    }
-    ds_reduce(H, act, R);
-    if (!ds_chol(R, 1)) {
-      ++*gn;
-      arg[0] = u; arg[1] = p; res[0] = H;
-      $hgn(arg, res, iw, w, 0);
-      ds_reduce(H, act, R);
-      ds_chol(R, 0);
-    }
-    ds_chol_solve(R, mg, d);
-    double slope = 0.0;
-    for (int k = 0; k < DS_N; ++k) if (!act[k]) slope += g[k] * d[k];
-    double s_next = scale * $shrink;
-    int ok = 0;
-    for (int m = 0; m < $n_trials && !ok; ++m) {
-      const double alpha = scale * pow(0.5, m);
-      double lin = 0.0;
-      for (int k = 0; k < DS_N; ++k) {
-        um[k] = ds_clip(u[k] + alpha * d[k], k);
-        if (act[k]) lin += g[k] * (u[k] - um[k]);
-      }
-      arg[0] = um; arg[1] = p; res[0] = &fc;
-      $cost(arg, res, iw, w, 0);
-      if (f - fc >= $armijo * (-alpha * slope + lin)) { ok = 1; s_next = fmin(1.0, 2.0 * alpha); }
-    }
-    if (s_next < 1e-12) {  /* no further decrease measurable: stationary to rounding */
-      if (pg <= 1e3 * tol) { status[i] = 3; F[i] = f; minima[(*n_min)++] = i; }
-      return;
-    }
-    if (ok) memcpy(u, um, sizeof(um));
-    scale = s_next;
+    const int r = ds_iter(p, u, &scale, tol, -1.0, DS_N, 0.0, &f, gn, iw, w);
+    if (r == 1 || r == 3) { status[i] = r; F[i] = f; minima[(*n_min)++] = i; return; }
+    if (r != 0) return;
     ++iters[i];
   }
 }
@@ -553,6 +571,24 @@ CASADI_SYMBOL_EXPORT int $name(const double* p, double* U, int K, int n_polish, 
   return best;
 }
 """
+
+
+def _load_driver(name: str, fns: dict, source: str, argtypes: list):
+    """compile_library + ctypes binding of a driver: (library, function, work vector w, int work iw),
+    or None without a C compiler."""
+    import ctypes  # noqa: PLC0415
+
+    so = compile_library(name, list(fns.values()), source)
+    if so is None:
+        return None
+    assert all(f.sz_arg() <= 2 and f.sz_res() <= 3 for f in fns.values())
+    lib = ctypes.CDLL(so)
+    fn = lib[name]
+    fn.restype = ctypes.c_int
+    fn.argtypes = argtypes
+    w = np.zeros(max(f.sz_w() for f in fns.values()) + 1)
+    iw = np.zeros(max(f.sz_iw() for f in fns.values()) + 1, dtype=np.int64)
+    return lib, fn, w, iw
 
 
 def _driver_source(name: str, fns: dict, lb: np.ndarray, ub: np.ndarray, n_trials: int = 4,
@@ -859,19 +895,12 @@ class DynamicShield:
         import ctypes  # noqa: PLC0415
         fns = self._fns
         name = f"dynshield_solve_T{self.T}_M{self.M}"
-        so = compile_library(name, [fns["fgh"], fns["hgn"], fns["cost"]],
-                             _driver_source(name, fns, self.bounds.lb, self.bounds.ub))
-        if so is None:
+        P, I, D = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
+        bound = _load_driver(name, fns,
+                             _driver_source(name, fns, self.bounds.lb, self.bounds.ub), [P, P, I, I, I, D, D, P, P, P, P, P, P])
+        if bound is None:
             return
-        assert all(f.sz_arg() <= 2 and f.sz_res() <= 3 for f in fns.values())
-        self._lib = ctypes.CDLL(so)
-        fn = self._lib[name]
-        fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_double,
-                       ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
-                       ctypes.c_void_p, ctypes.c_void_p]
-        self._w = np.zeros(max(f.sz_w() for f in fns.values()) + 1)
-        self._iw = np.zeros(max(f.sz_iw() for f in fns.values()) + 1, dtype=np.int64)
+        self._lib, fn, self._w, self._iw = bound
         args = (self._P.ctypes.data, self._U.ctypes.data, self.K, self.n_polish, self.max_iter, self.tol, self.duplicate_tol,
                 self._F.ctypes.data, self._iters.ctypes.data, self._status.ctypes.data, self._gn.ctypes.data,
                 self._iw.ctypes.data, self._w.ctypes.data)
@@ -966,10 +995,7 @@ def _sx_tuned_barrier_functions(T: int, M: int, dt: float, rad: float, clearance
     p = ca.SX.sym("p", 3 + 2 * M)
     u, sg, arl, mu = x[:n], x[n:], p[0:2], p[2 + 2 * M]
     need2 = (rad + clearance) ** 2
-    v, om, cs, sn, px, py = _sx_positions(u, T, dt)
-    J = r0[0] * (arl[0] - v[0]) ** 2 + r0[1] * (arl[1] - om[0]) ** 2
-    for i in range(1, T):
-        J += r_diag[0] * v[i] ** 2 + r_diag[1] * om[i] ** 2
+    J, grad_J, diag_J, (v, om, cs, sn, px, py) = _sx_tracking_cost(u, T, dt, arl, r0, r_diag)
     zeros = lambda: [ca.SX(0)] * (T + 2)  # noqa: E731
     gx, gy = zeros(), zeros()
     ex = [zeros(), zeros(), zeros()]
@@ -1004,12 +1030,7 @@ def _sx_tuned_barrier_functions(T: int, M: int, dt: float, rad: float, clearance
             hy[j][k] += 2 * l2 * dy / rho
             g_s[j] -= lam / rho
             h_ss[j] += l2 / (rho * rho)
-    grad = [ca.SX(0)] * n
-    grad[0] = -2 * r0[0] * (arl[0] - v[0])
-    grad[1] = -2 * r0[1] * (arl[1] - om[0])
-    for i in range(1, T):
-        grad[2 * i] = 2 * r_diag[0] * v[i]
-        grad[2 * i + 1] = 2 * r_diag[1] * om[i]
+    grad = list(grad_J)
     hessian = _sx_chain(T, dt, cs, sn, px, py, gx, gy, grad)
     cross = []
     for j in range(M):
@@ -1018,7 +1039,6 @@ def _sx_tuned_barrier_functions(T: int, M: int, dt: float, rad: float, clearance
         cross.append(ca.vertcat(*col))
     cross = ca.horzcat(*cross)                    # n × M
     Hss = ca.diag(ca.vertcat(*h_ss))
-    diag = [2 * r0[0], 2 * r0[1]] + [2 * r_diag[i % 2] for i in range(2, n)]
 
     def full(Huu):
         return ca.densify(ca.blockcat([[ca.blockcat(Huu), cross], [cross.T, Hss]]))
@@ -1026,81 +1046,30 @@ def _sx_tuned_barrier_functions(T: int, M: int, dt: float, rad: float, clearance
     E = J + rho * sum(ca.fmax(vj, 0) for vj in viol)
     tag = f"T{T}_M{M}"
     return {
-        "fgh": ca.Function(f"tshield_fgh_{tag}", [x, p], [phi, ca.vertcat(*grad, *g_s), full(hessian(ex, True, diag))]),
-        "hgn": ca.Function(f"tshield_hgn_{tag}", [x, p], [full(hessian(gn, False, diag))]),
+        "fgh": ca.Function(f"tshield_fgh_{tag}", [x, p], [phi, ca.vertcat(*grad, *g_s), full(hessian(ex, True, diag_J))]),
+        "hgn": ca.Function(f"tshield_hgn_{tag}", [x, p], [full(hessian(gn, False, diag_J))]),
         "cost": ca.Function(f"tshield_cost_{tag}", [x, p], [phi]),
         "aux": ca.Function(f"tshield_aux_{tag}", [x, p], [ca.vertcat(E, J, *viol)]),
     }
 
 
-# TunedShield's driver, in C, after the helpers of _DRIVER_C (bounds, clip, reduce, Cholesky).
+# TunedShield's driver, in C, after the helpers of _DRIVER_C (bounds, clip, reduce, Cholesky, ds_iter).
 _TUNED_C = r"""
 #define TS_NU $nu
 #define TS_M $m
 #define TS_MU $mu_idx
 static const double ts_rho = $rho;
 
-/* Projected Newton on φ_μ from x (box on u, σ free) for at most max_iter − *it iterations:
-   1 = ‖x − P(x − ∇φ)‖∞ ≤ tol, 3 = no measurable decrease (near tol), 4 = no decrease (far from it),
-   0 = iterations used up, −1 = non-finite values. The same step as ds_start (ε-active set, reduced
-   Newton matrix, Gauss–Newton matrix where that is not positive definite, backtracking Armijo
-   search with the step scale carried over); φ_μ is NaN/inf outside the barrier's domain, so a
-   trial point outside it is rejected like one without decrease. */
+/* Projected Newton (ds_iter) on φ_μ from x (box on u, σ > 0 by the fraction to the boundary) for
+   at most max_iter − *it iterations: 1 = ‖x − P(x − ∇φ)‖∞ ≤ tol or Newton decrement ≤ dec_tol,
+   3 = no measurable decrease (near tol), 4 = no decrease (far from it), 0 = iterations used up,
+   −1 = non-finite values. */
 static int ts_inner(const double* p, double* x, int* it, int max_iter, double tol, double dec_tol, int* gn,
                     casadi_int* iw, casadi_real* w) {
-  double f, fc, g[DS_N], H[DS_N * DS_N], R[DS_N * DS_N], d[DS_N], xm[DS_N], mg[DS_N];
-  int act[DS_N];
-  const casadi_real* arg[2];
-  casadi_real* res[3];
-  double scale = 1.0;
+  double scale = 1.0, f;
   while (*it < max_iter) {
-    arg[0] = x; arg[1] = p; res[0] = &f; res[1] = g; res[2] = H;
-    $fgh(arg, res, iw, w, 0);
-    if (!isfinite(f)) return -1;
-    double pg = 0.0;
-    for (int k = 0; k < DS_N; ++k) {
-      if (!isfinite(g[k])) return -1;
-      pg = fmax(pg, fabs(x[k] - ds_clip(x[k] - g[k], k)));
-    }
-    if (pg <= tol) return 1;
-    for (int k = 0; k < DS_N; ++k) {
-      const double e = fmin(ds_eact[k], pg);
-      act[k] = (x[k] <= ds_lb[k] + e && g[k] > 0) || (x[k] >= ds_ub[k] - e && g[k] < 0);
-      mg[k] = -g[k];
-    }
-
-    ds_reduce(H, act, R);
-    if (!ds_chol(R, 1)) {
-      ++*gn;
-      arg[0] = x; arg[1] = p; res[0] = H;
-      $hgn(arg, res, iw, w, 0);
-      ds_reduce(H, act, R);
-      ds_chol(R, 0);
-    }
-    ds_chol_solve(R, mg, d);
-    double slope = 0.0;
-    for (int k = 0; k < DS_N; ++k) if (!act[k]) slope += g[k] * d[k];
-    /* Newton decrement: φ_μ − min φ_μ ≈ −slope/2 on the free variables */
-    if (-0.5 * slope <= dec_tol * (1.0 + fabs(f))) return 1;
-    /* fraction to the boundary σ_j > 0 (the c_kj are left to the backtracking) */
-    double amax = scale;
-    for (int j = TS_NU; j < DS_N; ++j) if (d[j] < 0.0) amax = fmin(amax, -$tau * x[j] / d[j]);
-    double s_next = amax * $shrink;
-    int ok = 0;
-    for (int m = 0; m < $n_trials && !ok; ++m) {
-      const double alpha = amax * pow(0.5, m);
-      double lin = 0.0;
-      for (int k = 0; k < DS_N; ++k) {
-        xm[k] = ds_clip(x[k] + alpha * d[k], k);
-        if (act[k]) lin += g[k] * (x[k] - xm[k]);
-      }
-      arg[0] = xm; arg[1] = p; res[0] = &fc;
-      $cost(arg, res, iw, w, 0);
-      if (f - fc >= $armijo * (-alpha * slope + lin)) { ok = 1; s_next = fmin(1.0, 2.0 * alpha); }
-    }
-    if (s_next < 1e-12) return pg <= 1e3 * tol ? 3 : 4;
-    if (ok) memcpy(x, xm, sizeof(xm));
-    scale = s_next;
+    const int r = ds_iter(p, x, &scale, tol, dec_tol, TS_NU, $tau, &f, gn, iw, w);
+    if (r != 0) return r;
     ++*it;
   }
   return 0;
@@ -1181,11 +1150,12 @@ def _tuned_driver_source(name: str, fns: dict, lb: np.ndarray, ub: np.ndarray, M
     eact = np.concatenate([eps_active * (ub - lb), np.zeros(M)])
     arr = lambda a: ", ".join(repr(float(x)) for x in a)  # noqa: E731
     helpers = _DRIVER_C[:_DRIVER_C.index("/* One start:")]
-    helpers = string.Template(helpers).substitute(n=len(lbx), lb=arr(lbx), ub=arr(ubx), eact=arr(eact))
+    helpers = string.Template(helpers).substitute(
+        n=len(lbx), lb=arr(lbx), ub=arr(ubx), eact=arr(eact), fgh=fns["fgh"].name(), hgn=fns["hgn"].name(),
+        cost=fns["cost"].name(), shrink=repr(0.5 ** n_trials), n_trials=n_trials, armijo=repr(armijo))
     return helpers + string.Template(_TUNED_C).substitute(
-        nu=len(lb), m=M, mu_idx=2 + 2 * M, rho=repr(float(rho)), name=name, fgh=fns["fgh"].name(),
-        hgn=fns["hgn"].name(), cost=fns["cost"].name(), aux=fns["aux"].name(), shrink=repr(0.5 ** n_trials),
-        n_trials=n_trials, armijo=repr(armijo), mu_linear=repr(mu_linear), mu_power=repr(mu_power), tau=repr(tau),
+        nu=len(lb), m=M, mu_idx=2 + 2 * M, rho=repr(float(rho)), name=name, aux=fns["aux"].name(),
+        mu_linear=repr(mu_linear), mu_power=repr(mu_power), tau=repr(tau),
         dec_stage=repr(dec_stage), dec_final=repr(dec_final))
 
 
@@ -1247,16 +1217,12 @@ class TunedShield:
         fns = _sx_tuned_barrier_functions(self.T, self.M, r.dt_s, r.radius_m, s.tuned_clearance_m, self.r0,
                                           s.r_diag, self.RHO)
         name = f"tshield_solve_T{self.T}_M{self.M}"
-        so = compile_library(name, list(fns.values()),
-                             _tuned_driver_source(name, fns, self.bounds.lb, self.bounds.ub, self.M, self.RHO))
-        if so is None:
-            return
-        assert all(f.sz_arg() <= 2 and f.sz_res() <= 3 for f in fns.values())
-        self._lib = ctypes.CDLL(so)
-        fn = self._lib[name]
-        fn.restype = ctypes.c_int
         P, I, D = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
-        fn.argtypes = [P, P, I, I, I, D, D, D, D, D, D, P, P, P, P, P, P, P]
+        bound = _load_driver(name, fns, _tuned_driver_source(name, fns, self.bounds.lb, self.bounds.ub, self.M, self.RHO),
+                             [P, P, I, I, I, D, D, D, D, D, D, P, P, P, P, P, P, P])
+        if bound is None:
+            return
+        self._lib, fn, self._w, self._iw = bound
         n = 2 * self.T
         k = self.K_hard
         self._X = np.zeros((k, n + self.M))
@@ -1267,8 +1233,6 @@ class TunedShield:
         self._status = np.zeros(k, dtype=np.int32)
         self._gn = np.zeros(1, dtype=np.int32)
         self._P = np.zeros(3 + 2 * self.M)
-        self._w = np.zeros(max(f.sz_w() for f in fns.values()) + 1)
-        self._iw = np.zeros(max(f.sz_iw() for f in fns.values()) + 1, dtype=np.int64)
         tail = (self.tol, self.duplicate_tol, self.mu0, self.mu0_warm, self.mu_final,
                 self.duplicate_mu, self._F.ctypes.data, self._J.ctypes.data, self._iters.ctypes.data,
                 self._status.ctypes.data, self._gn.ctypes.data, self._iw.ctypes.data, self._w.ctypes.data)
