@@ -54,15 +54,31 @@ def run_one(spec: dict) -> dict:
     return {**spec, "status": "trained", "step": row["step"], "goals": row["goals"], "collisions": row["collisions"]}
 
 
-def final_rows(runs: str) -> dict[tuple[str, str], list[dict]]:
-    """{(env, method): [last metrics row of each seed]}"""
+def final_rows(runs: str, common_step: bool = True) -> dict[tuple[str, str], list[dict]]:
+    """{(env, method): [one metrics row per seed]}.
+
+    common_step: the row at the last step that every run of the environment reached (so that
+    methods are compared after the same number of env steps while some runs are still going);
+    otherwise each run's last row.
+    """
     from .plot import iter_runs  # noqa: PLC0415
 
-    out: dict[tuple[str, str], list[dict]] = {}
+    runs_rows: dict[tuple[str, str], list[tuple[str, list[dict]]]] = {}
     for env, method, seed, path in iter_runs(runs):
         with open(path, newline="", encoding="utf-8") as f:
             rows = list(csv.DictReader(f))
         if rows:
+            runs_rows.setdefault((env, method), []).append((seed, rows))
+    limit: dict[str, int] = {}
+    for (env, _m), seeds in runs_rows.items():
+        for _seed, rows in seeds:
+            last = int(float(rows[-1]["step"]))
+            limit[env] = min(limit.get(env, last), last)
+    out: dict[tuple[str, str], list[dict]] = {}
+    for (env, method), seeds in runs_rows.items():
+        for seed, rows in seeds:
+            if common_step:
+                rows = [r for r in rows if int(float(r["step"])) <= limit[env]] or rows[:1]
             out.setdefault((env, method), []).append({"seed": seed, **rows[-1]})
     return out
 

@@ -57,3 +57,22 @@ def test_sweep_on_local_ray(tmp_path, capsys):
     pytest.importorskip("ray")
     r = _run(tmp_path, capsys, "--ray-address", "local")
     assert r["runs"] == 2 and r["trained"] == 2
+
+
+def test_methods_are_compared_at_the_step_every_run_reached(tmp_path):
+    def write(method, seed, last):
+        folder = tmp_path / "env1" / method / str(seed)
+        folder.mkdir(parents=True)
+        rows = ["step,goals,collisions,goals_to_collisions,wall_s"]
+        rows += [f"{s},{s // 100},{s // 1000},{(s // 100) / max(s // 1000, 1)},{s / 10}" for s in range(1000, last + 1, 1000)]
+        (folder / "metrics.csv").write_text("\n".join(rows) + "\n")
+
+    write("ours", 0, 5000)
+    write("ours", 1, 4000)
+    write("sac", 0, 9000)
+    rows = experiment.final_rows(str(tmp_path))
+    assert {r["step"] for v in rows.values() for r in v} == {"4000"}
+    assert [r["goals"] for r in rows[("env1", "sac")]] == ["40"]
+    last = experiment.final_rows(str(tmp_path), common_step=False)
+    assert sorted(r["step"] for v in last.values() for r in v) == ["4000", "5000", "9000"]
+    assert "| sac | 1 | 4000 | 40.0 ± 0.0 | 4.0 ± 0.0 |" in experiment.summary_markdown(str(tmp_path))
