@@ -1,4 +1,4 @@
-"""`dynshield preflight --profile config/rosbot_xl.yaml --policy policies/env2/ours`
+"""`dynshield preflight --profile config/rosbot_xl.yaml --policy policies/env1/ours`
 
 Checks, before the robot moves, that the profile is valid, the policy files load with a layout
 that matches it, and the robot's topics are there with the right types and fresh, sane data:

@@ -1,0 +1,64 @@
+"""The real-robot profile config/rosbot_xl.yaml: every parameter in it is one the nodes declare
+(a typo would be ignored silently by ROS), its values are valid, and the shipped policies fit it."""
+import os
+
+import pytest
+from rclpy.parameter import Parameter
+
+from dynshield_ros import preflight
+from dynshield_ros.nodes.policy_nodes import SupervisorNode, TaskPolicyNode
+from dynshield_ros.nodes.shield_node import ShieldNode
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PROFILE = os.path.join(ROOT, "config", "rosbot_xl.yaml")
+POLICY = os.path.join(ROOT, "policies", "env1", "ours")
+NODES = {"task_policy": (TaskPolicyNode, "task"), "supervisor": (SupervisorNode, "supervisor"),
+         "shield": (ShieldNode, None)}
+
+
+def _make(ros_context, name):
+    cls, agent = NODES[name]
+    params = preflight.load_profile(PROFILE, name)
+    if agent:
+        params["policy_path"] = os.path.join(POLICY, f"{agent}.pt")
+    node = cls(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+    return node, params
+
+
+def test_every_profile_parameter_is_declared_and_applied(ros_context):
+    declared_anywhere = set()
+    for name in NODES:
+        node, params = _make(ros_context, name)
+        try:
+            names = set(node._parameters)
+            declared_anywhere |= names
+            for key, value in params.items():
+                if node.has_parameter(key):
+                    assert node.get_parameter(key).value == value, f"{name}: {key}"
+            section = preflight.load_profile(PROFILE, name).keys() - preflight.load_profile(PROFILE).keys()
+            assert section <= names, f"{name}: undeclared {sorted(section - names)}"
+        finally:
+            node.destroy_node()
+    shared = preflight.load_profile(PROFILE).keys()
+    assert shared <= declared_anywhere, f"no node declares {sorted(shared - declared_anywhere)}"
+
+
+@pytest.mark.parametrize("name", ["task_policy", "supervisor"])
+def test_the_policy_nodes_take_the_profile_as_a_real_robot_needs(ros_context, name):
+    node, _ = _make(ros_context, name)
+    try:
+        assert node.stamped and node.prev_source == "cmd_vel"
+        assert node.yaw_offset == pytest.approx(3.14159)
+        assert node.get_parameter("use_sim_time").value is False
+    finally:
+        node.destroy_node()
+
+
+def test_shipped_policies_match_the_profile():
+    cfg = preflight.profile_config(preflight.load_profile(PROFILE))
+    results = preflight.check_policies(POLICY, cfg)
+    assert [ok for _, ok, _ in results] == [True, True], results
+    # and a profile whose limits differ from training is refused, naming the field
+    params = dict(preflight.load_profile(PROFILE), **{"robot.v_max_mps": 0.8})
+    bad = preflight.check_policies(POLICY, preflight.profile_config(params))
+    assert not any(ok for _, ok, _ in bad) and all("v_max" in text for _, _, text in bad), bad
