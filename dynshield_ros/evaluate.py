@@ -1,4 +1,4 @@
-"""`dynshield evaluate --policy policies/env2/ours --episodes 100 [--shield own|none|dynamic|tuned]`
+"""`dynshield evaluate --policy policies/env1/ours --episodes 100 [--shield own|none|dynamic|tuned]`
 
 Deterministic evaluation on new episode seeds of any method's policy folder (task.pt, and
 supervisor.pt for ours/ours_goal), with the method's own shield by default or another one.
