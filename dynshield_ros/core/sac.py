@@ -143,25 +143,31 @@ class Actor(nn.Module):
         # (weight, bias) per layer, read directly in forward: cheaper than nn.Module calls, and the
         # same Parameter objects as in the state dict (load_state_dict copies into them).
         self._layers = [(m.weight, m.bias) for m in self.trunk if isinstance(m, nn.Linear)]
+        # Constants as 0-dim float32 tensors: an operation with a Python number first converts it to
+        # a tensor, which here costs as much as the operation itself.
+        c = lambda v: torch.tensor(float(v))  # noqa: E731
+        self._ls_mid, self._ls_half = c(0.5 * (log_std_max + log_std_min)), c(0.5 * (log_std_max - log_std_min))
+        self._lp_const = c(act_dim * (0.5 * math.log(2.0 * math.pi) + 2.0 * math.log(2.0)))
+        self._two, self._minus_two, self._half = c(2.0), c(-2.0), c(0.5)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = obs
         for w, b in self._layers:
             x = torch.relu(F.linear(x, w, b))
         mean, log_std = F.linear(x, self.head.weight, self.head.bias).chunk(2, dim=-1)
-        # Soft bounds on log std (CleanRL / SpinningUp): tanh onto [log_std_min, log_std_max].
-        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(log_std) + 1.0)
-        return mean, log_std
+        # Soft bounds on log std (CleanRL / SpinningUp): tanh onto [log_std_min, log_std_max],
+        # lo + (hi − lo)·(tanh + 1)/2 written as (hi + lo)/2 + (hi − lo)/2 · tanh.
+        return mean, torch.addcmul(self._ls_mid, self._ls_half, torch.tanh(log_std))
 
     def sample(self, obs: torch.Tensor, eps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Reparameterised action a = tanh(u), u = mean + std·ε, and log π(a|s) (B,)."""
         mean, log_std = self(obs)
-        u = mean + log_std.exp() * eps
+        u = torch.addcmul(mean, log_std.exp(), eps)
         # log N(u; mean, std) = −ε²/2 − log std − log(2π)/2 with (u − mean)/std = ε, minus
         # log|det da/du| = Σ log(1 − tanh²u) = Σ 2·(log 2 − u − softplus(−2u)), which is exact and
         # finite for large |u|. The constants are summed once: fewer kernels, the same value.
-        const = self.act_dim * (0.5 * math.log(2.0 * math.pi) + 2.0 * math.log(2.0))
-        log_prob = (2.0 * (u + F.softplus(-2.0 * u)) - log_std - 0.5 * eps.pow(2)).sum(-1) - const
+        log_prob = (self._two * (u + F.softplus(self._minus_two * u)) - log_std
+                    - self._half * (eps * eps)).sum(-1) - self._lp_const
         return torch.tanh(u), log_prob
 
     def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
@@ -241,7 +247,7 @@ class FusedAdam:
         self.exp_avg = [torch.zeros_like(p) for p in self.params]
         self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
         # One step count for all parameters (they always step together); float32, as torch keeps it.
-        self.step_count = torch.zeros(())
+        self.step_count, self._one = torch.zeros(()), torch.ones(())
 
     def zero_grad(self) -> None:
         for p in self.params:
@@ -249,7 +255,7 @@ class FusedAdam:
 
     def step(self) -> None:
         g = self.param_groups[0]
-        self.step_count += 1.0
+        self.step_count.add_(self._one)
         torch._fused_adam_(self.params, [p.grad for p in self.params], self.exp_avg, self.exp_avg_sq, [],
                            [self.step_count] * len(self.params), lr=g["lr"], beta1=g["betas"][0], beta2=g["betas"][1],
                            weight_decay=0.0, eps=g["eps"], amsgrad=False, maximize=False)
@@ -296,6 +302,9 @@ class Agent:
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.target_entropy = float(-act_dim if cfg.target_entropy is None else cfg.target_entropy)
+        # constants of the update as 0-dim tensors (see Actor)
+        self._target_entropy, self._gamma = torch.tensor(self.target_entropy), torch.tensor(float(cfg.gamma))
+        self._one, self._batch = torch.tensor(1.0), torch.tensor(float(cfg.batch_size))
         self.log_alpha = torch.tensor(math.log(cfg.init_alpha), requires_grad=cfg.autotune)
         self.actor_params = list(self.actor.parameters())
         self.critic_params = list(self.critic.parameters())
@@ -347,14 +356,16 @@ class Agent:
             next_a, next_log_prob = self.actor.sample(b["next_obs"], eps)
             q_next = self.critic_target(b["next_obs"], next_a)
             v_next = torch.min(q_next[0], q_next[1]) - alpha * next_log_prob
-            bootstrap = self.cfg.gamma * (1.0 - b["terminated"])  # terminations stop bootstrapping
+            bootstrap = self._gamma * (self._one - b["terminated"])  # terminations stop bootstrapping
             y = (b["reward"] + bootstrap * v_next).expand(2, -1)
             if self.constrained:  # [variant] cost target: no entropy term; same sampled a' (OmniSafe: mean action)
                 y_c = b["cost"] + bootstrap * q_next[2]
                 y = torch.cat([y, y_c.unsqueeze(0)])
         q = self.critic(b["obs"], b["act"])
+        if q.shape[1] != self.cfg.batch_size:
+            raise ValueError(f"critic loss: batch of {q.shape[1]}; this agent's batch_size is {self.cfg.batch_size}")
         # Σ_k mean_B (Q_k − y_k)²: one fused kernel (and one in the backward) instead of four.
-        return F.mse_loss(q, y, reduction="sum") / q.shape[1], q
+        return F.mse_loss(q, y, reduction="sum") / self._batch, q
 
     def _actor_loss_eager(self, obs: torch.Tensor, eps: torch.Tensor, alpha: torch.Tensor,
                           lagrange: torch.Tensor):
@@ -363,7 +374,7 @@ class Agent:
         q = self.critic(obs, a)
         loss = alpha * log_prob - torch.min(q[0], q[1])
         if self.constrained:  # [variant] OmniSafe SACLag/SACPID: (α·log π − Q + λ·Q_c) / (1 + λ)
-            loss = (loss + lagrange * q[2]) / (1.0 + lagrange)
+            loss = (loss + lagrange * q[2]) / (self._one + lagrange)
         return loss.mean(), log_prob, q
 
     def _gradient_step(self, b: dict, eps: torch.Tensor) -> torch.Tensor:
@@ -381,7 +392,7 @@ class Agent:
         # The actor loss sees the updated critics; gradients only for the actor (not the critics).
         actor_loss, log_prob, q_pi = self._actor_loss(b["obs"], eps[1], alpha, self.lagrange.detach())
         # α loss J(α) = E[−α·(log π + H̄)] (Haarnoja et al. 2018, eq. 18), on the same sample.
-        alpha_loss = -(self.log_alpha.exp() * (log_prob.detach() + self.target_entropy)).mean()
+        alpha_loss = -(self.log_alpha.exp() * (log_prob.detach() + self._target_entropy)).mean()
         self.actor_opt.zero_grad()
         (actor_loss + alpha_loss if self.cfg.autotune else actor_loss).backward(inputs=self.policy_params)
         self.actor_opt.step()
