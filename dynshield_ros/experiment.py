@@ -142,23 +142,29 @@ def main(argv: list[str] | None = None) -> int:
     overrides = parse_sets(args.set)
     specs = [{"env": e, "method": m, "seed": int(s), "steps": args.steps, "runs": args.runs, "overrides": overrides}
              for e in envs for m in methods for s in args.seeds.split(",")]
+    def export(s: dict) -> None:
+        """Copy a finished run's metrics and config to --export (as soon as it finishes)."""
+        if not args.export:
+            return
+        src, dst = run_dir(args.runs, s["env"], s["method"], s["seed"]), run_dir(args.export, s["env"], s["method"], s["seed"])
+        os.makedirs(dst, exist_ok=True)
+        for name in ("metrics.csv", "config.json"):
+            if os.path.exists(os.path.join(src, name)):
+                shutil.copy2(os.path.join(src, name), os.path.join(dst, name))
+
     results = []
     if args.ray_address:
         results = _ray_map(specs, args.ray_address)
+        for s in specs:
+            export(s)
     else:
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
             futures = {pool.submit(run_one, s): s for s in specs}
             for fut in as_completed(futures):
                 r = fut.result()
                 results.append(r)
+                export(futures[fut])
                 print(f"{r['env']}/{r['method']}/{r['seed']}: {r['status']} at step {r['step']}", file=sys.stderr)
-    if args.export:
-        for s in specs:
-            src, dst = run_dir(args.runs, s["env"], s["method"], s["seed"]), run_dir(args.export, s["env"], s["method"], s["seed"])
-            os.makedirs(dst, exist_ok=True)
-            for name in ("metrics.csv", "config.json"):
-                if os.path.exists(os.path.join(src, name)):
-                    shutil.copy2(os.path.join(src, name), os.path.join(dst, name))
     os.makedirs(args.results, exist_ok=True)
     from .plot import collect, plot_main  # noqa: PLC0415
 
