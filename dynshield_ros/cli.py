@@ -26,10 +26,10 @@ BENCHES = ("sim", "shield", "sac", "pendulum", "train", "loop")
 def _bench(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="dynshield bench", description="benchmarks; last line is one JSON object")
     p.add_argument("name", choices=BENCHES)
-    if not argv or argv[0] in ("-h", "--help"):
+    if argv and argv[0] in ("-h", "--help"):
         p.print_help()
         return 0
-    args = p.parse_args(argv[:1])  # the rest, --help included, belongs to the benchmark
+    args = p.parse_args(argv[:1])  # no name: argparse's usage error (exit code 2)  # the rest, --help included, belongs to the benchmark
     return int(importlib.import_module(f"dynshield_ros.bench.{args.name}").main(argv[1:]) or 0)
 
 

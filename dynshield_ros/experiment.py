@@ -54,31 +54,44 @@ def run_one(spec: dict) -> dict:
     return {**spec, "status": "trained", "step": row["step"], "goals": row["goals"], "collisions": row["collisions"]}
 
 
-def final_rows(runs: str, common_step: bool = True) -> dict[tuple[str, str], list[dict]]:
-    """{(env, method): [one metrics row per seed]}.
-
-    common_step: the row at the last step that every run of the environment reached (so that
-    methods are compared after the same number of env steps while some runs are still going);
-    otherwise each run's last row.
-    """
+def _run_rows(runs: str) -> dict[tuple[str, str], list[tuple[str, list[dict]]]]:
     from .plot import iter_runs  # noqa: PLC0415
 
-    runs_rows: dict[tuple[str, str], list[tuple[str, list[dict]]]] = {}
+    out: dict[tuple[str, str], list[tuple[str, list[dict]]]] = {}
     for env, method, seed, path in iter_runs(runs):
         with open(path, newline="", encoding="utf-8") as f:
             rows = list(csv.DictReader(f))
         if rows:
-            runs_rows.setdefault((env, method), []).append((seed, rows))
-    limit: dict[str, int] = {}
-    for (env, _m), seeds in runs_rows.items():
+            out.setdefault((env, method), []).append((seed, rows))
+    return out
+
+
+def common_steps(runs: str) -> dict[str, int | None]:
+    """Per environment, the largest step at which every run of it logged metrics (None: none)."""
+    shared: dict[str, set[int]] = {}
+    for (env, _m), seeds in _run_rows(runs).items():
         for _seed, rows in seeds:
-            last = int(float(rows[-1]["step"]))
-            limit[env] = min(limit.get(env, last), last)
+            steps = {int(float(r["step"])) for r in rows}
+            shared[env] = shared[env] & steps if env in shared else steps
+    return {env: max(steps) if steps else None for env, steps in shared.items()}
+
+
+def final_rows(runs: str, common_step: bool = True) -> dict[tuple[str, str], list[dict]]:
+    """{(env, method): [one metrics row per seed]}.
+
+    common_step: each run's row at common_steps(runs)[env], the last step at which every run of
+    the environment logged, so that methods are compared after the same number of env steps while
+    some runs are still going (an environment whose runs share no step is left out); otherwise
+    each run's last row.
+    """
+    limit = common_steps(runs) if common_step else {}
     out: dict[tuple[str, str], list[dict]] = {}
-    for (env, method), seeds in runs_rows.items():
+    for (env, method), seeds in _run_rows(runs).items():
         for seed, rows in seeds:
             if common_step:
-                rows = [r for r in rows if int(float(r["step"])) <= limit[env]] or rows[:1]
+                rows = [r for r in rows if limit[env] is not None and int(float(r["step"])) == limit[env]]
+                if not rows:
+                    continue
             out.setdefault((env, method), []).append({"seed": seed, **rows[-1]})
     return out
 
@@ -143,7 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     specs = [{"env": e, "method": m, "seed": int(s), "steps": args.steps, "runs": args.runs, "overrides": overrides}
              for e in envs for m in methods for s in args.seeds.split(",")]
     def export(s: dict) -> None:
-        """Copy a finished run's metrics and config to --export (as soon as it finishes)."""
+        """Copy a finished run's metrics and config to --export (locally as soon as it finishes;
+        on Ray once all have)."""
         if not args.export:
             return
         src, dst = run_dir(args.runs, s["env"], s["method"], s["seed"]), run_dir(args.export, s["env"], s["method"], s["seed"])

@@ -60,19 +60,23 @@ def test_sweep_on_local_ray(tmp_path, capsys):
 
 
 def test_methods_are_compared_at_the_step_every_run_reached(tmp_path):
-    def write(method, seed, last):
-        folder = tmp_path / "env1" / method / str(seed)
+    def write(method, seed, last, every=1000, env="env1"):
+        folder = tmp_path / env / method / str(seed)
         folder.mkdir(parents=True)
+        steps = [*range(every, last + 1, every)] + ([last] if last % every else [])
         rows = ["step,goals,collisions,goals_to_collisions,wall_s"]
-        rows += [f"{s},{s // 100},{s // 1000},{(s // 100) / max(s // 1000, 1)},{s / 10}" for s in range(1000, last + 1, 1000)]
+        rows += [f"{s},{s // 100},{s // 1000},{(s // 100) / max(s // 1000, 1)},{s / 10}" for s in steps]
         (folder / "metrics.csv").write_text("\n".join(rows) + "\n")
 
     write("ours", 0, 5000)
-    write("ours", 1, 4000)
+    write("ours", 1, 4500, every=1500)  # logs at 1500, 3000, 4500: the last step all share is 3000
     write("sac", 0, 9000)
+    write("sac", 0, 700, env="env2")
+    write("ours", 0, 500, env="env2")
+    assert experiment.common_steps(str(tmp_path)) == {"env1": 3000, "env2": None}
     rows = experiment.final_rows(str(tmp_path))
-    assert {r["step"] for v in rows.values() for r in v} == {"4000"}
-    assert [r["goals"] for r in rows[("env1", "sac")]] == ["40"]
+    assert {r["step"] for v in rows.values() for r in v} == {"3000"} and ("env2", "sac") not in rows
+    assert [r["goals"] for r in rows[("env1", "sac")]] == ["30"]
     last = experiment.final_rows(str(tmp_path), common_step=False)
-    assert sorted(r["step"] for v in last.values() for r in v) == ["4000", "5000", "9000"]
-    assert "| sac | 1 | 4000 | 40.0 ± 0.0 | 4.0 ± 0.0 |" in experiment.summary_markdown(str(tmp_path))
+    assert sorted(r["step"] for v in last.values() for r in v) == ["4500", "500", "5000", "700", "9000"]
+    assert "| sac | 1 | 3000 | 30.0 ± 0.0 | 3.0 ± 0.0 |" in experiment.summary_markdown(str(tmp_path))

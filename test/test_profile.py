@@ -32,9 +32,16 @@ def test_every_profile_parameter_is_declared_and_applied(ros_context):
         try:
             names = set(node._parameters)
             declared_anywhere |= names
+            topics = {t for t, _ in node.get_topic_names_and_types()} | \
+                {s.topic_name for s in node.subscriptions} | {p.topic_name for p in node.publishers}
             for key, value in params.items():
-                if node.has_parameter(key):
-                    assert node.get_parameter(key).value == value, f"{name}: {key}"
+                if not node.has_parameter(key):
+                    continue
+                head, _, rest = key.partition(".")
+                if head in ("robot", "lidar", "world", "shield") and rest:  # applied to the node's config
+                    assert getattr(getattr(node.cfg, head), rest) == value, f"{name}: {key}"
+                elif head == "topics":  # the node really uses the topic
+                    assert value in topics, f"{name}: {key}={value} not among {sorted(topics)}"
             section = preflight.load_profile(PROFILE, name).keys() - preflight.load_profile(PROFILE).keys()
             assert section <= names, f"{name}: undeclared {sorted(section - names)}"
         finally:

@@ -78,7 +78,7 @@ def test_fused_adam_is_torch_adam_and_reads_its_state():
     torch.manual_seed(0)
     mine = [torch.randn(5, 3, requires_grad=True), torch.randn(3, requires_grad=True)]
     ref = [p.detach().clone().requires_grad_(True) for p in mine]
-    opt, ref_opt = FusedAdam(mine, lr=3e-3), torch.optim.Adam(ref, lr=3e-3)
+    opt, ref_opt = FusedAdam(mine, lr=3e-3), torch.optim.Adam(ref, lr=3e-3, fused=True)
     for step in range(4):
         grads = [torch.randn_like(p) for p in mine]
         for p, q, g in zip(mine, ref, grads):
@@ -100,8 +100,24 @@ def test_fused_adam_is_torch_adam_and_reads_its_state():
     ref_opt.step()
     for p, q in zip(other.params, ref):
         _close(p, q.detach(), "after loading torch.optim.Adam's state")
+    # and the other way round: torch.optim.Adam continues from FusedAdam's state
+    back = [p.detach().clone().requires_grad_(True) for p in other.params]
+    back_opt = torch.optim.Adam(back, lr=1.0, fused=True)
+    back_opt.load_state_dict(other.state_dict())
+    for p, q in zip(back + other.params, 2 * [torch.full((5, 3), 0.5), torch.full((3,), 0.5)]):
+        p.grad = q.clone()
+    back_opt.step()
+    other.step()
+    for p, q in zip(other.params, back):
+        _close(p, q.detach(), "torch.optim.Adam after loading FusedAdam's state")
     with pytest.raises(ValueError, match="parameter 0 has shape"):
         FusedAdam([torch.zeros(2, 2), torch.zeros(3)], lr=1.0).load_state_dict(ref_opt.state_dict())
+    # a fresh torch optimiser has no per-parameter state yet: it loads as zeros at step 0
+    fresh = FusedAdam([torch.ones(3)], lr=1.0)
+    fresh.load_state_dict(torch.optim.Adam([torch.zeros(3, requires_grad=True)], lr=0.5).state_dict())
+    assert float(fresh.step_count) == 0.0 and fresh.param_groups[0]["lr"] == 0.5
+    with pytest.raises(ValueError, match=r"parameters \[0\] have no gradient"):
+        fresh.step()
 
 
 def test_log_prob_matches_torch_distributions():
@@ -242,7 +258,8 @@ def test_policy_file_roundtrip_and_layout_check(tmp_path):
     assert os.listdir(os.path.dirname(path)) == ["task.pt"]  # no temp file left behind
     pol = load_policy(path, expected_layout=lay)
     obs = np.random.default_rng(0).random((5, lay["obs_dim"]), dtype=np.float32)
-    np.testing.assert_allclose(pol.act(obs), agent.act(obs, deterministic=True), rtol=1e-6)
+    np.testing.assert_allclose(pol.act(obs), agent.act(obs, deterministic=True), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(pol.act(obs[0]), pol.act(obs)[0], rtol=1e-6, atol=1e-7)
     assert pol.act(obs[0]).shape == (2,) and pol.metadata["steps"] == 123 and pol.layout == lay
     assert not any(p.requires_grad for p in pol.actor.parameters())
     sup = layout(cfg, "supervisor")

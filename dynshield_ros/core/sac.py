@@ -255,8 +255,13 @@ class FusedAdam:
 
     def step(self) -> None:
         g = self.param_groups[0]
+        grads = [p.grad for p in self.params]
+        if any(gr is None for gr in grads):
+            missing = [i for i, gr in enumerate(grads) if gr is None]
+            raise ValueError(f"FusedAdam.step: parameters {missing} have no gradient; expected every parameter "
+                             "to take part in the loss (they step together)")
         self.step_count.add_(self._one)
-        torch._fused_adam_(self.params, [p.grad for p in self.params], self.exp_avg, self.exp_avg_sq, [],
+        torch._fused_adam_(self.params, grads, self.exp_avg, self.exp_avg_sq, [],
                            [self.step_count] * len(self.params), lr=g["lr"], beta1=g["betas"][0], beta2=g["betas"][1],
                            weight_decay=0.0, eps=g["eps"], amsgrad=False, maximize=False)
 
@@ -266,19 +271,30 @@ class FusedAdam:
         return {"state": state, "param_groups": [dict(self.param_groups[0])]}
 
     def load_state_dict(self, state: dict) -> None:
-        if len(state["state"]) != len(self.params):
-            raise ValueError(f"FusedAdam.load_state_dict: the state has {len(state['state'])} parameters; "
+        """torch.optim.Adam's state layout; a parameter without an entry (never stepped) starts at zero."""
+        n = len(state["param_groups"][0]["params"])
+        if n != len(self.params):
+            raise ValueError(f"FusedAdam.load_state_dict: the state is for {n} parameters; "
                              f"this optimiser has {len(self.params)}")
+        steps = {float(st["step"]) for st in state["state"].values()}
+        if len(steps) > 1:
+            raise ValueError(f"FusedAdam.load_state_dict: parameters at different step counts {sorted(steps)}; "
+                             "expected one count (they always step together)")
         with torch.no_grad():
             for i, p in enumerate(self.params):
-                st = state["state"][i]
+                st = state["state"].get(i)
+                if st is None:
+                    self.exp_avg[i].zero_()
+                    self.exp_avg_sq[i].zero_()
+                    continue
                 if st["exp_avg"].shape != p.shape:
                     raise ValueError(f"FusedAdam.load_state_dict: parameter {i} has shape "
                                      f"{tuple(st['exp_avg'].shape)} in the state; expected {tuple(p.shape)}")
                 self.exp_avg[i].copy_(st["exp_avg"])
                 self.exp_avg_sq[i].copy_(st["exp_avg_sq"])
-                self.step_count.fill_(float(st["step"]))
-        self.param_groups[0]["lr"] = float(state["param_groups"][0]["lr"])
+            self.step_count.fill_(steps.pop() if steps else 0.0)
+        group = state["param_groups"][0]
+        self.param_groups[0].update(lr=float(group["lr"]), betas=tuple(group["betas"]), eps=float(group["eps"]))
 
 
 def _as_batch(obs) -> tuple[torch.Tensor, bool]:
