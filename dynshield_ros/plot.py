@@ -96,8 +96,10 @@ def plot_main(data: dict, out: str, methods=MAIN_METHODS) -> str:
             if lab.split(" (")[0] not in [x.split(" (")[0] for x in labels]:
                 handles.append(h)
                 labels.append(lab)
-    fig.legend(handles, [lab.split(" (")[0] for lab in labels], loc="upper center", ncol=len(labels), frameon=False)
-    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    ncol = max(1, min(len(labels), 3 * len(axes[0])))  # wraps on a narrow (one-environment) figure
+    legend_rows = -(-len(labels) // ncol)
+    fig.legend(handles, [lab.split(" (")[0] for lab in labels], loc="upper center", ncol=ncol, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.035 * legend_rows))
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
