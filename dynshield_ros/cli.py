@@ -29,7 +29,9 @@ def _bench(argv: list[str]) -> int:
     if argv and argv[0] in ("-h", "--help"):
         p.print_help()
         return 0
-    args = p.parse_args(argv[:1])  # no name: argparse's usage error (exit code 2)  # the rest, --help included, belongs to the benchmark
+    # only the name is ours (none: argparse's usage error, exit code 2); the rest, --help included,
+    # belongs to the benchmark
+    args = p.parse_args(argv[:1])
     return int(importlib.import_module(f"dynshield_ros.bench.{args.name}").main(argv[1:]) or 0)
 
 

@@ -68,8 +68,12 @@ def _run_rows(runs: str) -> dict[tuple[str, str], list[tuple[str, list[dict]]]]:
 
 def common_steps(runs: str) -> dict[str, int | None]:
     """Per environment, the largest step at which every run of it logged metrics (None: none)."""
+    return _common_steps(_run_rows(runs))
+
+
+def _common_steps(run_rows: dict) -> dict[str, int | None]:
     shared: dict[str, set[int]] = {}
-    for (env, _m), seeds in _run_rows(runs).items():
+    for (env, _m), seeds in run_rows.items():
         for _seed, rows in seeds:
             steps = {int(float(r["step"])) for r in rows}
             shared[env] = shared[env] & steps if env in shared else steps
@@ -84,9 +88,10 @@ def final_rows(runs: str, common_step: bool = True) -> dict[tuple[str, str], lis
     some runs are still going (an environment whose runs share no step is left out); otherwise
     each run's last row.
     """
-    limit = common_steps(runs) if common_step else {}
+    run_rows = _run_rows(runs)  # every metrics.csv read once
+    limit = _common_steps(run_rows) if common_step else {}
     out: dict[tuple[str, str], list[dict]] = {}
-    for (env, method), seeds in _run_rows(runs).items():
+    for (env, method), seeds in run_rows.items():
         for seed, rows in seeds:
             if common_step:
                 rows = [r for r in rows if limit[env] is not None and int(float(r["step"])) == limit[env]]
