@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import time
 
 import numpy as np
@@ -11,9 +12,10 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, Twist
 from nav_msgs.msg import Odometry
-from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Float32MultiArray, String
@@ -204,10 +206,38 @@ def _in_process_nodes(args, context):
             for n in graph_nodes(args)]
 
 
+class _StopSignals:
+    """SIGINT/SIGTERM set a flag the run loop checks, instead of an exception at an arbitrary point
+    (inside a recorder write, say): the run then ends the same way as on its step limit."""
+
+    def __init__(self):
+        self.received: str | None = None
+        self._old = {}
+
+    def __enter__(self):
+        for s in (signal.SIGINT, signal.SIGTERM):
+            self._old[s] = signal.signal(s, self._on_signal)
+        return self
+
+    def _on_signal(self, signum, _frame) -> None:
+        if self.received:  # a second Ctrl-C while the run is winding down: stop now
+            raise KeyboardInterrupt
+        self.received = signal.Signals(signum).name
+
+    def __exit__(self, *exc) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
 def run_graph(args, start_processes, stop_processes) -> dict:
+    with _StopSignals() as stop:
+        return _run_graph(args, start_processes, stop_processes, stop)
+
+
+def _run_graph(args, start_processes, stop_processes, stop: _StopSignals) -> dict:
     os.makedirs(args.out, exist_ok=True)
     ctx = rclpy.Context()
-    rclpy.init(context=ctx)
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
     mon = Monitor(os.path.join(args.out, "demo.mcap"), need_weights=args.supervisor, context=ctx)
     procs, nodes = [], []
     if args.in_process:
@@ -224,6 +254,8 @@ def run_graph(args, start_processes, stop_processes) -> dict:
     try:
         while True:
             ex.spin_once(timeout_sec=0.05)
+            if stop.received:
+                break
             if mon.goals >= args.goals:
                 reason = "goals"
                 break
@@ -239,10 +271,11 @@ def run_graph(args, start_processes, stop_processes) -> dict:
                 break
         # the shield's statistics come at 1 Hz on /diagnostics: take one that covers the whole run
         seen, end = mon.shield_diag_count, time.monotonic() + 2.5
-        while mon.shield_diag_count == seen and time.monotonic() < end and not reason.startswith("a node"):
+        while mon.shield_diag_count == seen and time.monotonic() < end and not reason.startswith("a node") \
+                and not stop.received:
             ex.spin_once(timeout_sec=0.05)
-    except KeyboardInterrupt:
-        reason = "interrupted"
+    except (KeyboardInterrupt, ExternalShutdownException):
+        stop.received = stop.received or "SIGINT"
     finally:
         stop_processes(procs)
         wall = time.monotonic() - t0
@@ -253,6 +286,8 @@ def run_graph(args, start_processes, stop_processes) -> dict:
                 n.close()
         ex.shutdown()
         ctx.try_shutdown()
+    if stop.received:
+        reason = "interrupted"
     d = mon.shield_diag
     return {"env": args.env, "mode": args.mode, "in_process": bool(args.in_process), "stopped_by": reason,
             "steps": mon.steps, "episodes": mon.episodes, "goals": mon.goals, "collisions": mon.collisions,

@@ -56,6 +56,7 @@ def test_demo_ctrl_c_stops_children_and_still_writes(tmp_path):
     assert len(_node_processes(env["ROS_DOMAIN_ID"])) == 4
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and stdout.strip(), f"rc {proc.returncode}\n{stdout[-2000:]}\n{stderr[-3000:]}"
     summary = json.loads(stdout.strip().splitlines()[-1])
     assert summary["stopped_by"] == "interrupted"
     assert (out / "demo.mcap").exists() and (out / "demo.png").exists()
