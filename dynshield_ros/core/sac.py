@@ -153,7 +153,7 @@ class Actor(nn.Module):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = obs
         for w, b in self._layers:
-            x = torch.relu(F.linear(x, w, b))
+            x = F.linear(x, w, b).relu_()  # in place: the product's output is not saved for backward
         mean, log_std = F.linear(x, self.head.weight, self.head.bias).chunk(2, dim=-1)
         # Soft bounds on log std (CleanRL / SpinningUp): tanh onto [log_std_min, log_std_max],
         # lo + (hi − lo)·(tanh + 1)/2 written as (hi + lo)/2 + (hi − lo)/2 · tanh.
@@ -203,11 +203,15 @@ class EnsembleCritic(nn.Module):
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """(B, obs_dim), (B, act_dim) → Q values (n, B)."""
         w_obs, w_act, b0 = self._first
-        x = torch.baddbmm(b0, obs.expand(self.n, -1, -1), w_obs)
-        x = torch.baddbmm(x, act.expand(self.n, -1, -1), w_act)
-        for w, b in self._rest:
-            x = torch.baddbmm(b, torch.relu(x), w)
-        return x.squeeze(-1)
+        # in place: the first product's output is not saved for its backward, so autograd allows it,
+        # and it saves copying a (n, B, hidden) tensor
+        x = torch.baddbmm(b0, obs.expand(self.n, -1, -1), w_obs).baddbmm_(act.expand(self.n, -1, -1), w_act)
+        for w, b in self._rest[:-1]:
+            x = torch.baddbmm(b, x.relu_(), w)
+        # the output layer (one unit) as multiply-and-sum: a (B, hidden)·(hidden, 1) product is a
+        # poor fit for a matrix kernel, forward and backward (the same sums, a third of the time)
+        w, b = self._rest[-1]
+        return x.relu_().mul(w.transpose(1, 2)).sum(-1) + b[..., 0]
 
     def member_linears(self, k: int, grad: bool = False) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Member k as nn.Linear-shaped (weight (out, in), bias (out,)) pairs, of values or gradients."""
