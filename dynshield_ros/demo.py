@@ -41,8 +41,20 @@ def _ros_args(params: dict) -> list[str]:
     return out
 
 
+# Lockstep: the simulator waits for the loop, so the nodes' wall-clock deadlines (made for a robot
+# at 5 Hz) would only let a loaded machine change the run, a late tick becoming a fallback. They are
+# widened here; the shield's tests hold them at their real-time defaults.
+LOCKSTEP_WAIT_S = 5.0
+WALL_DEADLINES = {
+    "rosbot_sim_node": ("lockstep_timeout_s",),
+    "task_policy_node": ("scan_timeout_s", "odom_timeout_s", "cmd_vel_timeout_s"),
+    "supervisor_node": ("scan_timeout_s", "odom_timeout_s", "task_timeout_s", "cmd_vel_timeout_s"),
+    "shield_node": ("scan_timeout_s", "odom_timeout_s", "velocity_timeout_s", "weights_timeout_s"),
+}
+
+
 def node_params(args, name: str) -> dict:
-    p = {"world.env": args.env, **NODES[name]}
+    p = {"world.env": args.env, **NODES[name], **{k: LOCKSTEP_WAIT_S for k in WALL_DEADLINES[name]}}
     if name == "rosbot_sim_node":
         p["seed"] = args.seed
         if args.mode == "passthrough" or not args.supervisor:
@@ -51,6 +63,8 @@ def node_params(args, name: str) -> dict:
         p["policy_path"] = os.path.join(args.policy, "task.pt" if name == "task_policy_node" else "supervisor.pt")
     if name == "shield_node":
         p["mode"] = args.mode
+        if args.supervisor:  # the tick waits for the weights (without a supervisor they never come)
+            p["weights_wait_s"] = LOCKSTEP_WAIT_S
     return p
 
 

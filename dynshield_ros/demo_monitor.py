@@ -15,22 +15,41 @@ from nav_msgs.msg import Odometry
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.qos import HistoryPolicy, QoSProfile
 from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Float32MultiArray, String
 
 from . import ros_io
+from .core import config as core_config
 from .recording import EpisodeRecorder
 
 
+GRAPH_SETTLE_S = 1.0
+
+
+def _deep(qos: QoSProfile) -> QoSProfile:
+    """The publisher's QoS with a deep queue: a recorder that falls behind for a moment must not
+    lose messages (the loop does not wait for it)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=qos.reliability,
+                      durability=qos.durability)
+
+
 class Monitor(Node):
-    def __init__(self, recording_path: str, need_weights: bool = True, **kwargs):
+    """Records and counts. The run's tally is by sim time: events up to `cutoff_ns` (the stopping
+    tick), wherever the observer happens to be when it decides to stop, so that a lockstep run
+    reports the same numbers every time."""
+
+    def __init__(self, recording_path: str, dt_s: float, need_weights: bool = True, **kwargs):
         super().__init__("demo_monitor", **kwargs)
         self.rec = EpisodeRecorder()
         self.rec.begin_episode(recording_path, {"source": "dynshield demo"})
         self.clock_ns = 0
-        self.goals = self.collisions = self.stuck = self.episodes = 0
+        self.dt_ns = int(round(dt_s * 1e9))
+        self.cutoff_ns: int | None = None
+        self.episodes = 0  # the episode being observed (for the figure)
+        self.goal_times: list[int] = []  # sim time [ns] of each goal event seen
         self.poses: list[tuple[int, float, float]] = []  # (episode, x, y)
         self.goal_points: list[tuple[int, float, float, bool]] = []  # (episode, x, y, reached)
         self.obstacles: dict[int, dict] = {}
@@ -41,33 +60,63 @@ class Monitor(Node):
         self.events: list[dict] = []
         self.alive = True
         sub = self.create_subscription
-        sub(Clock, "/clock", self._on_clock, 10)
-        sub(Odometry, "/odom", self._on_odom, ros_io.ODOM_QOS)
-        sub(PoseStamped, "/goal_pose", self._on_goal, ros_io.GOAL_QOS)
-        sub(Twist, "/task/cmd_vel", lambda m: self._write("/task/cmd_vel", m, self.clock_ns), ros_io.CMD_QOS)
-        sub(Float32MultiArray, "/shield/weights", self._on_weights, ros_io.CMD_QOS)
-        sub(Twist, "/cmd_vel", self._on_cmd, ros_io.CMD_QOS)
-        sub(String, "/episode/events", self._on_event, ros_io.EVENTS_QOS)
+        sub(Clock, "/clock", self._on_clock, _deep(ros_io.CMD_QOS))
+        sub(Odometry, "/odom", self._on_odom, _deep(ros_io.ODOM_QOS))
+        sub(PoseStamped, "/goal_pose", self._on_goal, _deep(ros_io.GOAL_QOS))
+        sub(Twist, "/task/cmd_vel", lambda m: self._write("/task/cmd_vel", m, self.clock_ns), _deep(ros_io.CMD_QOS))
+        sub(Float32MultiArray, "/shield/weights", self._on_weights, _deep(ros_io.CMD_QOS))
+        sub(Twist, "/cmd_vel", self._on_cmd, _deep(ros_io.CMD_QOS))
+        sub(String, "/episode/events", self._on_event, _deep(ros_io.EVENTS_QOS))
         sub(DiagnosticArray, "/diagnostics", self._on_diag, 10)
         # The simulator starts once /scan has all its subscribers, this monitor included: subscribe
         # /scan only when every other topic has its publisher, so the recording misses nothing.
         self._needed = ["/odom", "/goal_pose", "/task/cmd_vel", "/cmd_vel", "/episode/events"] + \
             (["/shield/weights"] if need_weights else [])
+        self._graph: tuple | None = None  # (publisher and subscriber counts of the loop's topics, since)
         self._scan_timer = self.create_timer(0.05, self._subscribe_scan_when_ready)
 
     def _subscribe_scan_when_ready(self) -> None:
+        """Once every output of the loop has its publisher, and the loop's endpoints have stayed the
+        same for GRAPH_SETTLE_S (discovery has caught up: a node's first message is not sent before
+        its subscribers are matched, which would stall or change the run's first tick)."""
         if not all(self.count_publishers(t) > 0 for t in self._needed):
+            self._graph = None
+            return
+        counts = tuple((self.count_publishers(t), self.count_subscribers(t)) for t in ["/scan", *self._needed])
+        now = time.monotonic()
+        if self._graph is None or self._graph[0] != counts:
+            self._graph = (counts, now)
+            return
+        if now - self._graph[1] < GRAPH_SETTLE_S:
             return
         self._scan_timer.cancel()
         self.create_subscription(LaserScan, "/scan", lambda m: self._write("/scan", m, ros_io.stamp_to_ns(m.header.stamp)),
-                                 ros_io.SENSOR_QOS)
+                                 _deep(ros_io.SENSOR_QOS))
 
     @property
     def steps(self) -> int:
-        return len(self.cmd)
+        """Simulation steps up to the cutoff (or seen so far)."""
+        return (self.clock_ns if self.cutoff_ns is None else self.cutoff_ns) // self.dt_ns
+
+    def tally(self) -> dict[str, int]:
+        """Episodes started, goals, collisions and stuck events up to the cutoff."""
+        end = self.clock_ns if self.cutoff_ns is None else self.cutoff_ns
+        counts = {"reset": 0, "goal_reached": 0, "collision": 0, "stuck": 0}
+        for ev in self.events:
+            if ev.get("event") in counts and _event_ns(ev) <= end:
+                counts[ev["event"]] += 1
+        return {"episodes": counts["reset"], "goals": counts["goal_reached"], "collisions": counts["collision"],
+                "stuck": counts["stuck"]}
+
+    def stop_at_goal(self, n: int) -> bool:
+        """Set the cutoff at the n-th goal (by sim time) once it has been seen."""
+        if len(self.goal_times) >= n:
+            self.cutoff_ns = sorted(self.goal_times)[n - 1]
+            return True
+        return False
 
     def _write(self, topic, msg, t_ns) -> None:
-        if self.rec.recording:
+        if self.rec.recording and (self.cutoff_ns is None or t_ns <= self.cutoff_ns):
             self.rec.write(topic, msg, max(int(t_ns), 0))
 
     def _on_clock(self, m: Clock) -> None:
@@ -104,12 +153,8 @@ class Monitor(Node):
             self.episodes += 1
             self.obstacles[self.episodes] = ev.get("obstacles", {})
         elif kind == "goal_reached":
-            self.goals += 1
+            self.goal_times.append(_event_ns(ev))
             self._mark_reached(ev)
-        elif kind == "collision":
-            self.collisions += 1
-        elif kind == "stuck":
-            self.stuck += 1
 
     def _mark_reached(self, ev: dict) -> None:
         """The goal that was active before this event is the one reached."""
@@ -129,8 +174,13 @@ class Monitor(Node):
                 self.shield_diag_count += 1
 
     def finish(self) -> str:
+        t = self.tally()
         return self.rec.end_episode([e for e in self.events if e.get("event") != "reset"],
-                                    goals=self.goals, collisions=self.collisions, steps=self.steps)
+                                    goals=t["goals"], collisions=t["collisions"], steps=self.steps)
+
+
+def _event_ns(ev: dict) -> int:
+    return int(round(float(ev.get("sim_time_s", 0.0)) * 1e9))
 
 
 def _diag_value(diag: dict, *words: str) -> float:
@@ -176,7 +226,8 @@ def draw(mon: Monitor, path: str, env: str) -> str:
     ax.set_aspect("equal")
     ax.set_xlim(-4.6, 4.6)
     ax.set_ylim(-4.6, 4.6)
-    ax.set_title(f"{env}, episode {ep}: {mon.goals} goals, {mon.collisions} collisions in {mon.steps} steps")
+    t = mon.tally()
+    ax.set_title(f"{env}, episode {ep} shown; run: {t['goals']} goals, {t['collisions']} collisions in {mon.steps} steps")
     if mon.weights:
         t = np.array([w[0] for w in mon.weights])
         W = np.array([w[1] for w in mon.weights])
@@ -238,7 +289,9 @@ def _run_graph(args, start_processes, stop_processes, stop: _StopSignals) -> dic
     os.makedirs(args.out, exist_ok=True)
     ctx = rclpy.Context()
     rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
-    mon = Monitor(os.path.join(args.out, "demo.mcap"), need_weights=args.supervisor, context=ctx)
+    # the step length the simulator node uses: defaults and the same config files
+    dt_s = core_config.load_config(*[f for f in ros_io.default_config_files() if os.path.exists(f)]).robot.dt_s
+    mon = Monitor(os.path.join(args.out, "demo.mcap"), dt_s, need_weights=args.supervisor, context=ctx)
     procs, nodes = [], []
     if args.in_process:
         nodes = _in_process_nodes(args, ctx)
@@ -256,10 +309,11 @@ def _run_graph(args, start_processes, stop_processes, stop: _StopSignals) -> dic
             ex.spin_once(timeout_sec=0.05)
             if stop.received:
                 break
-            if mon.goals >= args.goals:
+            if mon.stop_at_goal(args.goals):
                 reason = "goals"
                 break
-            if mon.steps >= args.steps:
+            if mon.clock_ns >= args.steps * mon.dt_ns:
+                mon.cutoff_ns = args.steps * mon.dt_ns
                 break
             if time.monotonic() - t0 > args.timeout:
                 reason = "timeout"
@@ -269,16 +323,19 @@ def _run_graph(args, start_processes, stop_processes, stop: _StopSignals) -> dic
                 err = dead[0].stderr.read().decode(errors="replace")[-3000:] if dead[0].stderr else ""
                 reason = f"a node exited with code {dead[0].returncode}: {err.strip()}"
                 break
-        # the shield's statistics come at 1 Hz on /diagnostics: take one that covers the whole run
+        # the shield's statistics come at 1 Hz on /diagnostics: take one that covers the whole run;
+        # meanwhile the messages of the cutoff tick arrive (the loop has moved on by a tick then)
         seen, end = mon.shield_diag_count, time.monotonic() + 2.5
-        while mon.shield_diag_count == seen and time.monotonic() < end and not reason.startswith("a node") \
-                and not stop.received:
+        while (mon.shield_diag_count == seen or (mon.cutoff_ns is not None and mon.clock_ns <= mon.cutoff_ns)) \
+                and time.monotonic() < end and not reason.startswith("a node") and not stop.received:
             ex.spin_once(timeout_sec=0.05)
     except (KeyboardInterrupt, ExternalShutdownException):
         stop.received = stop.received or "SIGINT"
     finally:
         stop_processes(procs)
         wall = time.monotonic() - t0
+        if mon.cutoff_ns is None:  # interrupted, timed out or a node died: up to what was seen
+            mon.cutoff_ns = mon.clock_ns
         recording = mon.finish()
         figure = draw(mon, os.path.join(args.out, "demo.png"), args.env)
         for n in nodes:
@@ -288,10 +345,10 @@ def _run_graph(args, start_processes, stop_processes, stop: _StopSignals) -> dic
         ctx.try_shutdown()
     if stop.received:
         reason = "interrupted"
+    t = mon.tally()
     d = mon.shield_diag
     return {"env": args.env, "mode": args.mode, "in_process": bool(args.in_process), "stopped_by": reason,
-            "steps": mon.steps, "episodes": mon.episodes, "goals": mon.goals, "collisions": mon.collisions,
-            "stuck": mon.stuck, "goals_to_collisions": mon.goals / max(mon.collisions, 1),
+            "steps": mon.steps, **t, "goals_to_collisions": t["goals"] / max(t["collisions"], 1),
             "shield_solve_ms_median": _diag_value(d, "solve", "median"),
             "shield_solve_ms_p99": _diag_value(d, "solve", "p99"),
             "shield_fallbacks": _diag_value(d, "fallback"), "shield_diagnostics": d,

@@ -79,6 +79,20 @@ def test_lockstep_sim_time_advances_exactly_dt(sim):
     assert spin_until(ex, lambda: ros_io.stamp_to_ns(col["clock"].msgs[-1].clock) == 5 * int(0.2e9), 3.0)
 
 
+def test_lockstep_timeout_publishes_the_observation_again_without_stepping(sim):
+    node, ex, col, pub = sim(lockstep_timeout_s=0.2)
+    assert spin_until(ex, lambda: len(col["scan"].msgs) >= 3, timeout_s=5.0)  # first one + two repeats
+    assert node.sim_steps == 0 and node.counts["republished"] >= 2
+    assert {ros_io.stamp_to_ns(m.header.stamp) for m in col["scan"].msgs} == {0}
+    assert len(col["scan"].msgs[0].ranges) == len(col["scan"].msgs[-1].ranges)
+    assert list(col["scan"].msgs[0].ranges) == list(col["scan"].msgs[-1].ranges)
+    ex.spin_once(timeout_sec=0.3)
+    # events are not repeated (the first "reset" may go out before this probe is matched)
+    assert [json.loads(m.data)["event"] for m in col["events"].msgs] in ([], ["reset"])
+    drive(node, ex, col, pub, 0.2, 0.0, 1)  # the loop answers: one step, as usual
+    assert node.sim_steps == 1 and ros_io.stamp_to_ns(col["odom"].msgs[-1].header.stamp) == int(0.2e9)
+
+
 def test_nan_command_does_not_move_the_robot(sim):
     node, ex, col, pub = sim()
     start = node.world.pose.copy()

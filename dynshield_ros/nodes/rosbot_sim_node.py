@@ -6,8 +6,10 @@ local), /clock (sim time) and /episode/events; obeys /cmd_vel (Twist or TwistSta
 Modes:
 - `realtime`: one world step per dt of wall time with the latest command (zero if older than
   `cmd_timeout_s`).
-- `lockstep`: one step as soon as a command arrives after the latest scan was published, or after
-  `lockstep_timeout_s` of wall time with zero velocity. Sim time advances exactly dt per step, so a
+- `lockstep`: one step as soon as a command arrives after the latest scan was published. No
+  command within `lockstep_timeout_s` of wall time means a message of the tick was lost (at
+  start-up, before discovery has matched every pair of nodes): the observation is published again,
+  and sim time stands still until the loop answers. Sim time advances exactly dt per step, so a
   run is deterministic and as fast as the nodes in the loop.
 """
 from __future__ import annotations
@@ -39,7 +41,7 @@ class RosbotSimNode(Node):
             raise ValueError(f"parameter mode={self.mode!r}: expected 'realtime' or 'lockstep'")
         self.seed = int(self.declare_parameter("seed", 0, d("seed", "seed of the first episode; -1 = random", -1, 2**31 - 1)).value)
         self.lockstep_timeout_s = float(self.declare_parameter(
-            "lockstep_timeout_s", 2.0, d("lockstep_timeout_s", "lockstep: wall time to wait for a command before stepping with zero velocity", 0.001, 60.0)).value)
+            "lockstep_timeout_s", 2.0, d("lockstep_timeout_s", "lockstep: wall time to wait for a command before publishing the observation again", 0.001, 60.0)).value)
         self.cmd_timeout_s = float(self.declare_parameter(
             "cmd_timeout_s", 0.5, d("cmd_timeout_s", "realtime: a command older than this is treated as zero", 0.01, 10.0)).value)
         self.stamped = bool(self.declare_parameter("cmd_vel_stamped", False, d("cmd_vel_stamped", "subscribe TwistStamped instead of Twist")).value)
@@ -63,7 +65,8 @@ class RosbotSimNode(Node):
         self.dt_ns = int(round(self.cfg.robot.dt_s * 1e9))
         self.sim_steps = 0
         self.episodes = 0
-        self.counts = {"goal_reached": 0, "collision": 0, "stuck": 0, "time_limit": 0, "rejected_cmd": 0}
+        self.counts = {"goal_reached": 0, "collision": 0, "stuck": 0, "time_limit": 0, "rejected_cmd": 0,
+                       "republished": 0}
         self.cmd = np.zeros(2)
         self.cmd_wall = -math.inf
         self.waiting_since = None  # lockstep: wall time the latest scan was published
@@ -125,7 +128,10 @@ class RosbotSimNode(Node):
 
     def _on_lockstep_timer(self) -> None:
         if self.waiting_since is not None and time.monotonic() - self.waiting_since > self.lockstep_timeout_s:
-            self._advance(np.zeros(2))
+            self.counts["republished"] += 1
+            self.get_logger().warn(f"no command {self.lockstep_timeout_s} s after the observation at sim time "
+                                   f"{self.sim_time_ns() * 1e-9:.1f} s: publishing it again", throttle_duration_sec=5.0)
+            self._publish(self._last_observation, events=False)
 
     # ----- stepping -----------------------------------------------------------------------------
     def _advance(self, cmd: np.ndarray) -> None:
@@ -177,6 +183,7 @@ class RosbotSimNode(Node):
         if goal != self._last_goal or self.goal_every_tick:
             self.pub_goal.publish(ros_io.make_goal_msg(res.goal, stamp, self.frames["odom"]))
             self._last_goal = goal
+        self._last_observation = res
         self.pub_odom.publish(ros_io.make_odom_msg(res.pose, res.velocity, stamp, self.frames["odom"], self.frames["base"]))
         self.pub_scan.publish(ros_io.make_scan_msg(res.ranges, stamp, self.frames["laser"], self.cfg))
         if self.mode == "lockstep":
