@@ -43,18 +43,23 @@ def _ros_args(params: dict) -> list[str]:
 
 # Lockstep: the simulator waits for the loop, so the nodes' wall-clock deadlines (made for a robot
 # at 5 Hz) would only let a loaded machine change the run, a late tick becoming a fallback. They are
-# widened here; the shield's tests hold them at their real-time defaults.
-LOCKSTEP_WAIT_S = 5.0
+# widened here, to well above the simulator's start-up repeat (lockstep_timeout_s, 2 s), so that no
+# node acts on its own before the simulator has repeated a lost first observation. The shield's
+# tests hold them at their real-time defaults.
+LOCKSTEP_WAIT_S = 10.0
 WALL_DEADLINES = {
-    "rosbot_sim_node": ("lockstep_timeout_s",),
-    "task_policy_node": ("scan_timeout_s", "odom_timeout_s", "cmd_vel_timeout_s"),
-    "supervisor_node": ("scan_timeout_s", "odom_timeout_s", "task_timeout_s", "cmd_vel_timeout_s"),
-    "shield_node": ("scan_timeout_s", "odom_timeout_s", "velocity_timeout_s", "weights_timeout_s"),
+    "rosbot_sim_node": {},
+    "task_policy_node": {k: LOCKSTEP_WAIT_S for k in ("scan_timeout_s", "odom_timeout_s", "cmd_vel_timeout_s")},
+    "supervisor_node": {k: LOCKSTEP_WAIT_S for k in ("scan_timeout_s", "odom_timeout_s", "task_timeout_s",
+                                                     "cmd_vel_timeout_s")},
+    "shield_node": {**{k: LOCKSTEP_WAIT_S for k in ("scan_timeout_s", "odom_timeout_s", "velocity_timeout_s",
+                                                    "weights_timeout_s")},
+                    "shield.time_budget_s": 1.0, "pair_window_s": 1.0},  # both at the top of their range
 }
 
 
 def node_params(args, name: str) -> dict:
-    p = {"world.env": args.env, **NODES[name], **{k: LOCKSTEP_WAIT_S for k in WALL_DEADLINES[name]}}
+    p = {"world.env": args.env, **NODES[name], **WALL_DEADLINES[name]}
     if name == "rosbot_sim_node":
         p["seed"] = args.seed
         if args.mode == "passthrough" or not args.supervisor:
@@ -105,12 +110,22 @@ def stop_processes(procs: list[subprocess.Popen], timeout_s: float = 5.0) -> Non
             p.wait()
 
 
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value}: expected 1 or more")
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="dynshield demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="env1", choices=core_config.ENVIRONMENTS)
-    p.add_argument("--goals", type=int, default=10, help="stop after this many goals")
-    p.add_argument("--steps", type=int, default=1000, help="stop after this many control steps")
+    p.add_argument("--goals", type=_positive, default=10, help="stop after this many goals")
+    p.add_argument("--steps", type=_positive, default=1000, help="stop after this many control steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--policy", default=None, help="folder with task.pt/supervisor.pt (default: policies/<env>/ours)")
     p.add_argument("--mode", default="dynamic", choices=["dynamic", "tuned", "passthrough"], help="shield mode")

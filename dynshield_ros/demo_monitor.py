@@ -30,8 +30,8 @@ GRAPH_SETTLE_S = 1.0
 
 
 def _deep(qos: QoSProfile) -> QoSProfile:
-    """The publisher's QoS with a deep queue: a recorder that falls behind for a moment must not
-    lose messages (the loop does not wait for it)."""
+    """A QoS compatible with the publisher's (its reliability and durability) with a deep queue: a
+    recorder that falls behind for a moment must not lose messages (the loop does not wait for it)."""
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=qos.reliability,
                       durability=qos.durability)
 
@@ -108,13 +108,6 @@ class Monitor(Node):
         return {"episodes": counts["reset"], "goals": counts["goal_reached"], "collisions": counts["collision"],
                 "stuck": counts["stuck"]}
 
-    def stop_at_goal(self, n: int) -> bool:
-        """Set the cutoff at the n-th goal (by sim time) once it has been seen."""
-        if len(self.goal_times) >= n:
-            self.cutoff_ns = sorted(self.goal_times)[n - 1]
-            return True
-        return False
-
     def _write(self, topic, msg, t_ns) -> None:
         if self.rec.recording and (self.cutoff_ns is None or t_ns <= self.cutoff_ns):
             self.rec.write(topic, msg, max(int(t_ns), 0))
@@ -143,8 +136,8 @@ class Monitor(Node):
         self.cmd.append((self.clock_ns * 1e-9, m.linear.x, m.angular.z))
 
     def _on_event(self, m: String) -> None:
-        self._write("/episode/events", m, self.clock_ns)
         ev = json.loads(m.data)
+        self._write("/episode/events", m, _event_ns(ev))
         self.events.append({k: v for k, v in ev.items() if k != "obstacles"})
         kind = ev.get("event")
         if kind in ("collision", "stuck", "time_limit") and len(ev.get("pose", [])) >= 2:
@@ -174,13 +167,26 @@ class Monitor(Node):
                 self.shield_diag_count += 1
 
     def finish(self) -> str:
-        t = self.tally()
-        return self.rec.end_episode([e for e in self.events if e.get("event") != "reset"],
+        t, end = self.tally(), self.clock_ns if self.cutoff_ns is None else self.cutoff_ns
+        return self.rec.end_episode([e for e in self.events if e.get("event") != "reset" and _event_ns(e) <= end],
                                     goals=t["goals"], collisions=t["collisions"], steps=self.steps)
 
 
 def _event_ns(ev: dict) -> int:
     return int(round(float(ev.get("sim_time_s", 0.0)) * 1e9))
+
+
+def stop_point(goal_times: list[int], clock_ns: int, goals: int, steps: int, dt_ns: int) -> tuple[int, str] | None:
+    """Where a run with these limits stops, by sim time, from what has been seen so far: at the
+    `goals`-th goal or after `steps` steps, whichever comes first in sim time; None before either."""
+    step_ns = steps * dt_ns
+    if len(goal_times) >= goals:
+        goal_ns = sorted(goal_times)[goals - 1]
+        if goal_ns <= step_ns:
+            return goal_ns, "goals"
+    if clock_ns >= step_ns:
+        return step_ns, "steps"
+    return None
 
 
 def _diag_value(diag: dict, *words: str) -> float:
@@ -271,9 +277,8 @@ class _StopSignals:
         return self
 
     def _on_signal(self, signum, _frame) -> None:
-        if self.received:  # a second Ctrl-C while the run is winding down: stop now
-            raise KeyboardInterrupt
-        self.received = signal.Signals(signum).name
+        # a second Ctrl-C changes nothing: the winding down is bounded (children get SIGKILL after 5 s)
+        self.received = self.received or signal.Signals(signum).name
 
     def __exit__(self, *exc) -> None:
         for s, h in self._old.items():
@@ -303,17 +308,17 @@ def _run_graph(args, start_processes, stop_processes, stop: _StopSignals) -> dic
         ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(mon)
     t0 = time.monotonic()
-    reason = "steps"
+    reason = ""
+    limits = (args.goals, args.steps, mon.dt_ns)
     try:
         while True:
             ex.spin_once(timeout_sec=0.05)
             if stop.received:
+                reason = "interrupted"
                 break
-            if mon.stop_at_goal(args.goals):
-                reason = "goals"
-                break
-            if mon.clock_ns >= args.steps * mon.dt_ns:
-                mon.cutoff_ns = args.steps * mon.dt_ns
+            point = stop_point(mon.goal_times, mon.clock_ns, *limits)
+            if point:
+                mon.cutoff_ns, reason = point
                 break
             if time.monotonic() - t0 > args.timeout:
                 reason = "timeout"
@@ -323,16 +328,20 @@ def _run_graph(args, start_processes, stop_processes, stop: _StopSignals) -> dic
                 err = dead[0].stderr.read().decode(errors="replace")[-3000:] if dead[0].stderr else ""
                 reason = f"a node exited with code {dead[0].returncode}: {err.strip()}"
                 break
-        # the shield's statistics come at 1 Hz on /diagnostics: take one that covers the whole run;
-        # meanwhile the messages of the cutoff tick arrive (the loop has moved on by a tick then)
+        # the shield's statistics come at 1 Hz on /diagnostics: take one that covers the whole run.
+        # Meanwhile the rest of the stopping tick's messages arrive (topics race: a goal event may
+        # come after the clock that passed the step limit), and the stop is decided again on them.
         seen, end = mon.shield_diag_count, time.monotonic() + 2.5
         while (mon.shield_diag_count == seen or (mon.cutoff_ns is not None and mon.clock_ns <= mon.cutoff_ns)) \
                 and time.monotonic() < end and not reason.startswith("a node") and not stop.received:
             ex.spin_once(timeout_sec=0.05)
+        if mon.cutoff_ns is not None:
+            mon.cutoff_ns, reason = stop_point(mon.goal_times, mon.clock_ns, *limits)
     except (KeyboardInterrupt, ExternalShutdownException):
-        stop.received = stop.received or "SIGINT"
+        reason = reason or "interrupted"
     finally:
         stop_processes(procs)
+        ex.shutdown()  # no callback runs after this (--in-process: the nodes' executor threads)
         wall = time.monotonic() - t0
         if mon.cutoff_ns is None:  # interrupted, timed out or a node died: up to what was seen
             mon.cutoff_ns = mon.clock_ns
@@ -341,10 +350,7 @@ def _run_graph(args, start_processes, stop_processes, stop: _StopSignals) -> dic
         for n in nodes:
             if hasattr(n, "close"):
                 n.close()
-        ex.shutdown()
         ctx.try_shutdown()
-    if stop.received:
-        reason = "interrupted"
     t = mon.tally()
     d = mon.shield_diag
     return {"env": args.env, "mode": args.mode, "in_process": bool(args.in_process), "stopped_by": reason,

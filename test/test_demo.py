@@ -7,6 +7,7 @@ import sys
 import time
 
 from dynshield_ros.core.config import default_config
+from dynshield_ros.demo_monitor import stop_point
 from dynshield_ros.recording import read_info, read_messages
 from conftest import unique_domain_id
 from policy_files import make_policy_files
@@ -37,8 +38,27 @@ def _demo(pol: str, out, steps: int) -> dict:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def _trajectory(path) -> list[tuple[int, float, float]]:
-    return [(t, m.pose.pose.position.x, m.pose.pose.position.y) for _topic, m, t in read_messages(path, ["/odom"])]
+def _trajectory(path) -> dict[int, tuple[float, float]]:
+    """Pose by sim time (a first observation the simulator had to repeat appears twice)."""
+    return {t: (m.pose.pose.position.x, m.pose.pose.position.y) for _topic, m, t in read_messages(path, ["/odom"])}
+
+
+def test_stop_point_is_decided_by_sim_time_whatever_arrives_first():
+    dt = 200
+    assert stop_point([], 1000, goals=2, steps=10, dt_ns=dt) is None
+    assert stop_point([400, 800], 800, goals=2, steps=10, dt_ns=dt) == (800, "goals")
+    assert stop_point([800, 400, 1200], 1200, goals=2, steps=10, dt_ns=dt) == (800, "goals")  # by time, not arrival
+    assert stop_point([400], 2000, goals=2, steps=10, dt_ns=dt) == (2000, "steps")
+    # the second goal is past the step limit: the run stops at the limit, even if that goal is seen first
+    assert stop_point([400, 2400], 1800, goals=2, steps=10, dt_ns=dt) is None
+    assert stop_point([400, 2400], 2000, goals=2, steps=10, dt_ns=dt) == (2000, "steps")
+    assert stop_point([400, 2000], 2000, goals=2, steps=10, dt_ns=dt) == (2000, "goals")
+
+
+def test_demo_refuses_a_limit_below_one():
+    r = subprocess.run([sys.executable, "-m", "dynshield_ros.cli", "demo", "--goals", "0"], env=_env(),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--goals" in r.stderr and "expected 1 or more" in r.stderr
 
 
 def test_demo_runs_the_graph_and_writes_outputs(tmp_path):
@@ -59,21 +79,45 @@ def test_demo_runs_the_graph_and_writes_outputs(tmp_path):
     assert _trajectory(out / "demo.mcap") == _trajectory(tmp_path / "again" / "demo.mcap")
 
 
+def _wait_for_sim_time(env: dict, seconds: float, timeout_s: float) -> bool:
+    """Spin a probe on the demo's domain until its /clock reaches `seconds` (the loop is running)."""
+    import rclpy  # noqa: PLC0415
+    from rclpy.executors import SingleThreadedExecutor  # noqa: PLC0415
+    from rosgraph_msgs.msg import Clock  # noqa: PLC0415
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=int(env["ROS_DOMAIN_ID"]))
+    try:
+        node = rclpy.create_node("ctrl_c_probe", context=ctx)
+        latest = [0.0]
+        node.create_subscription(Clock, "/clock", lambda m: latest.__setitem__(0, m.clock.sec + 1e-9 * m.clock.nanosec), 10)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        end = time.monotonic() + timeout_s
+        while latest[0] < seconds and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.1)
+        ex.shutdown()
+        node.destroy_node()
+        return latest[0] >= seconds
+    finally:
+        ctx.try_shutdown()
+
+
 def test_demo_ctrl_c_stops_children_and_still_writes(tmp_path):
     pol = make_policy_files(str(tmp_path / "pol"), default_config("env1"))
     out = tmp_path / "out"
     env = _env()
     proc = subprocess.Popen([sys.executable, "-m", "dynshield_ros.cli", "demo", "--policy", pol, "--steps", "100000",
                              "--out", str(out)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(12)
-    assert len(_node_processes(env["ROS_DOMAIN_ID"])) == 4
-    proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=60)
-    assert stdout.strip(), f"rc {proc.returncode}\n{stderr[-3000:]}"
+    try:
+        assert _wait_for_sim_time(env, 2.0, timeout_s=120.0), "the demo's loop did not start"
+        assert len(_node_processes(env["ROS_DOMAIN_ID"])) == 4
+    finally:
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and stdout.strip(), f"rc {proc.returncode}\n{stdout[-2000:]}\n{stderr[-3000:]}"
     summary = json.loads(stdout.strip().splitlines()[-1])
-    assert summary["stopped_by"] == "interrupted"
-    # exit code 1 only when the interrupt came before the first step (a slow start on a busy machine)
-    assert proc.returncode == (0 if summary["steps"] > 0 else 1), stderr[-3000:]
+    assert summary["stopped_by"] == "interrupted" and summary["steps"] >= 10
     assert (out / "demo.mcap").exists() and (out / "demo.png").exists()
     time.sleep(0.5)
     assert _node_processes(env["ROS_DOMAIN_ID"]) == [], "orphan node processes"

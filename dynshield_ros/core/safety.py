@@ -18,7 +18,7 @@ collision_monitor, in three named pieces that the layer only combines:
 
 Timing. A control tick runs when the tick's per-tick inputs have arrived (core.sync.TickSync):
 scan and task command, plus the supervisor's weights in `dynamic` mode. So in lockstep exactly one
-command goes out per scan. If scan and task are in but the weights are not within
+command goes out per scan message. If scan and task are in but the weights are not within
 `weights_wait_s`, the watchdog runs the tick with the weights fallback. The watchdog
 (`watchdog()`, called at `watchdog_rate_hz`) publishes only while something is wrong — never
 while the loop is healthy — and only for a bounded time (`stop_publish_duration_s`, as Nav2's

@@ -3,8 +3,9 @@
 A node computes once per tick from several topics. Inputs are of two kinds:
 - *per-tick* inputs (e.g. /scan and /odom for the task node): the node waits until each has
   delivered a message since its last output, so each output pairs the messages of one tick
-  whatever order the topics arrive in. In lockstep exactly one message per input and tick exists,
-  which makes the node graph deterministic (the parity test relies on it).
+  whatever order the topics arrive in. In lockstep one message per input and tick exists (the
+  simulator repeats only a first observation that went unanswered), which makes the node graph
+  deterministic (the parity test relies on it).
 - *latest* inputs (e.g. /goal_pose): the newest message is used; it only has to exist.
 Every input has a maximum age; `stale()` names the inputs that are missing or too old.
 """

@@ -6,11 +6,13 @@ local), /clock (sim time) and /episode/events; obeys /cmd_vel (Twist or TwistSta
 Modes:
 - `realtime`: one world step per dt of wall time with the latest command (zero if older than
   `cmd_timeout_s`).
-- `lockstep`: one step as soon as a command arrives after the latest scan was published. No
-  command within `lockstep_timeout_s` of wall time means a message of the tick was lost (at
-  start-up, before discovery has matched every pair of nodes): the observation is published again,
-  and sim time stands still until the loop answers. Sim time advances exactly dt per step, so a
-  run is deterministic and as fast as the nodes in the loop.
+- `lockstep`: one step as soon as a command arrives after the latest scan was published; sim time
+  advances exactly dt per step, so a run is deterministic and as fast as the nodes in the loop.
+  Until the loop's first command, the first observation is published again every
+  `lockstep_timeout_s` of wall time: a node whose subscription discovery had not yet matched
+  missed it (a first tick slower than that would be answered twice: keep it well above the
+  loop's start-up latency). After that the simulator waits for the loop as long as it takes (and
+  says so): stepping on its own would let a late answer drive the next state.
 """
 from __future__ import annotations
 
@@ -41,7 +43,7 @@ class RosbotSimNode(Node):
             raise ValueError(f"parameter mode={self.mode!r}: expected 'realtime' or 'lockstep'")
         self.seed = int(self.declare_parameter("seed", 0, d("seed", "seed of the first episode; -1 = random", -1, 2**31 - 1)).value)
         self.lockstep_timeout_s = float(self.declare_parameter(
-            "lockstep_timeout_s", 2.0, d("lockstep_timeout_s", "lockstep: wall time to wait for a command before publishing the observation again", 0.001, 60.0)).value)
+            "lockstep_timeout_s", 2.0, d("lockstep_timeout_s", "lockstep: wall time without a first command before the first observation is published again", 0.001, 60.0)).value)
         self.cmd_timeout_s = float(self.declare_parameter(
             "cmd_timeout_s", 0.5, d("cmd_timeout_s", "realtime: a command older than this is treated as zero", 0.01, 10.0)).value)
         self.stamped = bool(self.declare_parameter("cmd_vel_stamped", False, d("cmd_vel_stamped", "subscribe TwistStamped instead of Twist")).value)
@@ -127,11 +129,16 @@ class RosbotSimNode(Node):
         self._advance(self.cmd if fresh else np.zeros(2))
 
     def _on_lockstep_timer(self) -> None:
-        if self.waiting_since is not None and time.monotonic() - self.waiting_since > self.lockstep_timeout_s:
+        if self.waiting_since is None or time.monotonic() - self.waiting_since <= self.lockstep_timeout_s:
+            return
+        if self.sim_steps == 0:
             self.counts["republished"] += 1
-            self.get_logger().warn(f"no command {self.lockstep_timeout_s} s after the observation at sim time "
-                                   f"{self.sim_time_ns() * 1e-9:.1f} s: publishing it again", throttle_duration_sec=5.0)
+            self.get_logger().warn(f"no command {self.lockstep_timeout_s} s after the first observation: "
+                                   "publishing it again (a node may have missed it)", throttle_duration_sec=5.0)
             self._publish(self._last_observation, events=False)
+        else:
+            self.get_logger().warn(f"waiting {time.monotonic() - self.waiting_since:.1f} s for the command for sim "
+                                   f"time {self.sim_time_ns() * 1e-9:.1f} s", throttle_duration_sec=10.0)
 
     # ----- stepping -----------------------------------------------------------------------------
     def _advance(self, cmd: np.ndarray) -> None:
