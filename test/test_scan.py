@@ -103,7 +103,8 @@ def test_partial_field_of_view_reads_no_return_outside():
     assert np.allclose(out[back], 1.0)
 
 
-@pytest.mark.parametrize("bad", [dict(ranges=[]), dict(angle_increment=0.0), dict(angle_min=math.nan)])
+@pytest.mark.parametrize("bad", [dict(ranges=[]), dict(angle_increment=0.0), dict(angle_min=math.nan),
+                                 dict(angle_increment=1e300), dict(angle_min=-1e20)])
 def test_bad_geometry_is_a_clear_error(bad):
     kw = dict(ranges=[1.0, 2.0], angle_min=0.0, angle_increment=0.1)
     kw.update(bad)

@@ -50,6 +50,9 @@ def adapt_scan(ranges, angle_min: float, angle_increment: float, range_min: floa
 
     step = 2.0 * math.pi / n_out
     angles = angle_min + yaw_offset_rad + np.arange(raw.size) * angle_increment
+    if not np.all(np.abs(angles) < 1e6):  # also catches inf/nan from huge fields
+        raise ValueError(f"scan angles from angle_min={angle_min!r} and angle_increment={angle_increment!r} over "
+                         f"{raw.size} ranges reach {float(np.max(np.abs(angles)))!r} rad: expected within ±1e6 rad")
     idx = np.floor((angles + math.pi) / step + 0.5).astype(np.int64) % n_out
     out = np.full(n_out, r_max)
     np.minimum.at(out, idx, vals)
