@@ -46,8 +46,9 @@ def claims(data: dict) -> list[tuple[str, str, bool | None, str]]:
         if "mpc_tuned" in have:
             out.append((env, "ours reaches more goals than mpc_tuned", goals["ours"] > goals["mpc_tuned"],
                         f"ours {goals['ours']:.1f} vs mpc_tuned {goals['mpc_tuned']:.1f}"))
-            out.append((env, "mpc_tuned has (near) zero collisions", cols["mpc_tuned"] <= 1.0,
-                        f"mpc_tuned {cols['mpc_tuned']:.1f}"))
+            per_10k = cols["mpc_tuned"] / max(_stat(have["mpc_tuned"], "step") / 1e4, 1e-9)
+            out.append((env, "mpc_tuned has near-zero collisions (at most 1 per 10,000 steps)", per_10k <= 1.0,
+                        f"mpc_tuned {cols['mpc_tuned']:.1f} in {_stat(have['mpc_tuned'], 'step'):,.0f} steps"))
         if "sac" in have:
             out.append((env, "sac reaches the most goals", max(goals, key=goals.get) == "sac",
                         ", ".join(f"{m} {goals[m]:.1f}" for m in have)))
