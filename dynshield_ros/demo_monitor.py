@@ -49,7 +49,6 @@ class Monitor(Node):
         self.dt_ns = int(round(dt_s * 1e9))
         self.cutoff_ns: int | None = None
         self.episodes = 0  # the episode being observed (for the figure)
-        self.goal_times: list[int] = []  # sim time [ns] of each goal event seen
         self.poses: list[tuple[int, float, float]] = []  # (episode, x, y)
         self.goal_points: list[tuple[int, float, float, bool]] = []  # (episode, x, y, reached)
         self.obstacles: dict[int, dict] = {}
@@ -94,13 +93,22 @@ class Monitor(Node):
                                  _deep(ros_io.SENSOR_QOS))
 
     @property
+    def end_ns(self) -> int:
+        """Sim time the run is counted to: the cutoff, or what has been seen so far."""
+        return self.clock_ns if self.cutoff_ns is None else self.cutoff_ns
+
+    @property
     def steps(self) -> int:
-        """Simulation steps up to the cutoff (or seen so far)."""
-        return (self.clock_ns if self.cutoff_ns is None else self.cutoff_ns) // self.dt_ns
+        return self.end_ns // self.dt_ns
+
+    @property
+    def goal_times(self) -> list[int]:
+        """Sim time [ns] of each goal event seen."""
+        return [_event_ns(e) for e in self.events if e.get("event") == "goal_reached"]
 
     def tally(self) -> dict[str, int]:
         """Episodes started, goals, collisions and stuck events up to the cutoff."""
-        end = self.clock_ns if self.cutoff_ns is None else self.cutoff_ns
+        end = self.end_ns
         counts = {"reset": 0, "goal_reached": 0, "collision": 0, "stuck": 0}
         for ev in self.events:
             if ev.get("event") in counts and _event_ns(ev) <= end:
@@ -146,7 +154,6 @@ class Monitor(Node):
             self.episodes += 1
             self.obstacles[self.episodes] = ev.get("obstacles", {})
         elif kind == "goal_reached":
-            self.goal_times.append(_event_ns(ev))
             self._mark_reached(ev)
 
     def _mark_reached(self, ev: dict) -> None:
@@ -167,7 +174,7 @@ class Monitor(Node):
                 self.shield_diag_count += 1
 
     def finish(self) -> str:
-        t, end = self.tally(), self.clock_ns if self.cutoff_ns is None else self.cutoff_ns
+        t, end = self.tally(), self.end_ns
         return self.rec.end_episode([e for e in self.events if e.get("event") != "reset" and _event_ns(e) <= end],
                                     goals=t["goals"], collisions=t["collisions"], steps=self.steps)
 

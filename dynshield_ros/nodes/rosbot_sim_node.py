@@ -135,7 +135,7 @@ class RosbotSimNode(Node):
             self.counts["republished"] += 1
             self.get_logger().warn(f"no command {self.lockstep_timeout_s} s after the first observation: "
                                    "publishing it again (a node may have missed it)", throttle_duration_sec=5.0)
-            self._publish(self._last_observation, events=False)
+            self._publish(self._first, events=False)  # before any step it is the only observation
         else:
             self.get_logger().warn(f"waiting {time.monotonic() - self.waiting_since:.1f} s for the command for sim "
                                    f"time {self.sim_time_ns() * 1e-9:.1f} s", throttle_duration_sec=10.0)
@@ -190,7 +190,6 @@ class RosbotSimNode(Node):
         if goal != self._last_goal or self.goal_every_tick:
             self.pub_goal.publish(ros_io.make_goal_msg(res.goal, stamp, self.frames["odom"]))
             self._last_goal = goal
-        self._last_observation = res
         self.pub_odom.publish(ros_io.make_odom_msg(res.pose, res.velocity, stamp, self.frames["odom"], self.frames["base"]))
         self.pub_scan.publish(ros_io.make_scan_msg(res.ranges, stamp, self.frames["laser"], self.cfg))
         if self.mode == "lockstep":
