@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     r.update(policy=args.policy, method=method, env=env, supervisor="policy" if sup else
              ("default weights" if mode == "dynamic" else "none"), trained_steps=task.metadata.get("steps"))
     for k in ("goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "shield_fallbacks",
-              "mean_speed_mps"):
+              "mean_speed_mps", "turn_reversal_rate"):
         print(f"{k:>24}: {r[k]:.4g}")
     print(json.dumps(r))
     return 0

@@ -18,6 +18,8 @@ from .core.pipeline import METHODS
 from .experiment import common_steps, final_rows, summary_markdown
 
 PAPER_STEPS = 1_000_000
+PLANNED_SEEDS = ("0", "1", "2")
+"""The comparison the page is for: every environment × method × these seeds."""
 
 
 def _stat(rows: list[dict], key: str) -> float:
@@ -58,6 +60,27 @@ def claims(data: dict) -> list[tuple[str, str, bool | None, str]]:
     return out
 
 
+def coverage(runs: str) -> list[str]:
+    """Per environment: how many of the planned runs are committed, and which are still missing."""
+    from .core.world import LAYOUTS  # noqa: PLC0415 (pybullet only here)
+    from .plot import iter_runs  # noqa: PLC0415
+
+    have = {(e, m, s) for e, m, s, _ in iter_runs(runs)}
+    lines = []
+    for env in sorted(LAYOUTS):
+        by_seeds: dict[tuple[str, ...], list[str]] = {}  # the seeds still missing -> methods
+        for m in METHODS:
+            seeds = tuple(s for s in PLANNED_SEEDS if (env, m, s) not in have)
+            if seeds:
+                by_seeds.setdefault(seeds, []).append(m)
+        n = len(METHODS) * len(PLANNED_SEEDS) - sum(len(s) * len(ms) for s, ms in by_seeds.items())
+        gaps = "; ".join(("seed" if len(s) == 1 else "seeds") + f" {', '.join(s)} of " +
+                         ("every method" if len(ms) == len(METHODS) else ", ".join(ms))
+                         for s, ms in by_seeds.items()) or "none"
+        lines.append(f"| {env} | {n} of {len(METHODS) * len(PLANNED_SEEDS)} | {gaps} |")
+    return lines
+
+
 def _run_time(runs: str) -> list[str]:
     lines = []
     for (env, method), rows in sorted(final_rows(runs, common_step=False).items()):
@@ -76,6 +99,10 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
              "Methods are compared after the same number of env steps: the last step that every run of the "
              "environment reached (" + (", ".join(f"{e}: {n}" for e, n in compared.items()) or "no runs") +
              f"; the paper: {PAPER_STEPS:,}). Each run's own length and wall time are in the last table.",
+             "", "## Sweep coverage", "",
+             f"The comparison is {len(METHODS)} methods × seeds {', '.join(PLANNED_SEEDS)} in every environment. "
+             "Runs not listed as committed here have not been run yet; nothing stands in for them.", "",
+             "| env | runs committed | still missing |", "|---|---|---|", *coverage(runs),
              "", "## Final accumulated goals, collisions and their ratio (mean ± std over seeds)", "",
              summary_markdown(runs)]
     for name, title in (("figure.png", "Training curves (paper layout)"), ("ablation.png", "Ablation: goal information for the supervisor")):
@@ -84,14 +111,22 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
     evals = sorted(glob(os.path.join(results, "eval", "*.json")))
     if evals:
         parts += ["## Evaluation of the shipped policies", "",
-                  "| policy | shield | episodes | goals/ep | collisions/ep | success | stuck | fallbacks | mean speed |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+                  "`dynshield evaluate` on new episode seeds; actions: the policies' mean (deterministic) or "
+                  "sampled; ± is the standard error of the mean over episodes; turn reversals: steps per 1,000 "
+                  "whose commanded ω reverses a strong turn of the step before.", "",
+                  "| policy | trained steps | shield | actions | episodes | goals/ep | collisions/ep | success | stuck "
+                  "| fallbacks | mean speed | turn reversals |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for path in evals:
             with open(path, encoding="utf-8") as f:
                 e = json.loads(f.read().strip().splitlines()[-1])
-            parts.append(f"| {e['policy']} | {e['shield']} | {e['episodes']} | {e['goals_per_episode']:.2f} | "
-                         f"{e['collisions_per_episode']:.2f} | {e['success_rate']:.2f} | {e['stuck_rate']:.2f} | "
-                         f"{e['shield_fallbacks']} | {e['mean_speed_mps']:.2f} |")
+            sem = e.get("goals_per_episode_sem")
+            goals = f"{e['goals_per_episode']:.2f}" + (f" ± {sem:.2f}" if sem is not None and np.isfinite(sem) else "")
+            rev = e.get("turn_reversal_rate")
+            parts.append(f"| {e['policy']} | {e.get('trained_steps', '')} | {e['shield']} | {e.get('actions', 'mean')} | "
+                         f"{e['episodes']} | {goals} | {e['collisions_per_episode']:.2f} | {e['success_rate']:.2f} | "
+                         f"{e['stuck_rate']:.2f} | {e['shield_fallbacks']} | {e['mean_speed_mps']:.2f} | "
+                         + (f"{1000 * rev:.1f}" if rev is not None else "") + " |")
         parts.append("")
     cl = claims(data)
     if cl:

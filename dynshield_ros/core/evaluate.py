@@ -7,10 +7,26 @@ import numpy as np
 
 from .config import Config
 from .pipeline import METHOD_SPEC, control_tick, make_shield, observe
+from .spaces import weights_to_supervisor_action
 from .world import World
 
 EVAL_SEED_BASE = 1_000_000
 """Evaluation episodes use seeds EVAL_SEED_BASE + i: never a training episode's seed."""
+
+
+def turn_reversals(omega: np.ndarray, omega_max: float, ends: np.ndarray | None = None) -> int:
+    """Steps whose commanded ω reverses a strong turn of the step before: both |ω| ≥ ω_max / 2,
+    opposite signs. A deterministic closed loop that alternates left and right in front of an
+    obstacle (a two-step limit cycle through a_prev) shows up here; `ends` marks episode ends,
+    where the next step does not count."""
+    w = np.asarray(omega, dtype=np.float64)
+    if len(w) < 2:
+        return 0
+    strong = np.abs(w) >= 0.5 * omega_max
+    flip = strong[1:] & strong[:-1] & (np.sign(w[1:]) != np.sign(w[:-1]))
+    if ends is not None:
+        flip &= ~np.asarray(ends, dtype=bool)[:-1]
+    return int(np.sum(flip))
 
 
 def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dynamic", episodes: int = 100,
@@ -18,14 +34,20 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
     """Run `episodes` episodes; returns per-episode means and rates.
 
     success rate: episodes that reached ≥ 1 goal and did not collide; stuck rate: episodes ended
-    as stuck. With shield_mode 'dynamic' a supervisor policy is required (or default weights).
+    as stuck; turn reversal rate: turn_reversals per step. With shield_mode 'dynamic' and no
+    supervisor policy the shield uses the default weights. `deterministic` takes the policies'
+    mean actions, else it samples them.
     """
     if episodes < 1:
         raise ValueError(f"episodes={episodes}: expected >= 1")
     world = World(cfg)
     shield = make_shield(shield_mode, cfg)
-    default_w = np.asarray(cfg.shield.default_weights, dtype=np.float64)
+    sup = sup_policy if shield_mode == "dynamic" else None
+    fixed = None  # the dynamic shield without a supervisor: the default weights
+    if shield_mode == "dynamic" and sup_policy is None:
+        fixed = weights_to_supervisor_action(np.asarray(cfg.shield.default_weights, dtype=np.float64), cfg)
     goals, cols, stuck, success, fallbacks, steps, speeds, solve = [], [], [], [], 0, 0, [], []
+    omegas, ends = [], []
     try:
         for ep in range(episodes):
             res = world.reset(EVAL_SEED_BASE + seed * 10_000 + ep)
@@ -33,12 +55,6 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
             g = 0
             while True:
                 scan01, sectors = observe(res.ranges, cfg)
-                sup = sup_policy if shield_mode == "dynamic" else None
-                fixed = None
-                if shield_mode == "dynamic" and sup_policy is None:
-                    from .spaces import weights_to_supervisor_action  # noqa: PLC0415
-
-                    fixed = weights_to_supervisor_action(default_w, cfg)
                 tick = control_tick(cfg, shield, task_policy, sup, scan01, sectors, a_prev, res.pose, res.goal,
                                     sup_sees_goal, deterministic=deterministic, sup_action=fixed)
                 fallbacks += tick.shield.status == "fallback"
@@ -47,6 +63,8 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
                 a_prev = res.velocity
                 steps += 1
                 speeds.append(res.velocity[0])
+                omegas.append(res.velocity[1])
+                ends.append(res.terminated or res.truncated)
                 g += "goal_reached" in res.events
                 if res.terminated or res.truncated:
                     break
@@ -57,10 +75,13 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
             success.append(int(g > 0 and not collided))
     finally:
         world.close()
-    return {"episodes": episodes, "shield": shield_mode, "goals_per_episode": float(np.mean(goals)),
+    return {"episodes": episodes, "shield": shield_mode, "actions": "mean" if deterministic else "sampled",
+            "goals_per_episode": float(np.mean(goals)),
+            "goals_per_episode_sem": float(np.std(goals, ddof=1) / math.sqrt(episodes)) if episodes > 1 else math.nan,
             "collisions_per_episode": float(np.mean(cols)), "success_rate": float(np.mean(success)),
             "stuck_rate": float(np.mean(stuck)), "shield_fallbacks": int(fallbacks),
             "fallback_rate": fallbacks / max(steps, 1), "mean_speed_mps": float(np.mean(speeds)),
+            "turn_reversal_rate": turn_reversals(np.array(omegas), cfg.robot.omega_max_radps, np.array(ends)) / max(steps, 1),
             "steps": steps, "goals_to_collisions": float(np.sum(goals) / max(np.sum(cols), 1)),
             "shield_solve_ms_median": float(np.median(solve) * 1e3) if shield is not None else math.nan}
 

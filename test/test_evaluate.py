@@ -1,0 +1,67 @@
+"""`dynshield evaluate`: deterministic episodes on new seeds, for any method's policy folder."""
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from dynshield_ros import evaluate as evaluate_cli
+from dynshield_ros.core import config as core_config
+from dynshield_ros.core import spaces
+from dynshield_ros.core.evaluate import evaluate, turn_reversals
+from dynshield_ros.core.sac import load_policy
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+OURS = os.path.join(ROOT, "policies", "env1", "ours")
+
+
+def test_turn_reversals_counts_strong_opposite_turns_within_an_episode():
+    w = np.array([1.0, -1.0, 0.9, 0.2, -1.0, 0.6, -0.6])
+    assert turn_reversals(w, 1.0) == 4            # 1→-1, -1→0.9, -1→0.6, 0.6→-0.6
+    ends = np.array([False, True, False, False, False, False, False])
+    assert turn_reversals(w, 1.0, ends) == 3      # -1→0.9 crosses an episode end
+    assert turn_reversals(w, 2.5) == 0            # none is half of ω_max
+    assert turn_reversals(w[:1], 1.0) == 0
+
+
+def _cfg(max_steps=60):
+    return core_config.from_dict({"world": {"env": "env1", "max_steps": max_steps}}, core_config.default_config())
+
+
+def test_evaluation_is_deterministic_and_reports_every_metric():
+    cfg = _cfg()
+    task = load_policy(os.path.join(OURS, "task.pt"), spaces.layout(cfg, "task"))
+    sup = load_policy(os.path.join(OURS, "supervisor.pt"), spaces.layout(cfg, "supervisor"))
+    a = evaluate(cfg, task, sup, "dynamic", episodes=2)
+    b = evaluate(cfg, task, sup, "dynamic", episodes=2)
+    a.pop("shield_solve_ms_median"), b.pop("shield_solve_ms_median")
+    assert a == b
+    assert a["actions"] == "mean" and a["episodes"] == 2 and 2 <= a["steps"] <= 120
+    for k in ("goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "fallback_rate",
+              "turn_reversal_rate"):
+        assert 0.0 <= a[k] <= (1.0 if k != "goals_per_episode" else 60), k
+    assert 0.0 <= a["mean_speed_mps"] <= cfg.robot.v_max_mps
+    # no shield, and the dynamic shield with its default weights, for the same task policy
+    none = evaluate(cfg, task, None, "passthrough", episodes=2)
+    assert math.isnan(none["shield_solve_ms_median"]) and none["shield_fallbacks"] == 0
+    fixed = evaluate(cfg, task, None, "dynamic", episodes=1)
+    assert fixed["shield_solve_ms_median"] > 0
+    sampled = evaluate(cfg, task, sup, "dynamic", episodes=1, deterministic=False)
+    assert sampled["actions"] == "sampled"
+
+
+def test_zero_episodes_is_a_clear_error():
+    cfg = _cfg()
+    task = load_policy(os.path.join(OURS, "task.pt"), spaces.layout(cfg, "task"))
+    with pytest.raises(ValueError, match="episodes=0"):
+        evaluate(cfg, task, None, "passthrough", episodes=0)
+
+
+def test_cli_prints_one_json_object_last_and_refuses_a_folder_without_policy(tmp_path, capsys):
+    assert evaluate_cli.main(["--policy", str(tmp_path), "--episodes", "1"]) == 2
+    assert "task.pt" in capsys.readouterr().err
+    assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", "--shield", "none"]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert r["method"] == "ours" and r["env"] == "env1" and r["shield"] == "passthrough"
+    assert r["supervisor"] == "none" and r["trained_steps"] == 100000 and r["episodes"] == 1
