@@ -23,6 +23,17 @@ COMMANDS = {
 BENCHES = ("sim", "shield", "sac", "pendulum", "train", "loop")
 
 
+def positive_int(text: str) -> int:
+    """argparse type: a whole number >= 1, else a usage error naming the value."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value}: expected 1 or more")
+    return value
+
+
 def _bench(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="dynshield bench", description="benchmarks; last line is one JSON object")
     p.add_argument("name", choices=BENCHES)

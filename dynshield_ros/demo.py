@@ -18,6 +18,7 @@ import sys
 import time
 
 
+from .cli import positive_int
 from .core import config as core_config
 
 NODES = {  # executable module -> node-specific parameters
@@ -110,22 +111,12 @@ def stop_processes(procs: list[subprocess.Popen], timeout_s: float = 5.0) -> Non
             p.wait()
 
 
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value}: expected 1 or more")
-    return value
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="dynshield demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="env1", choices=core_config.ENVIRONMENTS)
-    p.add_argument("--goals", type=_positive, default=10, help="stop after this many goals")
-    p.add_argument("--steps", type=_positive, default=1000, help="stop after this many control steps")
+    p.add_argument("--goals", type=positive_int, default=10, help="stop after this many goals")
+    p.add_argument("--steps", type=positive_int, default=1000, help="stop after this many control steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--policy", default=None, help="folder with task.pt/supervisor.pt (default: policies/<env>/ours)")
     p.add_argument("--mode", default="dynamic", choices=["dynamic", "tuned", "passthrough"], help="shield mode")

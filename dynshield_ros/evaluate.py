@@ -2,6 +2,8 @@
 
 Deterministic evaluation on new episode seeds of any method's policy folder (task.pt, and
 supervisor.pt for ours/ours_goal), with the method's own shield by default or another one.
+The robot, lidar, world and shield settings are the ones the policy was trained with (its
+config.json), then --env and --set SECTION.KEY=VALUE (e.g. --set shield.n_starts=2).
 Prints a table and, last, one JSON object.
 """
 from __future__ import annotations
@@ -11,19 +13,50 @@ import json
 import os
 import sys
 
+from .cli import positive_int
 from .core import config as core_config
 from .core import spaces
+
+
+SECTIONS = ("robot", "lidar", "world", "shield")
+
+
+def parse_sets(items: list[str]) -> dict:
+    """['shield.n_starts=2', ...] → {'shield': {'n_starts': 2}}; values read as YAML."""
+    import yaml  # noqa: PLC0415
+
+    out: dict = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not sep or not dot or section not in SECTIONS or not name:
+            raise ValueError(f"--set {item!r}: expected SECTION.KEY=VALUE with SECTION one of {list(SECTIONS)}")
+        out.setdefault(section, {})[name] = yaml.safe_load(value)
+    return out
+
+
+def trained_config(policy_dir: str):
+    """The defaults overlaid with the robot/lidar/world/shield sections of <policy>/config.json."""
+    cfg = core_config.default_config()
+    path = os.path.join(policy_dir, "config.json")
+    if not os.path.exists(path):
+        return cfg
+    with open(path, encoding="utf-8") as f:
+        trained = json.load(f).get("config", {})
+    return core_config.from_dict({k: trained[k] for k in SECTIONS if k in trained}, cfg)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="dynshield evaluate", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", required=True, help="folder with task.pt (and supervisor.pt)")
-    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--episodes", type=positive_int, default=100)
     p.add_argument("--env", default=None, help="environment (default: the one the policy was trained on)")
     p.add_argument("--shield", default="own", choices=["own", "none", "dynamic", "tuned"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a robot/lidar/world/shield setting, e.g. shield.n_starts=2")
     args = p.parse_args(argv)
     from .core.evaluate import evaluate, method_shield  # noqa: PLC0415
     from .core.sac import load_policy  # noqa: PLC0415
@@ -32,10 +65,15 @@ def main(argv: list[str] | None = None) -> int:
     if not os.path.exists(task_path):
         print(f"error: {task_path}: no such file", file=sys.stderr)
         return 2
-    cfg = core_config.default_config()
-    task = load_policy(task_path, spaces.layout(cfg, "task"))
-    method, env = task.metadata.get("method", "sac"), args.env or task.metadata.get("env", "env1")
-    cfg = core_config.from_dict({"world": {"env": env}}, cfg)
+    try:
+        sets = parse_sets(args.set)
+        cfg = trained_config(args.policy)
+        task = load_policy(task_path, spaces.layout(cfg, "task"))
+        method, env = task.metadata.get("method", "sac"), args.env or task.metadata.get("env", "env1")
+        cfg = core_config.from_dict(sets, core_config.from_dict({"world": {"env": env}}, cfg))
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     mode = method_shield(method) if args.shield == "own" else ("passthrough" if args.shield == "none" else args.shield)
     sup = None
     sup_path = os.path.join(args.policy, "supervisor.pt")
@@ -44,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         sup = load_policy(sup_path, spaces.layout(cfg, "supervisor", with_goal=sup_goal))
     r = evaluate(cfg, task, sup, mode, args.episodes, args.seed, sup_sees_goal=sup_goal,
                  deterministic=not args.stochastic)
-    r.update(policy=args.policy, method=method, env=env, supervisor="policy" if sup else
+    r.update(policy=args.policy, method=method, env=env, overrides=args.set, supervisor="policy" if sup else
              ("default weights" if mode == "dynamic" else "none"), trained_steps=task.metadata.get("steps"))
     for k in ("goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "shield_fallbacks",
               "mean_speed_mps", "turn_reversal_rate"):

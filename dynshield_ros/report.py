@@ -112,18 +112,19 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
     if evals:
         parts += ["## Evaluation of the shipped policies", "",
                   "`dynshield evaluate` on new episode seeds; actions: the policies' mean (deterministic) or "
-                  "sampled; ± is the standard error of the mean over episodes; turn reversals: steps per 1,000 "
+                  "sampled; settings: `--set` overrides of the trained config; ± is the standard error of the mean over episodes; turn reversals: steps per 1,000 "
                   "whose commanded ω reverses a strong turn of the step before.", "",
-                  "| policy | trained steps | shield | actions | episodes | goals/ep | collisions/ep | success | stuck "
+                  "| policy | trained steps | shield | settings | actions | episodes | goals/ep | collisions/ep | success | stuck "
                   "| fallbacks | mean speed | turn reversals |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for path in evals:
             with open(path, encoding="utf-8") as f:
                 e = json.loads(f.read().strip().splitlines()[-1])
             sem = e.get("goals_per_episode_sem")
             goals = f"{e['goals_per_episode']:.2f}" + (f" ± {sem:.2f}" if sem is not None and np.isfinite(sem) else "")
             rev = e.get("turn_reversal_rate")
-            parts.append(f"| {e['policy']} | {e.get('trained_steps', '')} | {e['shield']} | {e.get('actions', 'mean')} | "
+            parts.append(f"| {e['policy']} | {e.get('trained_steps', '')} | {e['shield']} | "
+                         f"{' '.join(e.get('overrides') or []) or 'as trained'} | {e.get('actions', 'mean')} | "
                          f"{e['episodes']} | {goals} | {e['collisions_per_episode']:.2f} | {e['success_rate']:.2f} | "
                          f"{e['stuck_rate']:.2f} | {e['shield_fallbacks']} | {e['mean_speed_mps']:.2f} | "
                          + (f"{1000 * rev:.1f}" if rev is not None else "") + " |")

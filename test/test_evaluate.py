@@ -65,3 +65,37 @@ def test_cli_prints_one_json_object_last_and_refuses_a_folder_without_policy(tmp
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert r["method"] == "ours" and r["env"] == "env1" and r["shield"] == "passthrough"
     assert r["supervisor"] == "none" and r["trained_steps"] == 100000 and r["episodes"] == 1
+
+
+def test_cli_uses_the_trained_config_then_set_overrides(tmp_path, capsys):
+    with open(os.path.join(OURS, "config.json"), encoding="utf-8") as f:
+        trained = json.load(f)
+    trained["config"]["world"]["max_steps"] = 40  # as if the policy had been trained with 40-step episodes
+    for name in ("task.pt", "supervisor.pt"):
+        os.symlink(os.path.join(OURS, name), tmp_path / name)
+    (tmp_path / "config.json").write_text(json.dumps(trained))
+    assert evaluate_cli.trained_config(str(tmp_path)).world.max_steps == 40
+    assert evaluate_cli.main(["--policy", str(tmp_path), "--episodes", "2", "--set", "shield.n_starts=2",
+                              "--set", "world.max_steps=30"]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert r["overrides"] == ["shield.n_starts=2", "world.max_steps=30"] and r["steps"] <= 60
+    assert r["supervisor"] == "policy" and r["shield"] == "dynamic"
+
+
+@pytest.mark.parametrize("bad, expected", [
+    (["--set", "n_starts=2"], "expected SECTION.KEY=VALUE"),
+    (["--set", "train.lr=1"], "expected SECTION.KEY=VALUE"),
+    (["--set", "shield.n_starts"], "expected SECTION.KEY=VALUE"),
+    (["--set", "shield.n_starts=0"], "shield.n_starts=0: expected >= 1"),
+    (["--set", "shield.nstarts=2"], "config shield.nstarts: unknown key"),
+    (["--env", "env9"], "world.env='env9'"),
+])
+def test_cli_bad_settings_are_clear_errors(bad, expected, capsys):
+    assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", *bad]) == 2
+    assert expected in capsys.readouterr().err
+
+
+def test_cli_refuses_zero_episodes(capsys):
+    with pytest.raises(SystemExit) as e:
+        evaluate_cli.main(["--policy", OURS, "--episodes", "0"])
+    assert e.value.code == 2 and "0: expected 1 or more" in capsys.readouterr().err

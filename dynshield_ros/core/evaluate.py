@@ -51,6 +51,8 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
     try:
         for ep in range(episodes):
             res = world.reset(EVAL_SEED_BASE + seed * 10_000 + ep)
+            if shield is not None:
+                shield.reset()  # no warm start across episodes, as in training
             a_prev = np.zeros(2)
             g = 0
             while True:
