@@ -22,6 +22,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
 
+from .cli import positive_int
 from .core.config import ENVIRONMENTS
 from .core.pipeline import METHODS
 
@@ -146,10 +147,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--envs", default=",".join(ENVIRONMENTS))
     p.add_argument("--methods", default=",".join(METHODS))
     p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--steps", type=int, default=100_000)
+    p.add_argument("--steps", type=positive_int, default=100_000)
     p.add_argument("--runs", default="runs")
     p.add_argument("--results", default="results")
-    p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)), help="local parallel runs")
+    p.add_argument("--workers", type=positive_int, default=max(1, (os.cpu_count() or 2)), help="local parallel runs")
     p.add_argument("--ray-address", default=None, help="run on Ray: 'auto', 'ray://host:10001' or 'local'")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="train.* override for every run")
     p.add_argument("--export", default=None, metavar="DIR",

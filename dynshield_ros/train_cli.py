@@ -10,6 +10,7 @@ import argparse
 import json
 import sys
 
+from .cli import positive_int
 from .core.config import ENVIRONMENTS
 from .core.pipeline import METHODS
 
@@ -20,7 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", required=True, help=f"one of {', '.join(METHODS)}")
     p.add_argument("--env", required=True, help=f"one of {', '.join(ENVIRONMENTS)}")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=None, help="total env steps (default: config)")
+    p.add_argument("--steps", type=positive_int, default=None, help="total env steps (default: config)")
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
     p.add_argument("--config", action="append", default=None, help="YAML config file(s) instead of config/*.yaml")

@@ -80,3 +80,10 @@ def test_methods_are_compared_at_the_step_every_run_reached(tmp_path):
     last = experiment.final_rows(str(tmp_path), common_step=False)
     assert sorted(r["step"] for v in last.values() for r in v) == ["4500", "500", "5000", "700", "9000"]
     assert "| sac | 1 | 3000 | 30.0 ± 0.0 | 3.0 ± 0.0 |" in experiment.summary_markdown(str(tmp_path))
+
+
+@pytest.mark.parametrize("flag", ["--steps", "--workers"])
+def test_sweep_sizes_below_one_are_usage_errors(flag, capsys):
+    with pytest.raises(SystemExit) as e:
+        experiment.main(["--envs", "env1", "--methods", "sac", flag, "0"])
+    assert e.value.code == 2 and "0: expected 1 or more" in capsys.readouterr().err
