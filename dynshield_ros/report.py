@@ -8,6 +8,7 @@ is computed from the same numbers: each claim is checked and reported as agreein
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import os
 from glob import glob
@@ -81,6 +82,48 @@ def coverage(runs: str) -> list[str]:
     return lines
 
 
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def variants(runs: str, variants_dir: str) -> list[str]:
+    """Table rows: each run under <variants_dir>/<env>/<name>/<seed> beside the comparison run of
+    its method, env and seed, both at the last step both reached, with the settings that differ."""
+    from .plot import iter_runs  # noqa: PLC0415
+
+    rows = []
+    for env, name, seed, path in iter_runs(variants_dir):
+        with open(os.path.join(os.path.dirname(path), "config.json"), encoding="utf-8") as f:
+            var_cfg = json.load(f)
+        base_dir = os.path.join(runs, env, var_cfg["method"], seed)
+        if not os.path.exists(os.path.join(base_dir, "metrics.csv")):
+            continue
+        with open(os.path.join(base_dir, "config.json"), encoding="utf-8") as f:
+            base_cfg = json.load(f)
+        a, b = _flat(base_cfg["config"]), _flat(var_cfg["config"])
+        diff = ", ".join(f"{k} {a.get(k)} → {b.get(k)}" for k in sorted(set(a) | set(b))
+                         if a.get(k) != b.get(k) and not k.startswith("extra.")) or "none"
+        tables = {}
+        for label, d in (("default", base_dir), (name, os.path.dirname(path))):
+            with open(os.path.join(d, "metrics.csv"), newline="", encoding="utf-8") as f:
+                tables[label] = {int(float(r["step"])): r for r in csv.DictReader(f)}
+        step = max(set(tables["default"]) & set(tables[name]), default=None)
+        if step is None:
+            continue
+        for label, t in tables.items():
+            r = t[step]
+            rows.append(f"| {env} | {var_cfg['method']} | {seed} | {label} | {step} | {int(float(r['goals']))} | "
+                        f"{int(float(r['collisions']))} | {int(float(r['stuck']))} | {int(float(r['episodes']))} | "
+                        f"{float(r['goals_to_collisions']):.2f} | {diff if label == name else ''} |")
+    return rows
+
+
 def _run_time(runs: str) -> list[str]:
     lines = []
     for (env, method), rows in sorted(final_rows(runs, common_step=False).items()):
@@ -129,6 +172,14 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
                          f"{e['stuck_rate']:.2f} | {e['shield_fallbacks']} | {e['mean_speed_mps']:.2f} | "
                          + (f"{1000 * rev:.1f}" if rev is not None else "") + " |")
         parts.append("")
+    var = variants(runs, os.path.join(results, "variants"))
+    if var:
+        parts += ["## Setting experiments", "",
+                  "Training runs with one setting changed (under `results/variants/<env>/<name>/<seed>`), each "
+                  "beside the comparison run of the same method, environment and seed, at the last step both "
+                  "reached. Accumulated counts; the last column is what the variant changed.", "",
+                  "| env | method | seed | run | step | goals | collisions | stuck | episodes | goals / collisions "
+                  "| changed |", "|---|---|---|---|---|---|---|---|---|---|---|", *var, ""]
     cl = claims(data)
     if cl:
         parts += ["## The paper's claims, checked against these runs", "", "| env | claim | here | numbers |", "|---|---|---|---|"]

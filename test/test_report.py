@@ -29,3 +29,26 @@ def test_coverage_names_every_planned_run_that_is_missing(tmp_path):
     assert env2 == f"| env2 | 4 of 18 | seeds 1, 2 of ours; seeds 0, 1, 2 of {others} |"
     assert next(line for line in lines if line.startswith("| env1 ")) == \
         "| env1 | 0 of 18 | seeds 0, 1, 2 of every method |"
+
+
+def test_a_variant_run_is_shown_beside_its_comparison_run_at_the_common_step(tmp_path):
+    import json as _json
+
+    def run(root, name, steps, n_starts):
+        d = root / "env2" / name / "0"
+        d.mkdir(parents=True)
+        (d / "config.json").write_text(_json.dumps({"method": "ours", "config": {"shield": {"n_starts": n_starts},
+                                                                                 "extra": {"x": n_starts}}}))
+        lines = ["step,episodes,goals,collisions,stuck,goals_to_collisions"]
+        lines += [f"{s},{s // 100},{s // 10},{s // 1000 + n_starts},1,{(s // 10) / (s // 1000 + n_starts):.4f}"
+                  for s in steps]
+        (d / "metrics.csv").write_text("\n".join(lines) + "\n")
+
+    run(tmp_path / "runs", "ours", [1000, 2000, 3000], 10)
+    run(tmp_path / "variants", "ours_two_starts", [1000, 2000], 2)
+    run(tmp_path / "variants", "ours_orphan", [1000], 2)  # its comparison run is the same one: also shown
+    rows = report.variants(str(tmp_path / "runs"), str(tmp_path / "variants"))
+    assert "| env2 | ours | 0 | default | 2000 | 200 | 12 | 1 | 20 | 16.67 |  |" in rows
+    assert "| env2 | ours | 0 | ours_two_starts | 2000 | 200 | 4 | 1 | 20 | 50.00 | shield.n_starts 10 → 2 |" in rows
+    assert "| env2 | ours | 0 | ours_orphan | 1000 | 100 | 3 | 1 | 10 | 33.33 | shield.n_starts 10 → 2 |" in rows
+    assert report.variants(str(tmp_path / "none"), str(tmp_path / "variants")) == []
