@@ -18,8 +18,6 @@ from .core import config as core_config
 from .core import spaces
 
 
-SECTIONS = ("robot", "lidar", "world", "shield")
-
 
 def parse_sets(items: list[str]) -> dict:
     """['shield.n_starts=2', ...] → {'shield': {'n_starts': 2}}; values read as YAML."""
@@ -29,8 +27,8 @@ def parse_sets(items: list[str]) -> dict:
     for item in items:
         key, sep, value = item.partition("=")
         section, dot, name = key.strip().partition(".")
-        if not sep or not dot or section not in SECTIONS or not name:
-            raise ValueError(f"--set {item!r}: expected SECTION.KEY=VALUE with SECTION one of {list(SECTIONS)}")
+        if not sep or not dot or section not in core_config.SECTIONS or not name:
+            raise ValueError(f"--set {item!r}: expected SECTION.KEY=VALUE with SECTION one of {list(core_config.SECTIONS)}")
         out.setdefault(section, {})[name] = yaml.safe_load(value)
     return out
 
@@ -43,7 +41,7 @@ def trained_config(policy_dir: str):
         return cfg
     with open(path, encoding="utf-8") as f:
         trained = json.load(f).get("config", {})
-    return core_config.from_dict({k: trained[k] for k in SECTIONS if k in trained}, cfg)
+    return core_config.from_dict({k: trained[k] for k in core_config.SECTIONS if k in trained}, cfg)
 
 
 def main(argv: list[str] | None = None) -> int:

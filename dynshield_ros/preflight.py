@@ -43,7 +43,7 @@ def profile_config(params: dict) -> core_config.Config:
     sections: dict = {}
     for key, value in params.items():
         head, _, rest = key.partition(".")
-        if head in ("robot", "lidar", "world", "shield") and rest:
+        if head in core_config.SECTIONS and rest:
             sections.setdefault(head, {})[rest] = value
     return core_config.from_dict(sections, core_config.default_config())
 

@@ -219,7 +219,7 @@ def default_config_files() -> list[str]:
     return [core_config.config_path(n) for n in ("sim.yaml", "shield.yaml")]
 
 
-def declare_config(node, sections: Iterable[str] = ("robot", "lidar", "world", "shield")) -> Config:
+def declare_config(node, sections: Iterable[str] = core_config.SECTIONS) -> Config:
     """Declare `config_file` and every `section.key` parameter (with description and range),
     then build the validated Config: defaults ← config files ← parameters.
 

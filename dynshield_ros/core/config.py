@@ -125,6 +125,8 @@ class Config:
 
 
 ENVIRONMENTS = ("env1", "env2", "env3")
+SECTIONS = ("robot", "lidar", "world", "shield")
+"""The typed config sections; every other top-level key goes to Config.extra."""
 
 
 def _coerce(section: str, key: str, default: Any, value: Any) -> Any:
@@ -207,7 +209,7 @@ def from_dict(data: Mapping[str, Any] | None, base: Config | None = None) -> Con
     typed = {}
     extra = dict(cfg.extra)
     for section, values in data.items():
-        if section in ("robot", "lidar", "world", "shield"):
+        if section in SECTIONS:
             if not isinstance(values, Mapping):
                 raise ValueError(f"config {section}: expected a mapping, got {values!r}")
             typed[section] = _overlay(section, getattr(cfg, section), values)

@@ -59,7 +59,7 @@ class PolicyNode(Node):
 
     def __init__(self, name: str, **kwargs):
         super().__init__(name, **kwargs)
-        self.cfg = ros_io.declare_config(self, ("robot", "lidar", "world", "shield"))
+        self.cfg = ros_io.declare_config(self, core_config.SECTIONS)
         d = ros_io.describe
         p = lambda n, v, text, *r: self.declare_parameter(n, v, d(n, text, *r)).value  # noqa: E731
         self.method = p("method", "ours", "method whose shipped policy is the default")
