@@ -8,13 +8,13 @@ is computed from the same numbers: each claim is checked and reported as agreein
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 from glob import glob
 
 import numpy as np
 
+from .core.config import ENVIRONMENTS
 from .core.pipeline import METHODS
 from .experiment import common_steps, final_rows, summary_markdown
 
@@ -63,12 +63,11 @@ def claims(data: dict) -> list[tuple[str, str, bool | None, str]]:
 
 def coverage(runs: str) -> list[str]:
     """Per environment: how many of the planned runs are committed, and which are still missing."""
-    from .core.world import LAYOUTS  # noqa: PLC0415 (pybullet only here)
     from .plot import iter_runs  # noqa: PLC0415
 
     have = {(e, m, s) for e, m, s, _ in iter_runs(runs)}
     lines = []
-    for env in sorted(LAYOUTS):
+    for env in ENVIRONMENTS:
         by_seeds: dict[tuple[str, ...], list[str]] = {}  # the seeds still missing -> methods
         for m in METHODS:
             seeds = tuple(s for s in PLANNED_SEEDS if (env, m, s) not in have)
@@ -95,7 +94,7 @@ def _flat(d: dict, prefix: str = "") -> dict:
 def variants(runs: str, variants_dir: str) -> list[str]:
     """Table rows: each run under <variants_dir>/<env>/<name>/<seed> beside the comparison run of
     its method, env and seed, both at the last step both reached, with the settings that differ."""
-    from .plot import iter_runs  # noqa: PLC0415
+    from .plot import iter_runs, read_metrics  # noqa: PLC0415
 
     rows = []
     for env, name, seed, path in iter_runs(variants_dir):
@@ -109,18 +108,15 @@ def variants(runs: str, variants_dir: str) -> list[str]:
         a, b = _flat(base_cfg["config"]), _flat(var_cfg["config"])
         diff = ", ".join(f"{k} {a.get(k)} → {b.get(k)}" for k in sorted(set(a) | set(b))
                          if a.get(k) != b.get(k) and not k.startswith("extra.")) or "none"
-        tables = {}
-        for label, d in (("default", base_dir), (name, os.path.dirname(path))):
-            with open(os.path.join(d, "metrics.csv"), newline="", encoding="utf-8") as f:
-                tables[label] = {int(float(r["step"])): r for r in csv.DictReader(f)}
-        step = max(set(tables["default"]) & set(tables[name]), default=None)
+        tables = {"default": read_metrics(os.path.join(base_dir, "metrics.csv")), name: read_metrics(path)}
+        step = max(set(tables["default"]["step"].astype(int)) & set(tables[name]["step"].astype(int)), default=None)
         if step is None:
             continue
-        for label, t in tables.items():
-            r = t[step]
-            rows.append(f"| {env} | {var_cfg['method']} | {seed} | {label} | {step} | {int(float(r['goals']))} | "
-                        f"{int(float(r['collisions']))} | {int(float(r['stuck']))} | {int(float(r['episodes']))} | "
-                        f"{float(r['goals_to_collisions']):.2f} | {diff if label == name else ''} |")
+        for label, m in tables.items():
+            r = {k: v[m["step"] == step][0] for k, v in m.items()}
+            rows.append(f"| {env} | {var_cfg['method']} | {seed} | {label} | {step} | {int(r['goals'])} | "
+                        f"{int(r['collisions'])} | {int(r['stuck'])} | {int(r['episodes'])} | "
+                        f"{r['goals_to_collisions']:.2f} | {diff if label == name else ''} |")
     return rows
 
 
