@@ -34,6 +34,31 @@ def positive_int(text: str) -> int:
     return value
 
 
+def parse_sets(items: list[str], sections: tuple[str, ...] | None = None) -> dict:
+    """`--set` items → overrides, values read as YAML.
+
+    Without `sections`: ['start_steps=500'] → {'start_steps': 500}. With `sections`:
+    ['shield.n_starts=2'] → {'shield': {'n_starts': 2}}, SECTION one of `sections`.
+    A malformed item raises ValueError naming it and the expected form.
+    """
+    import yaml  # noqa: PLC0415
+
+    out: dict = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if sections is None:
+            if not sep or not key:
+                raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+            out[key] = yaml.safe_load(value)
+            continue
+        section, dot, name = key.partition(".")
+        if not sep or not dot or section not in sections or not name:
+            raise ValueError(f"--set {item!r}: expected SECTION.KEY=VALUE with SECTION one of {list(sections)}")
+        out.setdefault(section, {})[name] = yaml.safe_load(value)
+    return out
+
+
 def _bench(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="dynshield bench", description="benchmarks; last line is one JSON object")
     p.add_argument("name", choices=BENCHES)

@@ -13,24 +13,10 @@ import json
 import os
 import sys
 
-from .cli import positive_int
+from .cli import parse_sets, positive_int
 from .core import config as core_config
 from .core import spaces
 
-
-
-def parse_sets(items: list[str]) -> dict:
-    """['shield.n_starts=2', ...] → {'shield': {'n_starts': 2}}; values read as YAML."""
-    import yaml  # noqa: PLC0415
-
-    out: dict = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        section, dot, name = key.strip().partition(".")
-        if not sep or not dot or section not in core_config.SECTIONS or not name:
-            raise ValueError(f"--set {item!r}: expected SECTION.KEY=VALUE with SECTION one of {list(core_config.SECTIONS)}")
-        out.setdefault(section, {})[name] = yaml.safe_load(value)
-    return out
 
 
 def trained_config(policy_dir: str):
@@ -64,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {task_path}: no such file", file=sys.stderr)
         return 2
     try:
-        sets = parse_sets(args.set)
+        sets = parse_sets(args.set, core_config.SECTIONS)
         cfg = trained_config(args.policy)
         task = load_policy(task_path, spaces.layout(cfg, "task"))
         method, env = task.metadata.get("method", "sac"), args.env or task.metadata.get("env", "env1")

@@ -22,7 +22,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
 
-from .cli import positive_int
+from .cli import parse_sets, positive_int
 from .core.config import ENVIRONMENTS
 from .core.pipeline import METHODS
 
@@ -163,9 +163,10 @@ def main(argv: list[str] | None = None) -> int:
     for m in methods:
         if m not in METHODS:
             p.error(f"unknown method {m!r}; valid: {', '.join(METHODS)}")
-    from .train_cli import parse_sets  # noqa: PLC0415
-
-    overrides = parse_sets(args.set)
+    try:
+        overrides = parse_sets(args.set)
+    except ValueError as e:
+        p.error(str(e))
     specs = [{"env": e, "method": m, "seed": int(s), "steps": args.steps, "runs": args.runs, "overrides": overrides}
              for e in envs for m in methods for s in args.seeds.split(",")]
     def export(s: dict) -> None:

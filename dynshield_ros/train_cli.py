@@ -10,7 +10,7 @@ import argparse
 import json
 import sys
 
-from .cli import positive_int
+from .cli import parse_sets, positive_int
 from .core.config import ENVIRONMENTS
 from .core.pipeline import METHODS
 
@@ -33,18 +33,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def parse_sets(items: list[str]) -> dict:
-    import yaml  # noqa: PLC0415
-
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
-        k, v = item.split("=", 1)
-        out[k.strip()] = yaml.safe_load(v)
-    return out
-
-
 def validate_names(parser: argparse.ArgumentParser, method: str, env: str) -> None:
     if method not in METHODS:
         parser.error(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
@@ -56,6 +44,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     validate_names(parser, args.method, args.env)
+    try:
+        overrides = parse_sets(args.set)
+    except ValueError as e:
+        parser.error(str(e))
     from .core.train import make_trainer  # noqa: PLC0415 (torch import only when training)
 
     sink = None
@@ -64,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
 
         sink = TrainingRecorder(f"{args.out}/recordings", every_k=args.record_every)
     trainer = make_trainer(args.method, args.env, args.seed, args.steps, args.out, args.config, sink,
-                           **parse_sets(args.set))
+                           **overrides)
     if sink is not None:
         sink.set_run_metadata(trainer.run_info())
     bar = None

@@ -4,7 +4,8 @@ import os
 
 import pytest
 
-from dynshield_ros import experiment
+from dynshield_ros import experiment, train_cli
+from dynshield_ros.cli import parse_sets
 
 TINY = ["--set", "start_steps=40", "--set", "update_after=40", "--set", "metrics_every=40",
         "--set", "checkpoint_every=40", "--set", "buffer_size=500",
@@ -87,3 +88,20 @@ def test_sweep_sizes_below_one_are_usage_errors(flag, capsys):
     with pytest.raises(SystemExit) as e:
         experiment.main(["--envs", "env1", "--methods", "sac", flag, "0"])
     assert e.value.code == 2 and "0: expected 1 or more" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("module", [experiment, train_cli])
+def test_malformed_set_is_a_usage_error_naming_it(module, tmp_path, capsys):
+    argv = ["--envs", "env1", "--methods", "sac"] if module is experiment else ["--method", "sac", "--env", "env1", "--out", str(tmp_path / "r")]
+    with pytest.raises(SystemExit) as e:
+        module.main([*argv, "--set", "start_steps"])
+    assert e.value.code == 2 and "--set 'start_steps': expected KEY=VALUE" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_parse_sets_flat_and_sectioned():
+    assert parse_sets(["start_steps=500", "sac_common={hidden: [32]}"]) == {"start_steps": 500, "sac_common": {"hidden": [32]}}
+    assert parse_sets(["shield.n_starts=2", "world.env=env2"], ("shield", "world")) == \
+        {"shield": {"n_starts": 2}, "world": {"env": "env2"}}
+    with pytest.raises(ValueError, match=r"expected SECTION.KEY=VALUE with SECTION one of \['shield'\]"):
+        parse_sets(["train.lr=1"], ("shield",))
