@@ -144,7 +144,12 @@ class Monitor(Node):
         self.cmd.append((self.clock_ns * 1e-9, m.linear.x, m.angular.z))
 
     def _on_event(self, m: String) -> None:
-        ev = json.loads(m.data)
+        try:
+            ev = json.loads(m.data)
+        except ValueError:
+            ev = None
+        if not isinstance(ev, dict):  # not an episode event: ignored, the demo goes on
+            return
         self._write("/episode/events", m, _event_ns(ev))
         self.events.append({k: v for k, v in ev.items() if k != "obstacles"})
         kind = ev.get("event")

@@ -43,27 +43,30 @@ def main(argv: list[str] | None = None) -> int:
                    help="override a robot/lidar/world/shield setting, e.g. shield.n_starts=2")
     args = p.parse_args(argv)
     from .core.evaluate import evaluate, method_shield  # noqa: PLC0415
-    from .core.sac import load_policy  # noqa: PLC0415
+    from .core.sac import check_policy_layout, load_policy  # noqa: PLC0415
 
     task_path = os.path.join(args.policy, "task.pt")
     if not os.path.exists(task_path):
         print(f"error: {task_path}: no such file", file=sys.stderr)
         return 2
+    sup_path = os.path.join(args.policy, "supervisor.pt")
     try:
         sets = parse_sets(args.set, core_config.SECTIONS)
         cfg = trained_config(args.policy)
-        task = load_policy(task_path, spaces.layout(cfg, "task"))
+        task = load_policy(task_path)
         method, env = task.metadata.get("method", "sac"), args.env or task.metadata.get("env", "env1")
         cfg = core_config.from_dict(sets, core_config.from_dict({"world": {"env": env}}, cfg))
+        # the layouts are checked against the config with the overrides: a --set that changes
+        # what the policies observe or how their actions scale is an error, not a silent change
+        check_policy_layout(task.metadata, spaces.layout(cfg, "task"), task_path)
+        mode = method_shield(method) if args.shield == "own" else ("passthrough" if args.shield == "none" else args.shield)
+        sup_goal = method == "ours_goal"
+        sup = None
+        if mode == "dynamic" and os.path.exists(sup_path):
+            sup = load_policy(sup_path, spaces.layout(cfg, "supervisor", with_goal=sup_goal))
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    mode = method_shield(method) if args.shield == "own" else ("passthrough" if args.shield == "none" else args.shield)
-    sup = None
-    sup_path = os.path.join(args.policy, "supervisor.pt")
-    sup_goal = method == "ours_goal"
-    if mode == "dynamic" and os.path.exists(sup_path):
-        sup = load_policy(sup_path, spaces.layout(cfg, "supervisor", with_goal=sup_goal))
     r = evaluate(cfg, task, sup, mode, args.episodes, args.seed, sup_sees_goal=sup_goal,
                  deterministic=not args.stochastic)
     r.update(policy=args.policy, method=method, env=env, overrides=args.set, supervisor="policy" if sup else

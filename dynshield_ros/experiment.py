@@ -167,8 +167,14 @@ def main(argv: list[str] | None = None) -> int:
         overrides = parse_sets(args.set)
     except ValueError as e:
         p.error(str(e))
-    specs = [{"env": e, "method": m, "seed": int(s), "steps": args.steps, "runs": args.runs, "overrides": overrides}
-             for e in envs for m in methods for s in args.seeds.split(",")]
+    seeds = []
+    for s in args.seeds.split(","):
+        try:
+            seeds.append(int(s))
+        except ValueError:
+            p.error(f"--seeds {args.seeds!r}: {s!r} is not a whole number (expected e.g. 0,1,2)")
+    specs = [{"env": e, "method": m, "seed": s, "steps": args.steps, "runs": args.runs, "overrides": overrides}
+             for e in envs for m in methods for s in seeds]
     def export(s: dict) -> None:
         """Copy a finished run's metrics and config to --export (locally as soon as it finishes;
         on Ray once all have)."""

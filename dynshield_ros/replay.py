@@ -205,8 +205,6 @@ INPUT_TOPICS = {"scan": "/scan", "task": "/task/cmd_vel", "weights": "/shield/we
 def recorded_config(info: RecordingInfo, config_files: Sequence[str] = ()):
     """The Config a recording was made with (the `config` of its `dynshield` metadata), else the
     defaults for its environment; `config_files` are overlaid on it."""
-    import yaml  # noqa: PLC0415
-
     from .core import config as core_config  # noqa: PLC0415
 
     cfg = None
@@ -221,8 +219,7 @@ def recorded_config(info: RecordingInfo, config_files: Sequence[str] = ()):
         env = info.run.get("env")
         cfg = core_config.default_config(env if env in core_config.ENVIRONMENTS else None)
     for path in config_files:
-        with open(path, encoding="utf-8") as f:
-            cfg = core_config.from_dict(yaml.safe_load(f) or {}, cfg)
+        cfg = core_config.overlay_file(path, cfg)
     return cfg
 
 

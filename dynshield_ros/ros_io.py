@@ -117,7 +117,12 @@ def make_goal_msg(goal: np.ndarray, stamp: Time, frame_id: str = "odom") -> Pose
     return msg
 
 
-def goal_to_xy(msg: PoseStamped) -> np.ndarray:
+def goal_to_xy(msg: PoseStamped, frame: str | None = None) -> np.ndarray:
+    """The goal's (x, y). With `frame` (the /odom frame), a goal stamped in another frame is a
+    ValueError: no transform is applied, so it would be driven to in the wrong place."""
+    if frame and msg.header.frame_id and msg.header.frame_id != frame:
+        raise ValueError(f"goal frame_id {msg.header.frame_id!r}: expected {frame!r} (the /odom frame; "
+                         f"goals are not transformed)")
     g = np.array([msg.pose.position.x, msg.pose.position.y])
     if not np.all(np.isfinite(g)):
         raise ValueError(f"goal {g.tolist()}: expected finite values")
@@ -201,6 +206,9 @@ _RANGES = {
     "lidar.n_sectors": (1, 100), "lidar.noise_std_m": (0.0, 1.0), "lidar.dropout_prob": (0.0, 0.99),
     "world.max_steps": (1, 1_000_000), "world.stuck_steps": (1, 10_000),
     "world.goal_tolerance_m": (0.01, 5.0), "world.arena_size_m": (2.5, 100.0),
+    "world.stuck_motion_m": (0.0, 1.0), "world.wall_thickness_m": (0.01, 2.0),
+    "world.obstacle_height_m": (0.01, 10.0), "world.clearance_m": (0.0, 10.0),
+    "world.min_goal_distance_m": (0.0, 100.0), "lidar.height_m": (0.01, 5.0),
     "shield.horizon": (2, 100), "shield.dist_eps_m": (1e-4, 1.0), "shield.w_max": (0.0, 1e4),
     "shield.time_budget_s": (1e-4, 1.0), "shield.tuned_clearance_m": (0.0, 2.0),
 }
@@ -258,6 +266,7 @@ def run_node(node_factory, doc: str, args: list[str] | None = None, executor=Non
     import sys  # noqa: PLC0415
 
     import rclpy  # noqa: PLC0415
+    from rclpy.exceptions import ParameterException  # noqa: PLC0415
     from rclpy.executors import ExternalShutdownException  # noqa: PLC0415
 
     argv = list(sys.argv if args is None else args)
@@ -269,7 +278,7 @@ def run_node(node_factory, doc: str, args: list[str] | None = None, executor=Non
     node = None
     try:
         node = node_factory()
-    except ValueError as exc:
+    except (ValueError, ParameterException, FileExistsError) as exc:  # a bad parameter or an occupied run folder
         print(f"error: {exc}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2

@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
     p.add_argument("--config", action="append", default=None, help="YAML config file(s) instead of config/*.yaml")
     p.add_argument("--record", action="store_true", help="record MCAP episodes to <out>/recordings")
-    p.add_argument("--record-every", type=int, default=50, help="record every k-th episode (plus every collision)")
+    p.add_argument("--record-every", type=positive_int, default=50, help="record every k-th episode (plus every collision)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a train.* value, e.g. --set start_steps=500")
     p.add_argument("--no-progress", action="store_true")
@@ -50,15 +50,24 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(e))
     from .core.train import make_trainer  # noqa: PLC0415 (torch import only when training)
 
-    sink = None
-    if args.record:
-        from .train_record import TrainingRecorder  # noqa: PLC0415
+    sink = trainer = None
+    try:  # bad settings, config files or run folders are usage errors, before any training
+        if args.record:
+            from .train_record import TrainingRecorder  # noqa: PLC0415
 
-        sink = TrainingRecorder(f"{args.out}/recordings", every_k=args.record_every)
-    trainer = make_trainer(args.method, args.env, args.seed, args.steps, args.out, args.config, sink,
-                           **overrides)
-    if sink is not None:
-        sink.set_run_metadata(trainer.run_info())
+            sink = TrainingRecorder(f"{args.out}/recordings", every_k=args.record_every)
+        trainer = make_trainer(args.method, args.env, args.seed, args.steps, args.out, args.config, sink,
+                               **overrides)
+        if sink is not None:
+            sink.set_run_metadata(trainer.run_info())
+        trainer.start(resume=args.resume)
+    except (ValueError, OSError) as exc:  # FileExistsError (an occupied run folder) is an OSError
+        print(f"error: {exc}", file=sys.stderr)
+        if trainer is not None:
+            trainer.close()
+        if sink is not None:
+            sink.close()
+        return 2
     bar = None
     if not args.no_progress:
         from tqdm import tqdm  # noqa: PLC0415
@@ -73,10 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             bar.refresh()
 
     try:
-        row = trainer.run(resume=args.resume, progress=progress)
-    except FileExistsError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        row = trainer.train_to(progress=progress)
     except KeyboardInterrupt:
         print("\ninterrupted: resume with --resume (continues from the last checkpoint)", file=sys.stderr)
         return 130

@@ -58,3 +58,16 @@ def test_executable_installed_and_starts(workspace, exe):
     r = subprocess.run([str(path), "--help"], cwd=workspace, env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     assert r.stdout.strip()
+
+
+@pytest.mark.parametrize("exe, param", [("task_policy_node", "scan_timeout_s:=100.0"),
+                                        ("rosbot_sim_node", "seed:=-5"), ("trainer_node", "steps:=0")])
+def test_out_of_range_parameter_stops_the_node_with_its_name(workspace, exe, param, tmp_path):
+    site = next((workspace / "lib").glob("python3*/site-packages"))
+    env = dict(os.environ, PYTHONPATH=str(site), AMENT_PREFIX_PATH=f"{workspace}:{sys.prefix}",
+               ROS_DOMAIN_ID="91", ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    r = subprocess.run([str(workspace / "lib" / "dynshield_ros" / exe), "--ros-args", "-p", param],
+                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    name = param.split(":=")[0]
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "error:" in r.stderr and f"Parameter {name} out of range" in r.stderr and "Traceback" not in r.stderr

@@ -89,6 +89,8 @@ def test_cli_uses_the_trained_config_then_set_overrides(tmp_path, capsys):
     (["--set", "shield.n_starts=0"], "shield.n_starts=0: expected >= 1"),
     (["--set", "shield.nstarts=2"], "config shield.nstarts: unknown key"),
     (["--env", "env9"], "world.env='env9'"),
+    (["--set", "robot.v_max_mps=0.8"], "v_max_mps"),  # would rescale the policy's actions
+    (["--set", "shield.w_max=2.0"], "w_max"),  # would rescale the supervisor's weights
 ])
 def test_cli_bad_settings_are_clear_errors(bad, expected, capsys):
     assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", *bad]) == 2

@@ -105,3 +105,20 @@ def test_parse_sets_flat_and_sectioned():
         {"shield": {"n_starts": 2}, "world": {"env": "env2"}}
     with pytest.raises(ValueError, match=r"expected SECTION.KEY=VALUE with SECTION one of \['shield'\]"):
         parse_sets(["train.lr=1"], ("shield",))
+
+
+def test_seeds_that_are_not_numbers_are_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as e:
+        experiment.main(["--envs", "env1", "--methods", "sac", "--seeds", "0,a"])
+    assert e.value.code == 2 and "--seeds '0,a': 'a' is not a whole number" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--set", "no_such_key=1"], "no_such_key"),
+    (["--config", "missing.yaml"], "missing.yaml"),
+])
+def test_train_setting_errors_name_the_value_and_leave_no_run(extra, message, tmp_path, capsys):
+    out = tmp_path / "r"
+    assert train_cli.main(["--method", "sac", "--env", "env1", "--out", str(out), "--no-progress", *extra]) == 2
+    assert message in capsys.readouterr().err
+    assert not (out / "metrics.csv").exists()

@@ -145,3 +145,21 @@ def test_nan_task_command_gives_no_weights(graph, policies):
     node, out, _res, ex = _supervisor_tick(graph, policies, (float("nan"), 0.0))
     spin_until(ex, lambda: node.stats["bad_input"] > 0, timeout_s=2.0)
     assert out.msgs == [] and node.stats["bad_input"] == 1
+
+
+def test_goal_in_another_frame_is_bad_input_not_driven_to(graph, policies):
+    make, probe, ex = graph
+    node = make(TaskPolicyNode, policy_path=f"{policies}/task.pt")
+    ex.add_node(node)
+    out = Collector(probe, Twist, "/task/cmd_vel", ros_io.CMD_QOS)
+    _, (scan, odom, goal) = _world_msgs()
+    goal.header.frame_id = "map"  # e.g. RViz with its fixed frame left at map
+    ps = probe.create_publisher(type(scan), "/scan", ros_io.SENSOR_QOS)
+    po = probe.create_publisher(type(odom), "/odom", ros_io.ODOM_QOS)
+    pg = probe.create_publisher(type(goal), "/goal_pose", ros_io.GOAL_QOS)
+    assert spin_until(ex, lambda: ps.get_subscription_count() and po.get_subscription_count() and pg.get_subscription_count())
+    pg.publish(goal)
+    po.publish(odom)
+    ps.publish(scan)
+    assert spin_until(ex, lambda: node.stats["bad_input"] == 1, timeout_s=2.0)
+    assert out.msgs == [] and "goal frame_id 'map': expected 'odom'" in node.last_problem

@@ -1,10 +1,11 @@
 """The PyBullet world: layouts, determinism, kinematics, lidar, events."""
 import math
+import re
 
 import numpy as np
 import pytest
 
-from dynshield_ros.core.config import default_config, from_dict
+from dynshield_ros.core.config import default_config, from_dict, load_config
 from dynshield_ros.core.world import LAYOUTS, World
 
 
@@ -108,3 +109,24 @@ def test_time_limit_truncates():
 def test_unknown_env_is_a_clear_error():
     with pytest.raises(ValueError, match="env4"):
         from_dict({"world": {"env": "env4"}})
+
+
+@pytest.mark.parametrize("section, key, value, message", [
+    ("world", "clearance_m", -1.0, "world.clearance_m=-1.0: expected >= 0"),
+    ("world", "pillar_radius_m", [0.4, 0.2], "world.pillar_radius_m=[0.4, 0.2]: expected 0 < min <= max"),
+    ("world", "goal_tolerance_m", 0.0, "world.goal_tolerance_m=0.0: expected > 0"),
+    ("lidar", "height_m", 0.0, "lidar.height_m=0.0: expected > 0"),
+])
+def test_world_geometry_is_range_checked(section, key, value, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        from_dict({section: {key: value}})
+
+
+def test_a_config_file_that_is_not_a_mapping_of_yaml_names_the_file(tmp_path):
+    bad, listed = tmp_path / "bad.yaml", tmp_path / "list.yaml"
+    bad.write_text("world: {env: [\n")
+    listed.write_text("- world\n")
+    with pytest.raises(ValueError, match=r"bad.yaml: not valid YAML"):
+        load_config(str(bad))
+    with pytest.raises(ValueError, match=r"list.yaml: expected a mapping at top level, got list"):
+        load_config(str(listed))

@@ -182,6 +182,17 @@ def validate(cfg: Config) -> Config:
         (w.arena_size_m > 2, f"world.arena_size_m={w.arena_size_m}: expected > 2"),
         (w.max_steps >= 1, f"world.max_steps={w.max_steps}: expected >= 1"),
         (w.stuck_steps >= 1, f"world.stuck_steps={w.stuck_steps}: expected >= 1"),
+        (w.goal_tolerance_m > 0, f"world.goal_tolerance_m={w.goal_tolerance_m}: expected > 0"),
+        (w.stuck_motion_m >= 0, f"world.stuck_motion_m={w.stuck_motion_m}: expected >= 0"),
+        (0 < w.pillar_radius_m[0] <= w.pillar_radius_m[1],
+         f"world.pillar_radius_m={list(w.pillar_radius_m)}: expected 0 < min <= max"),
+        (0 < w.wall_length_m[0] <= w.wall_length_m[1],
+         f"world.wall_length_m={list(w.wall_length_m)}: expected 0 < min <= max"),
+        (w.wall_thickness_m > 0, f"world.wall_thickness_m={w.wall_thickness_m}: expected > 0"),
+        (w.obstacle_height_m > 0, f"world.obstacle_height_m={w.obstacle_height_m}: expected > 0"),
+        (w.clearance_m >= 0, f"world.clearance_m={w.clearance_m}: expected >= 0"),
+        (w.min_goal_distance_m >= 0, f"world.min_goal_distance_m={w.min_goal_distance_m}: expected >= 0"),
+        (l.height_m > 0, f"lidar.height_m={l.height_m}: expected > 0"),
         (s.horizon >= 2, f"shield.horizon={s.horizon}: expected >= 2"),
         (min(s.r_diag) >= 0, f"shield.r_diag={s.r_diag}: expected >= 0"),
         (s.dist_eps_m > 0, f"shield.dist_eps_m={s.dist_eps_m}: expected > 0"),
@@ -236,15 +247,23 @@ def config_path(name: str) -> str:
     return os.path.join(share_dir(), "config", name)
 
 
+def overlay_file(path: str, base: Config) -> Config:
+    """`base` overlaid with one YAML config file; ValueError naming the file if it is not one."""
+    with open(path, encoding="utf-8") as f:
+        try:
+            data = yaml.safe_load(f) or {}
+        except yaml.YAMLError as exc:
+            raise ValueError(f"config file {path}: not valid YAML ({exc})") from None
+    if not isinstance(data, Mapping):
+        raise ValueError(f"config file {path}: expected a mapping at top level, got {type(data).__name__}")
+    return from_dict(data, base)
+
+
 def load_config(*paths: str, overrides: Mapping[str, Any] | None = None) -> Config:
     """Defaults, then each YAML file in order, then `overrides`; validated."""
     cfg = Config()
     for path in paths:
-        with open(path, encoding="utf-8") as f:
-            data = yaml.safe_load(f) or {}
-        if not isinstance(data, Mapping):
-            raise ValueError(f"config file {path}: expected a mapping at top level")
-        cfg = from_dict(data, cfg)
+        cfg = overlay_file(path, cfg)
     if overrides:
         cfg = from_dict(overrides, cfg)
     return cfg

@@ -591,6 +591,14 @@ class Policy:
         return a[0] if single else a
 
 
+def check_policy_layout(metadata: dict, expected_layout: dict, path: str) -> None:
+    """ValueError naming the field where a policy's stored observation/action layout differs."""
+    stored = metadata.get("layout")
+    if not isinstance(stored, dict):
+        raise ValueError(f"{path}: metadata field 'layout' missing; expected {expected_layout!r}")
+    check_layout(stored, expected_layout, source=path)
+
+
 def load_policy(path: str, expected_layout: dict | None = None) -> Policy:
     """Load a policy file (torch.load weights_only=True); a layout mismatch is a ValueError naming the field."""
     data = torch.load(path, weights_only=True, map_location="cpu")
@@ -602,10 +610,7 @@ def load_policy(path: str, expected_layout: dict | None = None) -> Policy:
                          f"this code reads {POLICY_FORMAT_VERSION}")
     metadata = data["metadata"]
     if expected_layout is not None:
-        stored = metadata.get("layout")
-        if not isinstance(stored, dict):
-            raise ValueError(f"{path}: metadata field 'layout' missing; expected {expected_layout!r}")
-        check_layout(stored, expected_layout, source=path)
+        check_policy_layout(metadata, expected_layout, path)
     sac = data["sac"]
     actor = Actor(data["obs_dim"], data["act_dim"], tuple(sac["hidden"]), sac["log_std_min"], sac["log_std_max"])
     actor.load_state_dict(data["actor"])

@@ -456,6 +456,10 @@ class Trainer:
             stop_at: int | None = None) -> dict:
         """Train until total_steps (or `stop_at`), then checkpoint. With `resume`, continue."""
         self.start(resume)
+        return self.train_to(stop_at, progress)
+
+    def train_to(self, stop_at: int | None = None, progress: Callable[[dict], None] | None = None) -> dict:
+        """After start(): train until total_steps (or `stop_at`), then checkpoint."""
         row = self.advance((stop_at or self.tcfg.total_steps) - self.step, progress)
         if row is None or row["step"] != self.step:
             row = self.metrics()
