@@ -54,15 +54,21 @@ def _world_msgs(seed=0):
     return res, msgs
 
 
-def test_task_node_publishes_once_per_scan_the_core_action(graph, policies):
+def _task_rig(graph, policies, **params):
+    """A task node, a collector of its /task/cmd_vel and matched /scan, /odom, /goal_pose publishers."""
     make, probe, ex = graph
-    node = make(TaskPolicyNode, policy_path=f"{policies}/task.pt")
+    node = make(TaskPolicyNode, policy_path=f"{policies}/task.pt", **params)
     ex.add_node(node)
     out = Collector(probe, Twist, "/task/cmd_vel", ros_io.CMD_QOS)
+    scan, odom, goal = _world_msgs()[1]
     pubs = {t: probe.create_publisher(type(m), t, q) for t, m, q in
-            (("/scan", _world_msgs()[1][0], ros_io.SENSOR_QOS), ("/odom", _world_msgs()[1][1], ros_io.ODOM_QOS),
-             ("/goal_pose", _world_msgs()[1][2], ros_io.GOAL_QOS))}
+            (("/scan", scan, ros_io.SENSOR_QOS), ("/odom", odom, ros_io.ODOM_QOS), ("/goal_pose", goal, ros_io.GOAL_QOS))}
     assert spin_until(ex, lambda: all(p.get_subscription_count() > 0 for p in pubs.values()))
+    return node, out, pubs, ex
+
+
+def test_task_node_publishes_once_per_scan_the_core_action(graph, policies):
+    _node, out, pubs, ex = _task_rig(graph, policies)
     res, (scan, odom, goal) = _world_msgs()
     pubs["/goal_pose"].publish(goal)
     pubs["/odom"].publish(odom)
@@ -83,19 +89,12 @@ def test_task_node_publishes_once_per_scan_the_core_action(graph, policies):
 
 
 def test_task_node_publishes_nothing_from_stale_odom(graph, policies):
-    make, probe, ex = graph
-    node = make(TaskPolicyNode, policy_path=f"{policies}/task.pt", odom_timeout_s=0.05)
-    ex.add_node(node)
-    out = Collector(probe, Twist, "/task/cmd_vel", ros_io.CMD_QOS)
+    node, out, pubs, ex = _task_rig(graph, policies, odom_timeout_s=0.05)
     _, (scan, odom, goal) = _world_msgs()
-    ps = probe.create_publisher(type(scan), "/scan", ros_io.SENSOR_QOS)
-    po = probe.create_publisher(type(odom), "/odom", ros_io.ODOM_QOS)
-    pg = probe.create_publisher(type(goal), "/goal_pose", ros_io.GOAL_QOS)
-    assert spin_until(ex, lambda: ps.get_subscription_count() and po.get_subscription_count() and pg.get_subscription_count())
-    pg.publish(goal)
-    po.publish(odom)
+    pubs["/goal_pose"].publish(goal)
+    pubs["/odom"].publish(odom)
     spin_until(ex, lambda: False, timeout_s=0.3)  # odom is now 0.3 s old > 0.05 s
-    ps.publish(scan)
+    pubs["/scan"].publish(scan)
     spin_until(ex, lambda: False, timeout_s=0.3)
     assert out.msgs == []
     assert node.stats["stale"] == 1 and "odom" in node.last_problem
@@ -148,18 +147,11 @@ def test_nan_task_command_gives_no_weights(graph, policies):
 
 
 def test_goal_in_another_frame_is_bad_input_not_driven_to(graph, policies):
-    make, probe, ex = graph
-    node = make(TaskPolicyNode, policy_path=f"{policies}/task.pt")
-    ex.add_node(node)
-    out = Collector(probe, Twist, "/task/cmd_vel", ros_io.CMD_QOS)
+    node, out, pubs, ex = _task_rig(graph, policies)
     _, (scan, odom, goal) = _world_msgs()
     goal.header.frame_id = "map"  # e.g. RViz with its fixed frame left at map
-    ps = probe.create_publisher(type(scan), "/scan", ros_io.SENSOR_QOS)
-    po = probe.create_publisher(type(odom), "/odom", ros_io.ODOM_QOS)
-    pg = probe.create_publisher(type(goal), "/goal_pose", ros_io.GOAL_QOS)
-    assert spin_until(ex, lambda: ps.get_subscription_count() and po.get_subscription_count() and pg.get_subscription_count())
-    pg.publish(goal)
-    po.publish(odom)
-    ps.publish(scan)
+    pubs["/goal_pose"].publish(goal)
+    pubs["/odom"].publish(odom)
+    pubs["/scan"].publish(scan)
     assert spin_until(ex, lambda: node.stats["bad_input"] == 1, timeout_s=2.0)
     assert out.msgs == [] and "goal frame_id 'map': expected 'odom'" in node.last_problem
