@@ -146,7 +146,7 @@ class Monitor(Node):
     def _on_event(self, m: String) -> None:
         try:
             ev = json.loads(m.data)
-        except ValueError:
+        except (ValueError, RecursionError):
             ev = None
         if not isinstance(ev, dict):  # not an episode event: ignored, the demo goes on
             return

@@ -1,5 +1,6 @@
 """Scan adapter properties (DESIGN §4)."""
 import math
+import re
 
 import numpy as np
 import pytest
@@ -110,3 +111,13 @@ def test_bad_geometry_is_a_clear_error(bad):
     kw.update(bad)
     with pytest.raises(ValueError, match="expected"):
         adapt_scan(kw["ranges"], kw["angle_min"], kw["angle_increment"], 0.1, 5.0, CFG)
+
+
+@pytest.mark.parametrize("range_min, range_max, message", [
+    (10.0, 5.0, "range_max=5.0 <= range_min=10.0"),
+    (6.0, 30.0, "range_min=6.0: expected below lidar.range_max_m=5.0"),
+])
+def test_limits_that_would_clear_every_return_are_a_clear_error(range_min, range_max, message):
+    # an obstacle at 0.45 m must never read as free space because of the message's limits
+    with pytest.raises(ValueError, match=re.escape(message)):
+        adapt_scan([0.45] * 10, -0.1, 0.02, range_min, range_max, CFG)

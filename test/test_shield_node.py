@@ -238,15 +238,17 @@ def test_nan_and_inf_scans_are_adapted_not_fatal(rig, value):
     assert_safe(a)
 
 
-@pytest.mark.parametrize("kind", ["no_ranges", "zero_increment"])
+@pytest.mark.parametrize("kind", ["no_ranges", "zero_increment", "inverted_limits"])
 def test_malformed_scan_stops_with_an_error_naming_the_scan(rig, kind):
     r = rig(mode="passthrough")
     r.run_healthy(2, task=(0.4, 0.0))
     msg = ros_io.make_scan_msg(ring_ranges(), ros_io.ns_to_stamp(10**9), "laser", CFG)
     if kind == "no_ranges":
         msg.ranges = []
-    else:
+    elif kind == "zero_increment":
         msg.angle_increment = 0.0
+    else:  # every return would read as free space
+        msg.range_min, msg.range_max = 10.0, 5.0
     t0 = time.monotonic()
     a = r.tick(scan_msg=msg, task=(0.4, 0.0))
     assert a is not None and np.all(a == 0)
@@ -420,3 +422,11 @@ def test_measure_node_latency_reports_in_node_time():
     for k in ("in_node_ms_median", "in_node_ms_p99", "solve_ms_p99", "overhead_ms_p99", "round_trip_ms_p99"):
         assert math.isfinite(out[k]) and out[k] > 0, k
     assert out["overhead_ms_median"] < out["in_node_ms_median"]
+
+
+@pytest.mark.parametrize("data", ['{"event": "reset", "sim_time_s": 1' + "0" * 400 + "}", "[" * 100_000,
+                                  "not json", "[1, 2]", '{"event": {"a": 1}}'])
+def test_events_that_are_not_episode_events_are_ignored(fuzz_node, data):
+    resets = fuzz_node.layer.counts["resets"]
+    fuzz_node._on_event(String(data=data))  # would raise out of the callback and end the node
+    assert fuzz_node.layer.counts["resets"] == resets

@@ -5,7 +5,9 @@ beams whose angle (after the lidar's mounting yaw) falls in its bin [θ_i − Δ
 Raw values: NaN or below the message's range_min → no return (range_max); −inf → 0 (REP 117:
 too close to measure); +inf → range_max. The result is clipped to [0, range_max_m] and divided by
 range_max_m (the configured lidar range, not the message's). Bins that no raw beam covers (a
-partial field of view) read as no return.
+partial field of view) read as no return. Limits that contradict each other (range_max <=
+range_min) or a range_min beyond range_max_m, which would turn every return into free space,
+are a ValueError.
 """
 from __future__ import annotations
 
@@ -40,6 +42,12 @@ def adapt_scan(ranges, angle_min: float, angle_increment: float, range_min: floa
     if raw.size > 1 and angle_increment == 0.0:
         raise ValueError(f"scan angle_increment=0 with {raw.size} ranges: expected non-zero")
     r_lo = range_min if math.isfinite(range_min) and range_min > 0 else 0.0
+    r_hi = range_max if math.isfinite(range_max) and range_max > 0 else math.inf
+    if r_hi <= r_lo:
+        raise ValueError(f"scan range_max={range_max!r} <= range_min={range_min!r}: expected range_min < range_max")
+    if r_lo >= r_max:
+        raise ValueError(f"scan range_min={range_min!r}: expected below lidar.range_max_m={r_max} "
+                         f"(every return would read as free space)")
 
     vals = raw.copy()
     neg_inf = np.isneginf(vals)

@@ -125,8 +125,8 @@ class ShieldNode(Node):
             ev = json.loads(msg.data)
             kind, sim_time = str(ev.get("event", "")), ev.get("sim_time_s")
             sim_time = float(sim_time) if sim_time is not None else None
-        except (ValueError, TypeError, AttributeError):
-            return
+        except (ValueError, TypeError, AttributeError, OverflowError, RecursionError):
+            return  # not an episode event (e.g. a huge number or deeply nested JSON): ignored
         self.layer.event(time.monotonic(), kind, sim_time)
 
     def _on_watchdog(self) -> None:
