@@ -45,8 +45,14 @@ def stamp_to_ns(stamp: Time) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
+_STAMP_NS_MIN, _STAMP_NS_MAX = -(2**31) * 1_000_000_000, (2**31 - 1) * 1_000_000_000 + 999_999_999
+
+
 def ns_to_stamp(ns: int) -> Time:
-    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+    """Nanoseconds → builtin_interfaces/Time, clamped to what its int32 seconds can hold (a stamp
+    from a bad clock must not wrap around to 1901 when it is published again)."""
+    ns = min(max(int(ns), _STAMP_NS_MIN), _STAMP_NS_MAX)
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
 # ----- scan --------------------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """task_policy_node and supervisor_node with rclpy executors."""
 import numpy as np
 import pytest
+from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Twist
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -155,3 +156,12 @@ def test_goal_in_another_frame_is_bad_input_not_driven_to(graph, policies):
     pubs["/scan"].publish(scan)
     assert spin_until(ex, lambda: node.stats["bad_input"] == 1, timeout_s=2.0)
     assert out.msgs == [] and "goal frame_id 'map': expected 'odom'" in node.last_problem
+
+
+def test_stamps_round_trip_and_clamp_to_the_int32_seconds_of_a_time_message():
+    t = ros_io.ns_to_stamp(1_700_000_000_123_456_789)
+    assert (t.sec, t.nanosec) == (1_700_000_000, 123_456_789) and ros_io.stamp_to_ns(t) == 1_700_000_000_123_456_789
+    bad_clock = ros_io.stamp_to_ns(Time(sec=2**31 - 1, nanosec=2**32 - 1))  # nanosec beyond a second
+    t = ros_io.ns_to_stamp(bad_clock)
+    assert (t.sec, t.nanosec) == (2**31 - 1, 999_999_999)
+    assert ros_io.ns_to_stamp(-(10**30)).sec == -(2**31)
