@@ -102,8 +102,16 @@ def final_rows(runs: str, common_step: bool = True) -> dict[tuple[str, str], lis
     return out
 
 
+def mean_std(a: np.ndarray, digits: int) -> str:
+    """'mean ± std' over seeds (sample std, ddof = 1); one seed has no spread: 'mean' alone."""
+    if len(a) < 2:
+        return f"{a.mean():.{digits}f}"
+    return f"{a.mean():.{digits}f} ± {a.std(ddof=1):.{digits}f}"
+
+
 def summary_markdown(runs: str) -> str:
-    """Per environment: final accumulated goals, collisions and ratio, mean ± std over seeds."""
+    """Per environment: final accumulated goals, collisions and ratio, mean ± std over seeds
+    (sample std; a single seed is shown without one)."""
     data = final_rows(runs)
     lines = []
     for env in sorted({e for e, _ in data}):
@@ -114,10 +122,8 @@ def summary_markdown(runs: str) -> str:
             rows = data[(env, m)]
             stat = lambda k: np.array([float(r[k]) for r in rows])  # noqa: E731
             steps = sorted({int(r["step"]) for r in rows})
-            fmt = lambda a: f"{a.mean():.1f} ± {a.std():.1f}"  # noqa: E731
-            lines.append(f"| {m} | {len(rows)} | {'/'.join(map(str, steps))} | {fmt(stat('goals'))} | "
-                         f"{fmt(stat('collisions'))} | {stat('goals_to_collisions').mean():.2f} ± "
-                         f"{stat('goals_to_collisions').std():.2f} |")
+            lines.append(f"| {m} | {len(rows)} | {'/'.join(map(str, steps))} | {mean_std(stat('goals'), 1)} | "
+                         f"{mean_std(stat('collisions'), 1)} | {mean_std(stat('goals_to_collisions'), 2)} |")
         lines.append("")
     return "\n".join(lines)
 

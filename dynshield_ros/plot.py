@@ -53,11 +53,12 @@ def collect(runs_dir: str) -> dict[tuple[str, str], list[dict]]:
 
 
 def mean_std(runs: list[dict], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean and std over seeds on the steps that all seeds reached."""
+    """Mean and sample std (ddof = 1; zero for one seed) over seeds on the steps that all seeds reached."""
     n = min(len(r["step"]) for r in runs)
     steps = runs[0]["step"][:n]
     vals = np.stack([r[key][:n] for r in runs])
-    return steps, vals.mean(axis=0), vals.std(axis=0)
+    sd = vals.std(axis=0, ddof=1) if len(runs) > 1 else np.zeros(n)
+    return steps, vals.mean(axis=0), sd
 
 
 def _panel(ax, runs_by_method: dict[str, list[dict]], key: str) -> None:

@@ -143,6 +143,8 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
              "Runs not listed as committed here have not been run yet; nothing stands in for them.", "",
              "| env | runs committed | still missing |", "|---|---|---|", *coverage(runs),
              "", "## Final accumulated goals, collisions and their ratio (mean ± std over seeds)", "",
+             "The std is the sample standard deviation over seeds; a method with one seed so far is shown "
+             "without one (one seed has no spread to show).", "",
              summary_markdown(runs)]
     for name, title in (("figure.png", "Training curves (paper layout)"), ("ablation.png", "Ablation: goal information for the supervisor")):
         if os.path.exists(os.path.join(results, name)):

@@ -2,6 +2,7 @@
 import json
 import os
 
+import numpy as np
 import pytest
 
 from dynshield_ros import experiment, train_cli
@@ -80,7 +81,12 @@ def test_methods_are_compared_at_the_step_every_run_reached(tmp_path):
     assert [r["goals"] for r in rows[("env1", "sac")]] == ["30"]
     last = experiment.final_rows(str(tmp_path), common_step=False)
     assert sorted(r["step"] for v in last.values() for r in v) == ["4500", "500", "5000", "700", "9000"]
-    assert "| sac | 1 | 3000 | 30.0 ± 0.0 | 3.0 ± 0.0 |" in experiment.summary_markdown(str(tmp_path))
+    assert "| sac | 1 | 3000 | 30.0 | 3.0 | 10.00 |" in experiment.summary_markdown(str(tmp_path))  # one seed: no spread
+
+
+def test_mean_std_is_the_sample_std_and_absent_for_one_seed():
+    assert experiment.mean_std(np.array([4.0]), 1) == "4.0"
+    assert experiment.mean_std(np.array([1.0, 2.0, 3.0]), 2) == "2.00 ± 1.00"
 
 
 @pytest.mark.parametrize("flag", ["--steps", "--workers"])
