@@ -1,5 +1,6 @@
 """The one training loop: every method trains briefly; kill-and-resume continues exactly."""
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -76,6 +77,9 @@ def test_sigkill_then_resume_keeps_counters_and_continues(tmp_path):
     steps = [int(r["step"]) for r in _rows(out / "metrics.csv")]
     assert steps == sorted(set(steps)) and steps[-1] == row["step"]
     assert row["collisions"] >= killed_at["totals"]["collision"]
+    sessions = json.loads((out / "config.json").read_text())["sessions"]  # which code trained which steps
+    assert [x["from_step"] for x in sessions] == [0, killed_at["step"]]
+    assert all(x["code_version"] for x in sessions)
 
 
 def test_resume_from_checkpoint_matches_uninterrupted(tmp_path):

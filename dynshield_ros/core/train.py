@@ -128,6 +128,20 @@ class EpisodeSink(Protocol):
     def end_episode(self, episode: int, step: int, events: list[str]) -> None: ...
 
 
+def atomic_write_text(path: str, text: str) -> None:
+    """Write `text` to `path` via a temporary file and a rename: a kill leaves the old or the new file."""
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
 def atomic_torch_save(obj: Any, path: str) -> None:
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
@@ -176,6 +190,7 @@ class Trainer:
             self.sup = Agent(sup_dim, 2 + cfg.lidar.n_sectors, SACConfig.from_dict(sup_values), seed=seed + 10_000)
             self.sup_buf = ReplayBuffer(tcfg.buffer_size, sup_dim, 2 + cfg.lidar.n_sectors, seed=seed + 10_000)
         # counters (checkpointed)
+        self.sessions: list[dict] = []  # {"code_version", "from_step"} of each start() of this run
         self.step = 0
         self.episodes = 0
         self.totals = {"goal_reached": 0, "collision": 0, "stuck": 0, "time_limit": 0, "fallbacks": 0}
@@ -318,8 +333,11 @@ class Trainer:
 
     # ----- files --------------------------------------------------------------------------------
     def run_info(self) -> dict:
+        """What the run is: method, env, seed, full config and the code that trained it. A resumed
+        run lists every session's code version and the step it started from (`sessions`)."""
         return {"method": self.tcfg.method, "env": self.cfg.world.env, "seed": self.tcfg.seed,
-                "code_version": code_version(), "python": platform.python_version(),
+                "code_version": self.sessions[-1]["code_version"] if self.sessions else code_version(),
+                "sessions": [dict(x) for x in self.sessions], "python": platform.python_version(),
                 "torch": torch.__version__, "config": self.cfg.to_dict(),
                 "train": dataclasses.asdict(self.tcfg)}
 
@@ -380,6 +398,9 @@ class Trainer:
         if not isinstance(ck, dict) or ck.get("format") != "dynshield_checkpoint":
             raise ValueError(f"{path}: not a dynshield checkpoint")
         run = json.loads(ck["run"])
+        # older checkpoints have no session list: their one known version is the saving session's
+        self.sessions = [dict(x) for x in run.get("sessions") or
+                         [{"code_version": run.get("code_version"), "from_step": 0}]]
         for key, mine in (("method", self.tcfg.method), ("env", self.cfg.world.env), ("seed", self.tcfg.seed)):
             if run[key] != mine:
                 raise ValueError(f"{path}: checkpoint {key} is {run[key]!r}; this run is {mine!r}")
@@ -430,8 +451,10 @@ class Trainer:
             self._truncate_metrics(self.step)
         elif os.path.exists(self._path("metrics.csv")):
             raise FileExistsError(f"{self.out_dir} already holds a run; pass resume=True (--resume) or use a new folder")
-        with open(self._path("config.json"), "w", encoding="utf-8") as f:
-            json.dump(self.run_info(), f, indent=2, default=str)
+        else:
+            self.sessions = []
+        self.sessions.append({"code_version": code_version(), "from_step": self.step})
+        atomic_write_text(self._path("config.json"), json.dumps(self.run_info(), indent=2, default=str))
 
     def advance(self, n: int, progress: Callable[[dict], None] | None = None) -> dict | None:
         """Up to `n` env steps (never past total_steps) with metrics rows and checkpoints."""
