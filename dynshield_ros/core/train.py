@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -103,8 +104,10 @@ def train_config_from(cfg: Config, **overrides: Any) -> TrainConfig:
     return TrainConfig(**values)
 
 
+@functools.lru_cache(maxsize=1)
 def code_version() -> str:
-    """`git describe` of the source tree (with -dirty), or the package version."""
+    """`git describe` of the source tree (with -dirty), or the package version. Asked once per
+    process, when its first trainer is made: later edits of the tree are not the code it runs."""
     here = os.path.dirname(os.path.abspath(__file__))
     try:
         out = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], cwd=here,
@@ -191,6 +194,8 @@ class Trainer:
             self.sup_buf = ReplayBuffer(tcfg.buffer_size, sup_dim, 2 + cfg.lidar.n_sectors, seed=seed + 10_000)
         # counters (checkpointed)
         self.sessions: list[dict] = []  # {"code_version", "from_step"} of each start() of this run
+        # the code this process imported: asked once, not at each save (the tree may change meanwhile)
+        self.code_version = code_version()
         self.step = 0
         self.episodes = 0
         self.totals = {"goal_reached": 0, "collision": 0, "stuck": 0, "time_limit": 0, "fallbacks": 0}
@@ -336,7 +341,7 @@ class Trainer:
         """What the run is: method, env, seed, full config and the code that trained it. A resumed
         run lists every session's code version and the step it started from (`sessions`)."""
         return {"method": self.tcfg.method, "env": self.cfg.world.env, "seed": self.tcfg.seed,
-                "code_version": self.sessions[-1]["code_version"] if self.sessions else code_version(),
+                "code_version": self.code_version,
                 "sessions": [dict(x) for x in self.sessions], "python": platform.python_version(),
                 "torch": torch.__version__, "config": self.cfg.to_dict(),
                 "train": dataclasses.asdict(self.tcfg)}
@@ -357,7 +362,7 @@ class Trainer:
     def policy_metadata(self, agent: str) -> dict:
         return {"layout": spaces.layout(self.cfg, agent, with_goal=self.sup_goal and agent == "supervisor"),
                 "method": self.tcfg.method, "env": self.cfg.world.env, "seed": self.tcfg.seed,
-                "steps": self.step, "code_version": code_version(),
+                "steps": self.step, "code_version": self.code_version,
                 "training_config": json.dumps(self.run_info(), default=str)}
 
     def save_policies(self, folder: str | None = None) -> None:
@@ -453,7 +458,7 @@ class Trainer:
             raise FileExistsError(f"{self.out_dir} already holds a run; pass resume=True (--resume) or use a new folder")
         else:
             self.sessions = []
-        self.sessions.append({"code_version": code_version(), "from_step": self.step})
+        self.sessions.append({"code_version": self.code_version, "from_step": self.step})
         atomic_write_text(self._path("config.json"), json.dumps(self.run_info(), indent=2, default=str))
 
     def advance(self, n: int, progress: Callable[[dict], None] | None = None) -> dict | None:
