@@ -69,8 +69,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     r = evaluate(cfg, task, sup, mode, args.episodes, args.seed, sup_sees_goal=sup_goal,
                  deterministic=not args.stochastic)
+    from .core.train import code_version  # noqa: PLC0415
+
     r.update(policy=args.policy, method=method, env=env, overrides=args.set, supervisor="policy" if sup else
-             ("default weights" if mode == "dynamic" else "none"), trained_steps=task.metadata.get("steps"))
+             ("default weights" if mode == "dynamic" else "none"), trained_steps=task.metadata.get("steps"),
+             seed=args.seed, code_version=code_version(), config=cfg.to_dict())
     for k in ("goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "shield_fallbacks",
               "mean_speed_mps", "turn_reversal_rate"):
         print(f"{k:>24}: {r[k]:.4g}")

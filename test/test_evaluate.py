@@ -80,6 +80,9 @@ def test_cli_uses_the_trained_config_then_set_overrides(tmp_path, capsys):
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert r["overrides"] == ["shield.n_starts=2", "world.max_steps=30"] and r["steps"] <= 60
     assert r["supervisor"] == "policy" and r["shield"] == "dynamic"
+    # the evaluation records what it ran: the resolved config, the seed and the code version
+    assert r["config"]["world"]["max_steps"] == 30 and r["config"]["shield"]["n_starts"] == 2
+    assert r["seed"] == 0 and r["code_version"]
 
 
 @pytest.mark.parametrize("bad, expected", [
