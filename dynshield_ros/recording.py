@@ -25,6 +25,7 @@ import importlib
 import json
 import os
 import re
+import stat
 import struct
 import sys
 import warnings
@@ -561,6 +562,8 @@ class _Scan:
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = os.fspath(path)
         try:
+            if not stat.S_ISREG(os.stat(self.path).st_mode):  # a FIFO would block, /dev/zero never end
+                raise RecordingError(f"cannot read recording {self.path}: not a regular file")
             with open(self.path, "rb") as f:
                 self.data = memoryview(f.read())
         except OSError as exc:
@@ -573,6 +576,7 @@ class _Scan:
         self.metadata: list[tuple[str, dict[str, str]]] = []
         self.problem: str | None = None
         self.complete = False
+        self.stats_count: int | None = None  # message_count of the Statistics record, if any
 
     def _split(self, buf: memoryview, pos: int, base: int, where: str
                ) -> Iterator[tuple[int, memoryview, int, str | None]]:
@@ -613,6 +617,7 @@ class _Scan:
                 if opcode == 0x06:
                     yield from self._chunk(body, offset, wanted, whole=True)
                 elif opcode == 0x02:
+                    self._footer(offset, len(body))
                     self.complete = True
                     return
                 else:
@@ -625,6 +630,17 @@ class _Scan:
         except (struct.error, ValueError) as exc:
             self.problem = f"{self.path}: corrupt record ({exc})"
 
+    def _footer(self, offset: int, length: int) -> None:
+        """A Footer ends the file: it must be followed by the closing magic and nothing else, and
+        the messages read must be as many as the Statistics record counts."""
+        end = offset + 9 + length
+        if end + len(MCAP_MAGIC) != len(self.data) or bytes(self.data[end:]) != MCAP_MAGIC:
+            raise _Damaged(f"a footer record at byte {offset} is not followed by the closing magic "
+                           f"at the end of the file ({len(self.data)} bytes)")
+        read = sum(t.count for t in self.channels.values())
+        if self.stats_count is not None and read != self.stats_count:
+            raise _Damaged(f"{read} messages could be read, the file's statistics count {self.stats_count}")
+
     def _record(self, opcode: int, body: memoryview, offset: int, wanted: set | None) -> RawMessage | None:
         b = _Buf(body)
         if opcode == 0x03:
@@ -634,10 +650,14 @@ class _Scan:
             cid, sid, topic, enc = b.u16(), b.u16(), b.string(), b.string()
             meta = b.strmap()
             if cid not in self.channels:
-                if sid not in self.schemas:
+                if sid != 0 and sid not in self.schemas:  # schema 0: a channel without a schema
                     raise _Damaged(f"channel {topic!r} at byte {offset} names unknown schema {sid}")
-                self.channels[cid] = TopicInfo(topic, self.schemas[sid][0], 0,
-                                               meta.get("offered_qos_profiles", ""), enc)
+                type_name = self.schemas[sid][0] if sid else ""
+                for other in self.channels.values():
+                    if other.name == topic and other.type != type_name:
+                        raise RecordingError(f"{self.path}: topic {topic!r} is recorded with two types, "
+                                             f"{other.type!r} and {type_name!r}: expected one type per topic")
+                self.channels[cid] = TopicInfo(topic, type_name, 0, meta.get("offered_qos_profiles", ""), enc)
         elif opcode == 0x05:
             cid, _seq, log_time, _pub = b.u16(), b.u32(), b.u64(), b.u64()
             info = self.channels.get(cid)
@@ -646,6 +666,8 @@ class _Scan:
             info.count += 1
             if wanted is None or info.name in wanted:
                 return RawMessage(info.name, info.type, bytes(body[b.pos:]), log_time)
+        elif opcode == 0x0B:
+            self.stats_count = b.u64()
         elif opcode == 0x0C:
             name = b.string()
             self.metadata.append((name, b.strmap()))
@@ -671,9 +693,19 @@ class _Scan:
                     data = zstandard.ZstdDecompressor().decompressobj().decompress(bytes(records))
             except zstandard.ZstdError as exc:
                 raise _Damaged(f"zstd chunk at byte {offset} does not decompress ({exc})") from None
+        elif compression == "lz4":
+            import lz4.frame  # noqa: PLC0415
+
+            try:
+                if whole:
+                    data = lz4.frame.decompress(bytes(records))
+                else:  # decompress as much of the cut frame as is there
+                    data = lz4.frame.LZ4FrameDecompressor().decompress(bytes(records))
+            except RuntimeError as exc:
+                raise _Damaged(f"lz4 chunk at byte {offset} does not decompress ({exc})") from None
         else:
             raise _Damaged(f"chunk at byte {offset} uses compression {compression!r}; "
-                           "this reader knows '' and 'zstd'")
+                           "this reader knows '', 'zstd' and 'lz4'")
         data = memoryview(data)
         if whole and crc != 0 and zlib.crc32(data) != crc:
             raise _Damaged(f"chunk at byte {offset} is corrupt (CRC mismatch)")
@@ -701,7 +733,18 @@ def read_messages(path: str | os.PathLike, topics: Sequence[str] | None = None,
                   on_problem: Callable[[str], None] | None = None) -> Iterator[tuple[str, Any, int]]:
     """(topic, ROS message, t_ns) of each recorded message, in file order; see iter_raw for damage."""
     for raw in iter_raw(path, topics, on_problem):
-        yield raw.topic, deserialize_message(raw.data, message_class(raw.type)), raw.t_ns
+        yield raw.topic, decode(raw, path), raw.t_ns
+
+
+def decode(raw: RawMessage, path: str | os.PathLike) -> Any:
+    """The ROS message of a recorded CDR payload; RecordingError naming the file, topic and time
+    if the payload is not one."""
+    cls = message_class(raw.type)
+    try:
+        return deserialize_message(raw.data, cls)
+    except Exception as exc:  # rclpy raises its own RMWError for a bad payload  # noqa: BLE001
+        raise RecordingError(f"{os.fspath(path)}: the message on {raw.topic} ({raw.type}) at t={raw.t_ns} ns "
+                             f"is not valid CDR ({type(exc).__name__})") from None
 
 
 def _decode_values(values: Mapping[str, str]) -> dict[str, Any]:
@@ -748,7 +791,11 @@ def read_info(path: str | os.PathLike) -> RecordingInfo:
         start = raw.t_ns if start is None else min(start, raw.t_ns)
         end = max(end, raw.t_ns)
         if raw.topic == EVENTS_TOPIC and raw.type == "std_msgs/msg/String":
-            text = deserialize_message(raw.data, message_class(raw.type)).data
+            try:
+                text = decode(raw, path).data
+            except RecordingError as exc:
+                scan.problem = scan.problem or str(exc)
+                continue
             try:
                 event = json.loads(text)
             except ValueError:

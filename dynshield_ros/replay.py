@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from . import ros_io
+from .cli import finite_float
 from .recording import (
     CLOCK_TOPIC,
     RawMessage,
@@ -86,11 +87,16 @@ class RecordingPlayer:
         info = read_info(path)
         everything = list(iter_raw(path, on_problem=problem))
         recorded = {t: i.type for t, i in info.topics.items()}
+        # only CDR-encoded ROS messages can be played; other channels (JSON, no schema) are skipped
+        self.skipped = sorted(t for t, i in info.topics.items() if i.encoding != "cdr" or not i.type)
         if topics:
             unknown = sorted(set(topics) - set(recorded))
             if unknown:
                 raise ValueError(f"topics {unknown} are not in {path}; it has {sorted(recorded)}")
-        wanted = set(topics) if topics else set(recorded)
+            foreign = sorted(set(topics) & set(self.skipped))
+            if foreign:
+                raise ValueError(f"topics {foreign} of {path} are not CDR-encoded ROS messages: they cannot be played")
+        wanted = (set(topics) if topics else set(recorded)) - set(self.skipped)
         if self.clock:
             wanted.discard(CLOCK_TOPIC)
         t0 = min((m.t_ns for m in everything), default=0)
@@ -101,7 +107,11 @@ class RecordingPlayer:
         self.publishers = {}
         for topic in sorted({m.topic for m in self.messages}):
             qos = ros_io.SENSOR_QOS if topic == "/scan" else qos_from_yaml(info.topics[topic].offered_qos_profiles)
-            self.publishers[topic] = node.create_publisher(message_class(recorded[topic]), topic, qos)
+            try:
+                cls = message_class(recorded[topic])
+            except RecordingError as exc:
+                raise RecordingError(f"{path}: topic {topic}: {exc}") from None
+            self.publishers[topic] = node.create_publisher(cls, topic, qos)
         self._clock_type = Clock
         self.clock_pub = node.create_publisher(Clock, CLOCK_TOPIC, QoSProfile(depth=10)) if self.clock else None
 
@@ -176,7 +186,8 @@ def format_info(info: RecordingInfo) -> str:
     if info.episode:
         ep = {k: v for k, v in info.episode.items() if k != "events"}
         lines.append("episode:   " + ", ".join(f"{k}={v}" for k, v in ep.items()))
-        for ev in info.episode.get("events") or []:
+        end_events = info.episode.get("events") or []
+        for ev in end_events if isinstance(end_events, list) else [end_events]:
             lines.append(f"  end event: {json.dumps(ev, sort_keys=True)}")
     else:
         lines.append("episode:   (not ended: no dynshield.episode record)")
@@ -293,12 +304,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("tuned", "dynamic"), default="tuned", help="--reshield: which shield")
     p.add_argument("--config", nargs="+", default=[], metavar="YAML",
                    help="--reshield: config files overlaid on the recorded config")
-    p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1)")
+    p.add_argument("--rate", type=finite_float, default=1.0, help="playback speed factor (default 1)")
     p.add_argument("--loop", action="store_true", help="start over at the end")
     p.add_argument("--topics", nargs="+", metavar="TOPIC", help="play only these topics")
-    p.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds")
+    p.add_argument("--start-offset", type=finite_float, default=0.0, metavar="S", help="skip the first S seconds")
     p.add_argument("--no-clock", dest="clock", action="store_false", help="do not publish /clock")
-    p.add_argument("--delay", type=float, default=0.5, metavar="S",
+    p.add_argument("--delay", type=finite_float, default=0.5, metavar="S",
                    help="wait S seconds before playing so subscribers are discovered (default 0.5)")
     return p
 
@@ -317,6 +328,8 @@ def play_file(args: argparse.Namespace) -> int:
         player = RecordingPlayer(node, args.file, rate=args.rate, topics=args.topics,
                                  start_offset_s=args.start_offset, loop=args.loop, clock=args.clock,
                                  on_problem=_stderr)
+        if player.skipped:
+            print(f"warning: not played (not CDR-encoded ROS messages): {', '.join(player.skipped)}", file=sys.stderr)
         print(f"playing {len(player.messages)} messages on {len(player.publishers)} topics "
               f"at rate {args.rate:g}{' (loop)' if args.loop else ''}; Ctrl-C stops", flush=True)
         time.sleep(max(0.0, args.delay))

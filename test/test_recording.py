@@ -340,3 +340,99 @@ def test_qos_from_recorded_profiles():
     assert old.reliability == ReliabilityPolicy.BEST_EFFORT and old.durability == DurabilityPolicy.TRANSIENT_LOCAL
     assert old.depth == 10
     assert qos_from_yaml("").reliability == ReliabilityPolicy.RELIABLE
+
+
+def _rewrite(src, dst, compression=None, payload=None, extra_channels=()):
+    """`src` written again with the mcap library's writer: optionally lz4-compressed, with
+    `payload(topic, data)` replacing message bytes, plus (topic, encoding, n) channels without a schema."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    with open(src, "rb") as f, open(dst, "wb") as out:
+        reader = make_reader(f)
+        w = Writer(out, compression=compression or CompressionType.ZSTD)
+        w.start(profile="ros2", library="test")
+        schema_ids, channel_ids = {}, {}
+        for schema, channel, msg in reader.iter_messages(log_time_order=False):
+            if schema.id not in schema_ids:
+                schema_ids[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channel_ids:
+                channel_ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
+                                                             schema_ids[schema.id], channel.metadata)
+            data = payload(channel.topic, msg.data) if payload else msg.data
+            w.add_message(channel_ids[channel.id], msg.log_time, data, msg.publish_time)
+        for topic, encoding, n in extra_channels:
+            cid = w.register_channel(topic, encoding, 0)
+            for i in range(n):
+                w.add_message(cid, i, json.dumps({"i": i}).encode(), i)
+        w.finish()
+
+
+def test_lz4_and_schemaless_channels_read_fully(tmp_path):
+    from mcap.writer import CompressionType
+
+    src, dst = tmp_path / "ep.mcap", tmp_path / "lz4.mcap"
+    written = write_episode(src)
+    _rewrite(src, dst, compression=CompressionType.LZ4, extra_channels=[("/log", "json", 5)])
+    info = read_info(dst)
+    assert info.complete and info.problem is None and info.message_count == len(written) + 5
+    assert info.topics["/log"].type == "" and info.topics["/log"].encoding == "json"
+
+
+def test_a_garbage_payload_is_a_clear_error_naming_topic_and_time(tmp_path):
+    src, dst = tmp_path / "ep.mcap", tmp_path / "bad.mcap"
+    write_episode(src)
+    _rewrite(src, dst, payload=lambda topic, data: b"\xff" * 7 if topic in ("/cmd_vel", "/episode/events") else data)
+    with pytest.raises(RecordingError, match=r"bad.mcap: the message on /cmd_vel \(geometry_msgs/msg/Twist\) at t=0 ns is not valid CDR"):
+        list(read_messages(dst, topics=["/cmd_vel"]))
+    info = read_info(dst)  # the summary still reads; the bad event is the problem it reports
+    assert not info.complete and "/episode/events" in info.problem and info.events == []
+
+
+@pytest.mark.parametrize("where", ["first_record_opcode", "trailing_magic"])
+def test_damage_that_looks_like_an_early_end_is_not_called_complete(tmp_path, where):
+    path = tmp_path / "ep.mcap"
+    write_episode(path)
+    data = bytearray(path.read_bytes())
+    if where == "first_record_opcode":
+        data[8] = 0x02  # the header record read as a footer
+    else:
+        data = data[:-4]
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    info = read_info(bad)
+    assert not info.complete and info.problem
+
+
+def test_a_skipped_chunk_is_caught_by_the_statistics(tmp_path):
+    path = tmp_path / "ep.mcap"
+    write_episode(path)  # one chunk: skipping it leaves a well-formed file without messages
+    data = bytearray(path.read_bytes())
+    pos = 8  # walk the records after the magic to the first chunk
+    while data[pos] != 0x06:
+        pos += 9 + int.from_bytes(data[pos + 1:pos + 9], "little")
+    data[pos] = 0x07  # the chunk read as a message index: its messages are skipped
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    info = read_info(bad)
+    assert not info.complete and "statistics count" in info.problem
+
+
+def test_two_types_on_one_topic_and_non_files_are_refused(tmp_path):
+    from mcap.writer import Writer
+
+    path = tmp_path / "dup.mcap"
+    with open(path, "wb") as out:
+        w = Writer(out)
+        w.start(profile="ros2", library="test")
+        for i, (name, msg) in enumerate([("geometry_msgs/msg/Twist", Twist()), ("std_msgs/msg/String", String())]):
+            sid = w.register_schema(name, "ros2msg", message_definition(name).encode())
+            cid = w.register_channel("/cmd_vel", "cdr", sid)
+            w.add_message(cid, i, serialize_message(msg), i)
+        w.finish()
+    with pytest.raises(RecordingError, match="'/cmd_vel' is recorded with two types"):
+        read_info(path)
+    fifo = tmp_path / "fifo.mcap"
+    os.mkfifo(fifo)
+    with pytest.raises(RecordingError, match="not a regular file"):
+        read_info(fifo)  # would block forever on open()

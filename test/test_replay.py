@@ -237,6 +237,42 @@ def test_cli_plays_a_file(tmp_path, ros_context, capsys):
     assert res["per_topic"] == {"/cmd_vel": n} and not res["stopped"]
 
 
+def test_cli_skips_channels_that_are_not_ros_messages(tmp_path, ros_context, capsys):
+    from mcap.writer import Writer
+
+    path = tmp_path / "ep.mcap"
+    n = make_recording(path, seconds=1.0)
+    mixed = tmp_path / "mixed.mcap"
+    with open(path, "rb") as f, open(mixed, "wb") as out:  # the episode plus a JSON channel
+        from mcap.reader import make_reader
+
+        w = Writer(out)
+        w.start(profile="ros2", library="test")
+        ids = {}
+        for schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
+            if channel.topic not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.topic] = w.register_channel(channel.topic, channel.message_encoding, sid, channel.metadata)
+            w.add_message(ids[channel.topic], msg.log_time, msg.data, msg.publish_time)
+        log = w.register_channel("/log", "json", 0)
+        w.add_message(log, 0, b'{"note": 1}', 0)
+        w.finish()
+    assert replay.main([str(mixed), "--rate", "20", "--delay", "0"]) == 0
+    out = capsys.readouterr()
+    assert "not played (not CDR-encoded ROS messages): /log" in out.err
+    res = json.loads(out.out.strip().splitlines()[-1])
+    assert "/log" not in res["per_topic"] and res["per_topic"]["/cmd_vel"] == n
+    assert replay.main([str(mixed), "--topics", "/log"]) == 2
+    assert "are not CDR-encoded ROS messages" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flag", ["--rate", "--start-offset", "--delay"])
+def test_cli_infinite_times_are_usage_errors(flag, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        replay.main([str(tmp_path / "ep.mcap"), flag, "inf"])
+    assert e.value.code == 2 and "'inf': expected a finite number" in capsys.readouterr().err
+
+
 class _FakeResult:
     def __init__(self, action):
         self.action = action

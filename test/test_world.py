@@ -116,6 +116,7 @@ def test_unknown_env_is_a_clear_error():
     ("world", "pillar_radius_m", [0.4, 0.2], "world.pillar_radius_m=[0.4, 0.2]: expected 0 < min <= max"),
     ("world", "goal_tolerance_m", 0.0, "world.goal_tolerance_m=0.0: expected > 0"),
     ("lidar", "height_m", 0.0, "lidar.height_m=0.0: expected > 0"),
+    ("shield", "horizon", 10**7, "shield.horizon=10000000: expected 2 to 100"),  # would never finish building
 ])
 def test_world_geometry_is_range_checked(section, key, value, message):
     with pytest.raises(ValueError, match=re.escape(message)):

@@ -193,7 +193,7 @@ def validate(cfg: Config) -> Config:
         (w.clearance_m >= 0, f"world.clearance_m={w.clearance_m}: expected >= 0"),
         (w.min_goal_distance_m >= 0, f"world.min_goal_distance_m={w.min_goal_distance_m}: expected >= 0"),
         (l.height_m > 0, f"lidar.height_m={l.height_m}: expected > 0"),
-        (s.horizon >= 2, f"shield.horizon={s.horizon}: expected >= 2"),
+        (2 <= s.horizon <= 100, f"shield.horizon={s.horizon}: expected 2 to 100"),
         (min(s.r_diag) >= 0, f"shield.r_diag={s.r_diag}: expected >= 0"),
         (s.dist_eps_m > 0, f"shield.dist_eps_m={s.dist_eps_m}: expected > 0"),
         (0 < s.r0_min < s.r0_max, f"shield.r0_min={s.r0_min}, r0_max={s.r0_max}: expected 0 < min < max"),
