@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import math
 import sys
 
@@ -33,6 +34,22 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"{value}: expected 1 or more")
     return value
+
+
+def _strict(obj):
+    """`obj` with every non-finite float (NaN, ±inf) as None, which strict JSON readers accept."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_strict(v) for v in obj]
+    return obj
+
+
+def json_line(obj, **kwargs) -> str:
+    """The one JSON object a command prints last: strict JSON (NaN and ±inf become null)."""
+    return json.dumps(_strict(obj), allow_nan=False, **kwargs)
 
 
 def finite_float(text: str) -> float:

@@ -18,7 +18,7 @@ import sys
 import time
 
 
-from .cli import positive_int
+from .cli import json_line, positive_int
 from .core import config as core_config
 
 NODES = {  # executable module -> node-specific parameters
@@ -141,5 +141,5 @@ def main(argv: list[str] | None = None) -> int:
           f"ratio {summary['goals_to_collisions']:.2f}, shield solve median {summary['shield_solve_ms_median']:.3g} ms "
           f"(p99 {summary['shield_solve_ms_p99']:.3g}), fallbacks {summary['shield_fallbacks']}")
     print(f"recording: {summary['recording']}\nfigure:    {summary['figure']}")
-    print(json.dumps(summary))
+    print(json_line(summary))
     return 0 if summary["steps"] > 0 else 1

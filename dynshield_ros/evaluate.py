@@ -13,7 +13,7 @@ import json
 import os
 import sys
 
-from .cli import parse_sets, positive_int
+from .cli import json_line, parse_sets, positive_int
 from .core import config as core_config
 from .core import spaces
 
@@ -77,5 +77,5 @@ def main(argv: list[str] | None = None) -> int:
     for k in ("goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "shield_fallbacks",
               "mean_speed_mps", "turn_reversal_rate"):
         print(f"{k:>24}: {r[k]:.4g}")
-    print(json.dumps(r))
+    print(json_line(r))
     return 0

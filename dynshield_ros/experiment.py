@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import os
 import shutil
 import sys
@@ -22,7 +21,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
 
-from .cli import parse_sets, positive_int
+from .cli import json_line, parse_sets, positive_int
 from .core.config import ENVIRONMENTS
 from .core.pipeline import METHODS
 
@@ -214,6 +213,6 @@ def main(argv: list[str] | None = None) -> int:
         abl = {k: v for k, v in data.items() if k[1] in ("ours", "ours_goal")}
         figs.append(plot_main(abl, os.path.join(args.results, "ablation.png"), methods=("ours", "ours_goal")))
     write_summary(os.path.join(args.results, "summary.md"), args.export or args.runs)
-    print(json.dumps({"runs": len(results), "trained": sum(r["status"] == "trained" for r in results),
+    print(json_line({"runs": len(results), "trained": sum(r["status"] == "trained" for r in results),
                       "figures": figs, "summary": os.path.join(args.results, "summary.md")}))
     return 0

@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import os
 from glob import glob
 
 import numpy as np
+
+from .cli import json_line
 
 COLORS = {"ours": "tab:purple", "sac": "tab:blue", "sac_lag": "tab:green", "sac_pid": "tab:orange",
           "mpc_tuned": "tab:red", "ours_goal": "tab:brown"}
@@ -119,5 +120,5 @@ def main(argv: list[str] | None = None) -> int:
     if args.ablation:
         abl = {k: v for k, v in data.items() if k[1] in ("ours", "ours_goal") and k[0] == "env1"}
         written.append(plot_main(abl, args.ablation, methods=("ours", "ours_goal")))
-    print(json.dumps({"figures": written, "runs": {f"{e}/{m}": len(v) for (e, m), v in sorted(data.items())}}))
+    print(json_line({"figures": written, "runs": {f"{e}/{m}": len(v) for (e, m), v in sorted(data.items())}}))
     return 0

@@ -8,13 +8,13 @@ the lidar scan adapts to the trained geometry, odometry is finite, something sub
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import time
 
 import yaml
 
+from .cli import json_line
 from .core import config as core_config
 from .core import spaces
 
@@ -146,5 +146,5 @@ def main(argv: list[str] | None = None) -> int:
     for name, ok, text in results:
         print(f"[{'PASS' if ok else 'FAIL'}] {name}: {text}")
     failed = [n for n, ok, _ in results if not ok]
-    print(json.dumps({"preflight": "pass" if not failed else "fail", "failed": failed}))
+    print(json_line({"preflight": "pass" if not failed else "fail", "failed": failed}))
     return 0 if not failed else 1

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from . import ros_io
-from .cli import finite_float
+from .cli import finite_float, json_line
 from .recording import (
     CLOCK_TOPIC,
     RawMessage,
@@ -340,7 +340,7 @@ def play_file(args: argparse.Namespace) -> int:
             stop.set()
             stats = PlayStats(stopped=True)
         player.wait_for_acks()
-        print(json.dumps({"published": stats.published, "per_topic": stats.per_topic, "loops": stats.loops,
+        print(json_line({"published": stats.published, "per_topic": stats.per_topic, "loops": stats.loops,
                           "wall_s": round(stats.wall_s, 3), "stopped": stats.stopped}, sort_keys=True))
         return 0
     finally:
@@ -353,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.info:
             info = read_info(args.file)
-            print(json.dumps(info_dict(info), sort_keys=True, default=str) if args.json else format_info(info))
+            print(json_line(info_dict(info), sort_keys=True, default=str) if args.json else format_info(info))
             return 0
         if args.reshield:
             cfg = recorded_config(read_info(args.file), args.config)
@@ -363,7 +363,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"|dv|: mean {res['mean_abs_dv']:.4f} max {res['max_abs_dv']:.4f} m/s   "
                   f"|dw|: mean {res['mean_abs_dw']:.4f} max {res['max_abs_dw']:.4f} rad/s   "
                   f"differ > {DIFF_TOL:g}: {100 * res['frac_differ']:.1f} %")
-            print(json.dumps(res, sort_keys=True))
+            print(json_line(res, sort_keys=True))
             return 0
         return play_file(args)
     except (RecordingError, ValueError, OSError) as exc:

@@ -14,6 +14,7 @@ from glob import glob
 
 import numpy as np
 
+from .cli import json_line
 from .core.config import ENVIRONMENTS
 from .core.pipeline import METHODS
 from .experiment import common_steps, final_rows, summary_markdown
@@ -203,5 +204,5 @@ def main(argv: list[str] | None = None) -> int:
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w", encoding="utf-8") as f:
         f.write(text)
-    print(json.dumps({"report": args.out, "claims": len(claims(final_rows(args.runs)))}))
+    print(json_line({"report": args.out, "claims": len(claims(final_rows(args.runs)))}))
     return 0

@@ -7,10 +7,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
-from .cli import parse_sets, positive_int
+from .cli import json_line, parse_sets, positive_int
 from .core.config import ENVIRONMENTS
 from .core.pipeline import METHODS
 
@@ -92,5 +91,5 @@ def main(argv: list[str] | None = None) -> int:
         if sink is not None:
             sink.close()
         trainer.close()
-    print(json.dumps({"method": args.method, "env": args.env, "seed": args.seed, **row}))
+    print(json_line({"method": args.method, "env": args.env, "seed": args.seed, **row}))
     return 0

@@ -128,3 +128,11 @@ def test_train_setting_errors_name_the_value_and_leave_no_run(extra, message, tm
     assert train_cli.main(["--method", "sac", "--env", "env1", "--out", str(out), "--no-progress", *extra]) == 2
     assert message in capsys.readouterr().err
     assert not (out / "metrics.csv").exists()
+
+
+def test_the_last_json_line_is_strict_json():
+    from dynshield_ros.cli import json_line
+
+    line = json_line({"lambda": float("nan"), "p99": [float("inf"), 1.5], "n": 3})
+    assert line == '{"lambda": null, "p99": [null, 1.5], "n": 3}'
+    assert json.loads(line, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))

@@ -8,12 +8,13 @@ over the ticks (target p99 ≤ 15 ms; the 5 Hz budget is 200 ms).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import tempfile
 import time
 
 import numpy as np
+
+from ..cli import json_line
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -118,5 +119,5 @@ def main(argv: list[str] | None = None) -> int:
            "p99_ms": round(float(np.percentile(lat_a, 99)), 3), "max_ms": round(float(lat_a.max()), 3),
            "node_diagnostics": {name: {k: v for k, v in d.items() if "ms" in k} for name, d in diags.items()}}
     print(f"scan → cmd_vel over {len(lat)} ticks: median {out['median_ms']} ms, p99 {out['p99_ms']} ms, lost {lost}")
-    print(json.dumps(out))
+    print(json_line(out))
     return 0

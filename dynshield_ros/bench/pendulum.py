@@ -8,13 +8,13 @@ uniform random actions. Needs `gymnasium` (a bench/test extra). Last printed lin
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import time
 
 import numpy as np
 import torch
 
+from dynshield_ros.cli import json_line
 from dynshield_ros.core.replay import ReplayBuffer
 from dynshield_ros.core.sac import Agent, SACConfig
 
@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         runs = [train_seed(*w) for w in work]
     finals = [r["last10_mean_return"] for r in runs]
-    print(json.dumps({"bench": "pendulum", "env": "Pendulum-v1", "steps": args.steps, "lr": args.lr,
+    print(json_line({"bench": "pendulum", "env": "Pendulum-v1", "steps": args.steps, "lr": args.lr,
                       "random_steps": args.random_steps, "last10_mean_return_per_seed": finals,
                       "mean": round(float(np.mean(finals)), 1), "seconds": round(time.perf_counter() - t0, 1),
                       "runs": runs}))

@@ -11,7 +11,6 @@ replay buffer. Last printed line: one JSON object.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
@@ -22,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dynshield_ros.cli import json_line
 from dynshield_ros.core.replay import ReplayBuffer
 from dynshield_ros.core.sac import Agent, SACConfig
 
@@ -247,5 +247,5 @@ def main(argv: list[str] | None = None) -> int:
     out = {"bench": "sac", "batch_size": cfg.batch_size, "hidden": list(cfg.hidden), "compile": cfg.compile,
            "torch": torch.__version__, "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine(),
            "load_avg_1min": round(os.getloadavg()[0], 2), "results": results}
-    print(json.dumps(out))
+    print(json_line(out))
     return 0

@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 
+from ..cli import json_line
 from ..core.config import default_config, from_dict
 from ..core.spaces import action_to_velocity, supervisor_action_to_weights
 
@@ -216,5 +217,5 @@ def main(argv: list[str] | None = None) -> int:
 
         out["in_node_latency"] = measure_node_latency(n=args.node_ticks, mode="dynamic", seed=args.seed)
         print(f"in-node latency: {json.dumps(out['in_node_latency'])}", flush=True)
-    print(json.dumps(out))
+    print(json_line(out))
     return 0

@@ -2,11 +2,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import numpy as np
 
+from ..cli import json_line
 from ..core.config import ENVIRONMENTS, default_config
 from ..core.world import World
 
@@ -36,5 +36,5 @@ def main(argv: list[str] | None = None) -> int:
                     "steps_per_s_median": round(1.0 / med, 1), "steps_per_s_mean": round(len(times) / sum(times), 1),
                     "episodes": resets}
         print(f"{env}: median {med * 1e3:.3f} ms/step ({1 / med:.0f} steps/s), {resets} resets")
-    print(json.dumps(out))
+    print(json_line(out))
     return 0

@@ -7,10 +7,10 @@ acting (policies + observation building) and the rest of the loop.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from collections import defaultdict
 
+from ..cli import json_line
 from ..core.pipeline import METHODS
 
 
@@ -66,5 +66,5 @@ def main(argv: list[str] | None = None) -> int:
         r = bench_method(m, args.env, args.warmup, args.steps, args.threads)
         out[m] = r
         print(f"{m:10s} {r['steps_per_s']:8.1f} env steps/s  {r['breakdown_ms']}", flush=True)
-    print(json.dumps(out))
+    print(json_line(out))
     return 0
