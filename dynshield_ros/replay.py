@@ -318,6 +318,11 @@ def _stderr(text: str) -> None:
     print(f"warning: {text}; using the messages before it", file=sys.stderr)
 
 
+def longest_gap(messages: Sequence[RawMessage]) -> tuple[int, int]:
+    """(longest time between consecutive messages, the time it starts at) in ns; (0, 0) for < 2."""
+    return max(((b.t_ns - a.t_ns, a.t_ns) for a, b in zip(messages, messages[1:])), default=(0, 0))
+
+
 def play_file(args: argparse.Namespace) -> int:
     import rclpy  # noqa: PLC0415
 
@@ -330,6 +335,10 @@ def play_file(args: argparse.Namespace) -> int:
                                  on_problem=_stderr)
         if player.skipped:
             print(f"warning: not played (not CDR-encoded ROS messages): {', '.join(player.skipped)}", file=sys.stderr)
+        gap_ns, at_ns = longest_gap(player.messages)
+        if gap_ns / args.rate > 60e9:  # a recording's clock that jumped: say so rather than sit silent
+            print(f"warning: no message for {gap_ns * 1e-9:.6g} s after t={at_ns * 1e-9:.6g} s; play waits "
+                  f"{gap_ns * 1e-9 / args.rate:.6g} s there (Ctrl-C stops)", file=sys.stderr)
         print(f"playing {len(player.messages)} messages on {len(player.publishers)} topics "
               f"at rate {args.rate:g}{' (loop)' if args.loop else ''}; Ctrl-C stops", flush=True)
         time.sleep(max(0.0, args.delay))

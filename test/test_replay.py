@@ -266,6 +266,14 @@ def test_cli_skips_channels_that_are_not_ros_messages(tmp_path, ros_context, cap
     assert "are not CDR-encoded ROS messages" in capsys.readouterr().err
 
 
+def test_longest_gap_finds_a_clock_jump():
+    from dynshield_ros.recording import RawMessage
+
+    msgs = [RawMessage("/cmd_vel", "geometry_msgs/msg/Twist", b"", t) for t in (0, DT_NS, 2**62, 2**62 + DT_NS)]
+    assert replay.longest_gap(msgs) == (2**62 - DT_NS, DT_NS)
+    assert replay.longest_gap(msgs[:1]) == (0, 0)
+
+
 @pytest.mark.parametrize("flag", ["--rate", "--start-offset", "--delay"])
 def test_cli_infinite_times_are_usage_errors(flag, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
