@@ -626,9 +626,9 @@ class _Scan:
                         yield msg
             raise _Damaged(f"the file ends at byte {len(self.data)} without a footer")
         except _Damaged as exc:
-            self.problem = f"{self.path}: {exc}"
+            self.problem = self.problem or f"{self.path}: {exc}"  # the first problem found is reported
         except (struct.error, ValueError) as exc:
-            self.problem = f"{self.path}: corrupt record ({exc})"
+            self.problem = self.problem or f"{self.path}: corrupt record ({exc})"
 
     def _footer(self, offset: int, length: int) -> None:
         """A Footer ends the file: it must be followed by the closing magic and nothing else, and

@@ -126,7 +126,7 @@ def make_goal_msg(goal: np.ndarray, stamp: Time, frame_id: str = "odom") -> Pose
 def goal_to_xy(msg: PoseStamped, frame: str | None = None) -> np.ndarray:
     """The goal's (x, y). With `frame` (the /odom frame), a goal stamped in another frame is a
     ValueError: no transform is applied, so it would be driven to in the wrong place."""
-    if frame and msg.header.frame_id and msg.header.frame_id != frame:
+    if frame and msg.header.frame_id and msg.header.frame_id.lstrip("/") != frame.lstrip("/"):  # "/odom" is odom
         raise ValueError(f"goal frame_id {msg.header.frame_id!r}: expected {frame!r} (the /odom frame; "
                          f"goals are not transformed)")
     g = np.array([msg.pose.position.x, msg.pose.position.y])

@@ -60,13 +60,18 @@ def main(argv: list[str] | None = None) -> int:
         if sink is not None:
             sink.set_run_metadata(trainer.run_info())
         trainer.start(resume=args.resume)
-    except (ValueError, OSError) as exc:  # FileExistsError (an occupied run folder) is an OSError
-        print(f"error: {exc}", file=sys.stderr)
+    except BaseException as exc:  # nothing trained yet: close what was opened, then report
         if trainer is not None:
             trainer.close()
         if sink is not None:
             sink.close()
-        return 2
+        if isinstance(exc, KeyboardInterrupt):
+            print("\ninterrupted before training started", file=sys.stderr)
+            return 130
+        if isinstance(exc, (ValueError, OSError)):  # FileExistsError (an occupied run folder) is an OSError
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        raise
     bar = None
     if not args.no_progress:
         from tqdm import tqdm  # noqa: PLC0415

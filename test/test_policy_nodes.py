@@ -156,6 +156,13 @@ def test_goal_in_another_frame_is_bad_input_not_driven_to(graph, policies):
     pubs["/scan"].publish(scan)
     assert spin_until(ex, lambda: node.stats["bad_input"] == 1, timeout_s=2.0)
     assert out.msgs == [] and "goal frame_id 'map': expected 'odom'" in node.last_problem
+    goal.header.frame_id = "/odom"  # the same frame as odom, with a leading slash
+    scan.header.stamp = odom.header.stamp = ros_io.ns_to_stamp(400_000_000)  # the next tick
+    pubs["/goal_pose"].publish(goal)
+    spin_until(ex, lambda: False, timeout_s=0.3)  # the new goal is taken before the tick's scan
+    pubs["/odom"].publish(odom)
+    pubs["/scan"].publish(scan)
+    assert spin_until(ex, lambda: len(out.msgs) == 1, timeout_s=2.0), (node.stats, node.last_problem)
 
 
 def test_stamps_round_trip_and_clamp_to_the_int32_seconds_of_a_time_message():

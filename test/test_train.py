@@ -107,3 +107,23 @@ def test_unknown_names_are_clear_errors():
         make_trainer("oops", "env1")
     with pytest.raises(ValueError, match="env3"):
         make_trainer("sac", "env7")
+
+
+def test_atomic_writes_get_plain_file_permissions_and_leave_no_temp_file(tmp_path):
+    from dynshield_ros.core.sac import atomic_write
+    from dynshield_ros.core.train import atomic_torch_save, atomic_write_text
+
+    umask = os.umask(0o022)
+    os.umask(umask)
+    atomic_write_text(str(tmp_path / "config.json"), "{}")
+    atomic_torch_save({"step": 1}, str(tmp_path / "checkpoint.pt"))
+    for name in ("config.json", "checkpoint.pt"):  # readable by whoever reads the run, not 0600
+        assert (tmp_path / name).stat().st_mode & 0o777 == 0o666 & ~umask
+    def torn(f):
+        f.write(b"half a checkpoint")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write(str(tmp_path / "checkpoint.pt"), torn)  # fails mid-write
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt", "config.json"]
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=True) == {"step": 1}

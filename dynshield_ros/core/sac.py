@@ -22,7 +22,9 @@ import dataclasses
 import math
 import os
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -539,15 +541,30 @@ def save_policy_file(path: str, actor: Actor, obs_dim: int, act_dim: int, cfg: S
         "actor": {k: v.detach().clone() for k, v in actor.state_dict().items()},
         "metadata": dict(metadata),
     }
+    # a value weights_only cannot read fails here, not at load
+    atomic_write(path, lambda f: torch.save(payload, f), verify=lambda tmp: torch.load(tmp, weights_only=True))
+
+
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
+
+def atomic_write(path: str, write: Callable[[Any], None], verify: Callable[[str], Any] | None = None,
+                 binary: bool = True) -> None:
+    """`write(file)` into a temporary file beside `path`, fsync, optionally `verify(tmp_path)`,
+    then rename over `path`: a kill at any moment leaves the old file or the new one, never a
+    torn one. The file gets the permissions a plain open() would give it (not mkstemp's 0600)."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".policy-", suffix=".tmp", dir=folder)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".tmp", dir=folder)
     try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
+        os.fchmod(fd, 0o666 & ~_UMASK)
+        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as f:
+            write(f)
             f.flush()
             os.fsync(f.fileno())
-        torch.load(tmp, weights_only=True)  # a value weights_only cannot read fails here, not at load
+        if verify is not None:
+            verify(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -16,7 +16,6 @@ import json
 import os
 import platform
 import subprocess
-import tempfile
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -31,7 +30,7 @@ from .config import Config
 from .pipeline import (METHOD_SPEC, check_method, control_tick, make_shield, observe, supervisor_reward,
                        task_reward, task_step)
 from .replay import ReplayBuffer
-from .sac import Agent, SACConfig
+from .sac import Agent, SACConfig, atomic_write
 from .world import World
 
 
@@ -133,32 +132,11 @@ class EpisodeSink(Protocol):
 
 def atomic_write_text(path: str, text: str) -> None:
     """Write `text` to `path` via a temporary file and a rename: a kill leaves the old or the new file."""
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    atomic_write(path, lambda f: f.write(text), binary=False)
 
 
 def atomic_torch_save(obj: Any, path: str) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".ckpt-", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, lambda f: torch.save(obj, f))
 
 
 METRIC_FIELDS = ["step", "episodes", "goals", "collisions", "stuck", "goals_to_collisions",
