@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -545,21 +544,15 @@ def save_policy_file(path: str, actor: Actor, obs_dim: int, act_dim: int, cfg: S
     atomic_write(path, lambda f: torch.save(payload, f), verify=lambda tmp: torch.load(tmp, weights_only=True))
 
 
-_UMASK = os.umask(0o022)
-os.umask(_UMASK)
-
-
-def atomic_write(path: str, write: Callable[[Any], None], verify: Callable[[str], Any] | None = None,
-                 binary: bool = True) -> None:
-    """`write(file)` into a temporary file beside `path`, fsync, optionally `verify(tmp_path)`,
-    then rename over `path`: a kill at any moment leaves the old file or the new one, never a
-    torn one. The file gets the permissions a plain open() would give it (not mkstemp's 0600)."""
+def atomic_write(path: str, write: Callable[[Any], None], verify: Callable[[str], Any] | None = None) -> None:
+    """`write(binary_file)` into a temporary file beside `path`, fsync, optionally
+    `verify(tmp_path)`, then rename over `path`: a kill at any moment leaves the old file or the
+    new one, never a torn one. The file is opened like any other, so it gets the usual permissions."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".tmp", dir=folder)
+    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp")
     try:
-        os.fchmod(fd, 0o666 & ~_UMASK)
-        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as f:
+        with open(tmp, "wb") as f:
             write(f)
             f.flush()
             os.fsync(f.fileno())

@@ -132,7 +132,7 @@ class EpisodeSink(Protocol):
 
 def atomic_write_text(path: str, text: str) -> None:
     """Write `text` to `path` via a temporary file and a rename: a kill leaves the old or the new file."""
-    atomic_write(path, lambda f: f.write(text), binary=False)
+    atomic_write(path, lambda f: f.write(text.encode("utf-8")))
 
 
 def atomic_torch_save(obj: Any, path: str) -> None:
