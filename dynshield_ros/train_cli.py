@@ -49,52 +49,46 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(e))
     from .core.train import make_trainer  # noqa: PLC0415 (torch import only when training)
 
-    sink = trainer = None
-    try:  # bad settings, config files or run folders are usage errors, before any training
-        if args.record:
-            from .train_record import TrainingRecorder  # noqa: PLC0415
+    sink = trainer = bar = None
+    started = False
+    try:
+        try:  # bad settings, config files or run folders are usage errors, before any training
+            if args.record:
+                from .train_record import TrainingRecorder  # noqa: PLC0415
 
-            sink = TrainingRecorder(f"{args.out}/recordings", every_k=args.record_every)
-        trainer = make_trainer(args.method, args.env, args.seed, args.steps, args.out, args.config, sink,
-                               **overrides)
-        if sink is not None:
-            sink.set_run_metadata(trainer.run_info())
-        trainer.start(resume=args.resume)
-    except BaseException as exc:  # nothing trained yet: close what was opened, then report
-        if trainer is not None:
-            trainer.close()
-        if sink is not None:
-            sink.close()
-        if isinstance(exc, KeyboardInterrupt):
-            print("\ninterrupted before training started", file=sys.stderr)
-            return 130
-        if isinstance(exc, (ValueError, OSError)):  # FileExistsError (an occupied run folder) is an OSError
+                sink = TrainingRecorder(f"{args.out}/recordings", every_k=args.record_every)
+            trainer = make_trainer(args.method, args.env, args.seed, args.steps, args.out, args.config, sink,
+                                   **overrides)
+            if sink is not None:
+                sink.set_run_metadata(trainer.run_info())
+            trainer.start(resume=args.resume)
+        except (ValueError, OSError) as exc:  # FileExistsError (an occupied run folder) is an OSError
             print(f"error: {exc}", file=sys.stderr)
             return 2
-        raise
-    bar = None
-    if not args.no_progress:
-        from tqdm import tqdm  # noqa: PLC0415
+        started = True
+        if not args.no_progress:
+            from tqdm import tqdm  # noqa: PLC0415
 
-        bar = tqdm(total=trainer.tcfg.total_steps, unit="step", dynamic_ncols=True, file=sys.stderr)
+            bar = tqdm(total=trainer.tcfg.total_steps, unit="step", dynamic_ncols=True, file=sys.stderr)
 
-    def progress(row: dict) -> None:
-        if bar is not None:
-            bar.n = row["step"]
-            bar.set_postfix(goals=row["goals"], collisions=row["collisions"],
-                            ratio=f"{row['goals_to_collisions']:.2f}", refresh=False)
-            bar.refresh()
+        def progress(row: dict) -> None:
+            if bar is not None:
+                bar.n = row["step"]
+                bar.set_postfix(goals=row["goals"], collisions=row["collisions"],
+                                ratio=f"{row['goals_to_collisions']:.2f}", refresh=False)
+                bar.refresh()
 
-    try:
         row = trainer.train_to(progress=progress)
     except KeyboardInterrupt:
-        print("\ninterrupted: resume with --resume (continues from the last checkpoint)", file=sys.stderr)
+        print("\ninterrupted: resume with --resume (continues from the last checkpoint)" if started
+              else "\ninterrupted before training started", file=sys.stderr)
         return 130
-    finally:
+    finally:  # one place closes whatever was opened
         if bar is not None:
             bar.close()
         if sink is not None:
             sink.close()
-        trainer.close()
+        if trainer is not None:
+            trainer.close()
     print(json_line({"method": args.method, "env": args.env, "seed": args.seed, **row}))
     return 0
