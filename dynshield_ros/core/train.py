@@ -434,8 +434,6 @@ class Trainer:
             self._truncate_metrics(self.step)
         elif os.path.exists(self._path("metrics.csv")):
             raise FileExistsError(f"{self.out_dir} already holds a run; pass resume=True (--resume) or use a new folder")
-        else:
-            self.sessions = []
         self.sessions.append({"code_version": self.code_version, "from_step": self.step})
         atomic_write_text(self._path("config.json"), json.dumps(self.run_info(), indent=2, default=str))
 
