@@ -1,7 +1,6 @@
 """The demo's observer: records every topic of the loop, counts events, stops the run, draws it."""
 from __future__ import annotations
 
-import json
 import math
 import os
 import signal
@@ -144,11 +143,8 @@ class Monitor(Node):
         self.cmd.append((self.clock_ns * 1e-9, m.linear.x, m.angular.z))
 
     def _on_event(self, m: String) -> None:
-        try:
-            ev = json.loads(m.data)
-        except (ValueError, RecursionError):
-            ev = None
-        if not isinstance(ev, dict):  # not an episode event: ignored, the demo goes on
+        ev = ros_io.parse_event(m)
+        if ev is None:  # not an episode event: ignored, the demo goes on
             return
         self._write("/episode/events", m, _event_ns(ev))
         self.events.append({k: v for k, v in ev.items() if k != "obstacles"})

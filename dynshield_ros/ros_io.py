@@ -164,6 +164,16 @@ def event_msg(kind: str, **fields: Any) -> String:
     return String(data=json.dumps({"event": kind, **fields}, sort_keys=True))
 
 
+def parse_event(msg: String) -> dict | None:
+    """The JSON object of an /episode/events message, or None for anything else (not JSON, not an
+    object, or JSON nested too deep to decode): a subscriber ignores those and goes on."""
+    try:
+        ev = json.loads(msg.data)
+    except (ValueError, RecursionError):
+        return None
+    return ev if isinstance(ev, dict) else None
+
+
 # ----- diagnostics -------------------------------------------------------------------------------
 def diagnostic(name: str, level: int, message: str, values: dict[str, Any] | None = None,
                hardware_id: str = "dynshield") -> DiagnosticStatus:

@@ -19,7 +19,6 @@ dynshield_ros.core.safety; this node converts messages and publishes.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import sys
 import time
@@ -121,12 +120,14 @@ class ShieldNode(Node):
         self._publish(self.layer.put_weights(time.monotonic(), np.asarray(msg.data, dtype=np.float64)), t0)
 
     def _on_event(self, msg: String) -> None:
+        ev = ros_io.parse_event(msg)
+        if ev is None:
+            return
+        kind, sim_time = str(ev.get("event", "")), ev.get("sim_time_s")
         try:
-            ev = json.loads(msg.data)
-            kind, sim_time = str(ev.get("event", "")), ev.get("sim_time_s")
             sim_time = float(sim_time) if sim_time is not None else None
-        except (ValueError, TypeError, AttributeError, OverflowError, RecursionError):
-            return  # not an episode event (e.g. a huge number or deeply nested JSON): ignored
+        except (ValueError, TypeError, OverflowError):  # not a time (e.g. a number too large for a float)
+            return
         self.layer.event(time.monotonic(), kind, sim_time)
 
     def _on_watchdog(self) -> None:
