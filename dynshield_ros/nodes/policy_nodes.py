@@ -130,6 +130,11 @@ class PolicyNode(Node):
         self.publish(out)
         self.stats["published"] += 1
 
+    @staticmethod
+    def goal_xy(values: dict) -> np.ndarray:
+        """The goal's (x, y), which must be stamped in the frame of the odometry it is used with."""
+        return ros_io.goal_to_xy(values["goal"], values["odom"].header.frame_id)
+
     def prev_action(self, values: dict) -> np.ndarray:
         if self.prev_source == "odom":
             t = values["odom"].twist.twist
@@ -172,7 +177,7 @@ class TaskPolicyNode(PolicyNode):
     def compute(self, values: dict) -> np.ndarray:
         scan01, _sectors = ros_io.scan_msg_to_arrays(values["scan"], self.cfg, self.yaw_offset)
         pose = ros_io.odom_to_pose(values["odom"])
-        goal = ros_io.goal_to_xy(values["goal"], values["odom"].header.frame_id)
+        goal = self.goal_xy(values)
         _obs, _a, a_vel = task_step(self.policy, scan01, self.prev_action(values), pose, goal, self.cfg,
                                     deterministic=self.deterministic)
         return a_vel
@@ -214,7 +219,7 @@ class SupervisorNode(PolicyNode):
             raise ValueError(f"/task/cmd_vel {a_rl.tolist()}: expected finite values")
         goal_feat = None
         if self.with_goal:
-            goal_feat = spaces.goal_features(ros_io.odom_to_pose(values["odom"]), ros_io.goal_to_xy(values["goal"], values["odom"].header.frame_id), self.cfg)
+            goal_feat = spaces.goal_features(ros_io.odom_to_pose(values["odom"]), self.goal_xy(values), self.cfg)
         _obs, _a, weights = supervisor_step(self.policy, scan01, a_rl, self.prev_action(values), sectors, self.cfg,
                                             goal_feat, deterministic=self.deterministic)
         return weights
