@@ -27,7 +27,7 @@ def trained_config(policy_dir: str):
         return cfg
     with open(path, encoding="utf-8") as f:
         trained = json.load(f).get("config", {})
-    return core_config.from_dict({k: trained[k] for k in core_config.SECTIONS if k in trained}, cfg)
+    return core_config.from_dict(core_config.typed_sections(trained), cfg)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -221,9 +221,8 @@ def recorded_config(info: RecordingInfo, config_files: Sequence[str] = ()):
     cfg = None
     recorded = info.run.get("config")
     if isinstance(recorded, dict):
-        sections = {k: v for k, v in recorded.items() if k in ros_io.SECTIONS}
         try:
-            cfg = core_config.from_dict(sections, core_config.Config())
+            cfg = core_config.from_dict(core_config.typed_sections(recorded), core_config.Config())
         except ValueError as exc:
             print(f"warning: the recorded config does not load ({exc}); using the defaults", file=sys.stderr)
     if cfg is None:

@@ -211,9 +211,6 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
-SECTIONS = {"robot": core_config.RobotConfig, "lidar": core_config.LidarConfig,
-            "world": core_config.WorldConfig, "shield": core_config.ShieldConfig}
-
 # Ranges for the ROS parameter descriptors (cross-field checks live in core.config.validate).
 _RANGES = {
     "robot.radius_m": (0.01, 2.0), "robot.v_min_mps": (-2.0, 2.0), "robot.v_max_mps": (0.0, 5.0),
@@ -255,9 +252,9 @@ def declare_config(node, sections: Iterable[str] = core_config.SECTIONS) -> Conf
     cfg = core_config.load_config(*files_param)
     overrides: dict[str, dict[str, Any]] = {}
     for section in sections:
-        cls = SECTIONS[section]
-        docs = field_docs(cls)
         values = getattr(cfg, section)
+        cls = type(values)
+        docs = field_docs(cls)
         for f in dataclasses.fields(cls):
             name = f"{section}.{f.name}"
             default = getattr(values, f.name)

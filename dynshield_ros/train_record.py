@@ -57,11 +57,10 @@ class TrainingRecorder:
         self.written: list[str] = []
 
     def set_run_metadata(self, info: dict) -> None:
-        from .core.config import SECTIONS, from_dict  # noqa: PLC0415
+        from .core.config import from_dict, typed_sections  # noqa: PLC0415
 
         self.run_metadata = info
-        cfg = info["config"]
-        self.cfg = from_dict({k: cfg[k] for k in SECTIONS})
+        self.cfg = from_dict(typed_sections(info["config"]))
 
     def begin_episode(self, episode: int, step: int) -> None:
         self._ticks = []

@@ -129,6 +129,12 @@ SECTIONS = ("robot", "lidar", "world", "shield")
 """The typed config sections; every other top-level key goes to Config.extra."""
 
 
+def typed_sections(data: Mapping[str, Any]) -> dict:
+    """The robot/lidar/world/shield sections of a stored config (e.g. a run's config.json),
+    without the sections other modules own (`train`, ...), ready for `from_dict`."""
+    return {k: data[k] for k in SECTIONS if k in data}
+
+
 def _coerce(section: str, key: str, default: Any, value: Any) -> Any:
     where = f"{section}.{key}"
     if isinstance(default, bool):
