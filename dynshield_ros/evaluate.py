@@ -1,7 +1,9 @@
 """`dynshield evaluate --policy policies/env1/ours --episodes 100 [--shield own|none|dynamic|tuned]`
 
 Deterministic evaluation on new episode seeds of any method's policy folder (task.pt, and
-supervisor.pt for ours/ours_goal), with the method's own shield by default or another one.
+supervisor.pt for ours/ours_goal), with the method's own shield by default or another one; with
+the dynamic shield, `--supervisor default` replaces the supervisor by the fixed default weights
+(shield.default_weights), to see what the learned weights change.
 The robot, lidar, world and shield settings are the ones the policy was trained with (its
 config.json), then --env and --set SECTION.KEY=VALUE (e.g. --set shield.n_starts=2).
 Prints a table and, last, one JSON object.
@@ -37,6 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=positive_int, default=100)
     p.add_argument("--env", default=None, help="environment (default: the one the policy was trained on)")
     p.add_argument("--shield", default="own", choices=["own", "none", "dynamic", "tuned"])
+    p.add_argument("--supervisor", default="policy", choices=["policy", "default"],
+                   help="dynamic shield: the weights of supervisor.pt (policy) or the fixed shield.default_weights")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
@@ -60,9 +64,11 @@ def main(argv: list[str] | None = None) -> int:
         # what the policies observe or how their actions scale is an error, not a silent change
         check_policy_layout(task.metadata, spaces.layout(cfg, "task"), task_path)
         mode = method_shield(method) if args.shield == "own" else ("passthrough" if args.shield == "none" else args.shield)
+        if args.supervisor == "default" and mode != "dynamic":
+            raise ValueError(f"--supervisor default: only with the dynamic shield, not {mode!r}")
         sup_goal = method == "ours_goal"
         sup = None
-        if mode == "dynamic" and os.path.exists(sup_path):
+        if mode == "dynamic" and args.supervisor == "policy" and os.path.exists(sup_path):
             sup = load_policy(sup_path, spaces.layout(cfg, "supervisor", with_goal=sup_goal))
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -75,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
              ("default weights" if mode == "dynamic" else "none"), trained_steps=task.metadata.get("steps"),
              seed=args.seed, code_version=code_version(), config=cfg.to_dict())
     for k in ("goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "shield_fallbacks",
-              "mean_speed_mps", "turn_reversal_rate"):
+              "mean_speed_mps", "turn_reversal_rate", "task_turn_reversal_rate", "r0_jump_rate"):
         print(f"{k:>24}: {r[k]:.4g}")
     print(json_line(r))
     return 0

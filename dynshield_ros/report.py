@@ -28,6 +28,11 @@ def _stat(rows: list[dict], key: str) -> float:
     return float(np.mean([float(r[key]) for r in rows]))
 
 
+def _per_1000(rate) -> str:
+    """A per-step rate of an evaluation as per 1,000 steps; blank where the evaluation has none."""
+    return f"{1000 * rate:.1f}" if rate is not None and np.isfinite(rate) else ""
+
+
 def claims(data: dict) -> list[tuple[str, str, bool | None, str]]:
     """(env, claim, holds?, the numbers) for the paper's claims that the data can test."""
     out = []
@@ -154,22 +159,26 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
     if evals:
         parts += ["## Evaluation of the shipped policies", "",
                   "`dynshield evaluate` on new episode seeds; actions: the policies' mean (deterministic) or "
-                  "sampled; settings: `--set` overrides of the trained config; ± is the standard error of the mean over episodes; turn reversals: steps per 1,000 "
-                  "whose commanded ω reverses a strong turn of the step before.", "",
+                  "sampled; shield: 'dynamic (default weights)' is the dynamic shield with the fixed shield.default_weights "
+                  "in place of the supervisor; settings: `--set` overrides of the trained config; ± is the standard error of the "
+                  "mean over episodes; turn reversals: steps per 1,000 whose applied ω reverses a strong turn of the step "
+                  "before, and the same of the task agent's own ω (a_RL); R0 jumps: steps per 1,000 at which the "
+                  "supervisor's r_v or r_ω changes by more than a factor of 10.", "",
                   "| policy | trained steps | shield | settings | actions | episodes | goals/ep | collisions/ep | success | stuck "
-                  "| fallbacks | mean speed | turn reversals |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| fallbacks | mean speed | turn reversals | task turn reversals | R0 jumps |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for path in evals:
             with open(path, encoding="utf-8") as f:
                 e = json.loads(f.read().strip().splitlines()[-1])
             sem = e.get("goals_per_episode_sem")
             goals = f"{e['goals_per_episode']:.2f}" + (f" ± {sem:.2f}" if sem is not None and np.isfinite(sem) else "")
-            rev = e.get("turn_reversal_rate")
-            parts.append(f"| {e['policy']} | {e.get('trained_steps', '')} | {e['shield']} | "
+            shield = e["shield"] + (" (default weights)" if e.get("supervisor") == "default weights" else "")
+            parts.append(f"| {e['policy']} | {e.get('trained_steps', '')} | {shield} | "
                          f"{' '.join(e.get('overrides') or []) or 'as trained'} | {e.get('actions', 'mean')} | "
                          f"{e['episodes']} | {goals} | {e['collisions_per_episode']:.2f} | {e['success_rate']:.2f} | "
                          f"{e['stuck_rate']:.2f} | {e['shield_fallbacks']} | {e['mean_speed_mps']:.2f} | "
-                         + (f"{1000 * rev:.1f}" if rev is not None else "") + " |")
+                         + " | ".join(_per_1000(e.get(k)) for k in ("turn_reversal_rate", "task_turn_reversal_rate",
+                                                                    "r0_jump_rate")) + " |")
         parts.append("")
     var = variants(runs, os.path.join(results, "variants"))
     if var:

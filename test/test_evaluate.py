@@ -9,7 +9,7 @@ import pytest
 from dynshield_ros import evaluate as evaluate_cli
 from dynshield_ros.core import config as core_config
 from dynshield_ros.core import spaces
-from dynshield_ros.core.evaluate import evaluate, turn_reversals
+from dynshield_ros.core.evaluate import evaluate, r0_jumps, turn_reversals
 from dynshield_ros.core.sac import load_policy
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -23,6 +23,13 @@ def test_turn_reversals_counts_strong_opposite_turns_within_an_episode():
     assert turn_reversals(w, 1.0, ends) == 3      # -1→0.9 crosses an episode end
     assert turn_reversals(w, 2.5) == 0            # none is half of ω_max
     assert turn_reversals(w[:1], 1.0) == 0
+
+
+def test_r0_jumps_counts_tenfold_changes_of_either_entry_within_an_episode():
+    r0 = np.array([[1.0, 1.0], [1.0, 9.0], [1.0, 0.5], [20.0, 0.5], [1.9, 0.5], [2.0, 0.5]])
+    assert r0_jumps(r0) == 3                      # r_ω 9→0.5 (18× down), r_v 1→20, r_v 20→1.9
+    assert r0_jumps(r0, np.array([False, False, True, False, False, False])) == 2  # the jump r_v 1→20 crosses an end
+    assert r0_jumps(r0[:2]) == 0 and r0_jumps(r0[:1]) == 0
 
 
 def _cfg(max_steps=60):
@@ -39,12 +46,13 @@ def test_evaluation_is_deterministic_and_reports_every_metric():
     assert a == b
     assert a["actions"] == "mean" and a["episodes"] == 2 and 2 <= a["steps"] <= 120
     for k in ("goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "fallback_rate",
-              "turn_reversal_rate"):
+              "turn_reversal_rate", "task_turn_reversal_rate", "r0_jump_rate"):
         assert 0.0 <= a[k] <= (1.0 if k != "goals_per_episode" else 60), k
     assert 0.0 <= a["mean_speed_mps"] <= cfg.robot.v_max_mps
     # no shield, and the dynamic shield with its default weights, for the same task policy
     none = evaluate(cfg, task, None, "passthrough", episodes=2)
     assert math.isnan(none["shield_solve_ms_median"]) and none["shield_fallbacks"] == 0
+    assert math.isnan(none["r0_jump_rate"])  # no supervisor weights to judge
     fixed = evaluate(cfg, task, None, "dynamic", episodes=1)
     assert fixed["shield_solve_ms_median"] > 0
     sampled = evaluate(cfg, task, sup, "dynamic", episodes=1, deterministic=False)
@@ -65,6 +73,13 @@ def test_cli_prints_one_json_object_last_and_refuses_a_folder_without_policy(tmp
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert r["method"] == "ours" and r["env"] == "env1" and r["shield"] == "passthrough"
     assert r["supervisor"] == "none" and r["trained_steps"] == 100000 and r["episodes"] == 1
+    assert r["r0_jump_rate"] is None  # NaN in strict JSON
+    # the dynamic shield with the fixed default weights in place of the supervisor
+    assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", "--supervisor", "default"]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert r["shield"] == "dynamic" and r["supervisor"] == "default weights" and r["r0_jump_rate"] == 0.0
+    assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", "--supervisor", "default", "--shield", "tuned"]) == 2
+    assert "--supervisor default: only with the dynamic shield, not 'tuned'" in capsys.readouterr().err
 
 
 def test_cli_uses_the_trained_config_then_set_overrides(tmp_path, capsys):

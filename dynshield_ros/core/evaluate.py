@@ -29,12 +29,26 @@ def turn_reversals(omega: np.ndarray, omega_max: float, ends: np.ndarray | None 
     return int(np.sum(flip))
 
 
+def r0_jumps(r0: np.ndarray, ends: np.ndarray | None = None, factor: float = 10.0) -> int:
+    """Steps at which an entry of the supervisor's R0 = diag(r_v, r_ω) changes by more than
+    `factor` (up or down) from the step before; `ends` marks episode ends, as in turn_reversals."""
+    r = np.log10(np.asarray(r0, dtype=np.float64).reshape(-1, 2))
+    if len(r) < 2:
+        return 0
+    jump = np.any(np.abs(r[1:] - r[:-1]) > np.log10(factor), axis=1)
+    if ends is not None:
+        jump &= ~np.asarray(ends, dtype=bool)[:-1]
+    return int(np.sum(jump))
+
+
 def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dynamic", episodes: int = 100,
              seed: int = 0, sup_sees_goal: bool = False, deterministic: bool = True) -> dict:
     """Run `episodes` episodes; returns per-episode means and rates.
 
     success rate: episodes that reached ≥ 1 goal and did not collide; stuck rate: episodes ended
-    as stuck; turn reversal rate: turn_reversals per step. With shield_mode 'dynamic' and no
+    as stuck; turn reversal rate: turn_reversals per step of the applied ω, task turn reversal
+    rate: the same of the task agent's ω (a_RL), R0 jump rate: r0_jumps per step of the
+    supervisor's weights (NaN without weights). With shield_mode 'dynamic' and no
     supervisor policy the shield uses the default weights. `deterministic` takes the policies'
     mean actions, else it samples them.
     """
@@ -47,7 +61,7 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
     if shield_mode == "dynamic" and sup_policy is None:
         fixed = weights_to_supervisor_action(np.asarray(cfg.shield.default_weights, dtype=np.float64), cfg)
     goals, cols, stuck, success, fallbacks, steps, speeds, solve = [], [], [], [], 0, 0, [], []
-    omegas, ends = [], []
+    omegas, task_omegas, r0s, ends = [], [], [], []
     try:
         for ep in range(episodes):
             res = world.reset(EVAL_SEED_BASE + seed * 10_000 + ep)
@@ -66,6 +80,9 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
                 steps += 1
                 speeds.append(res.velocity[0])
                 omegas.append(res.velocity[1])
+                task_omegas.append(tick.a_rl_vel[1])
+                if tick.weights is not None:
+                    r0s.append(tick.weights[:2])
                 ends.append(res.terminated or res.truncated)
                 g += "goal_reached" in res.events
                 if res.terminated or res.truncated:
@@ -84,6 +101,9 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
             "stuck_rate": float(np.mean(stuck)), "shield_fallbacks": int(fallbacks),
             "fallback_rate": fallbacks / max(steps, 1), "mean_speed_mps": float(np.mean(speeds)),
             "turn_reversal_rate": turn_reversals(np.array(omegas), cfg.robot.omega_max_radps, np.array(ends)) / max(steps, 1),
+            "task_turn_reversal_rate": turn_reversals(np.array(task_omegas), cfg.robot.omega_max_radps,
+                                                      np.array(ends)) / max(steps, 1),
+            "r0_jump_rate": r0_jumps(np.array(r0s), np.array(ends)) / max(steps, 1) if r0s else math.nan,
             "steps": steps, "goals_to_collisions": float(np.sum(goals) / max(np.sum(cols), 1)),
             "shield_solve_ms_median": float(np.median(solve) * 1e3) if shield is not None else math.nan}
 
