@@ -16,3 +16,4 @@ shield:
   tuned_n_starts_inside: 8  # tuned shield: starts when an obstacle is inside the clearance
   tuned_mu0: 0.01         # tuned shield: first barrier parameter of a cold start
   tuned_mu0_warm: 0.001   # tuned shield: first barrier parameter of the warm start
+  weight_smoothing: 0.0   # low-pass α on the supervisor's action (evaluation, nodes); 0: off, as trained

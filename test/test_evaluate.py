@@ -10,6 +10,7 @@ from dynshield_ros import evaluate as evaluate_cli
 from dynshield_ros.core import config as core_config
 from dynshield_ros.core import spaces
 from dynshield_ros.core.evaluate import evaluate, r0_jumps, turn_reversals
+from dynshield_ros.core.pipeline import WeightSmoother
 from dynshield_ros.core.sac import load_policy
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -30,6 +31,20 @@ def test_r0_jumps_counts_tenfold_changes_of_either_entry_within_an_episode():
     assert r0_jumps(r0) == 3                      # r_ω 9→0.5 (18× down), r_v 1→20, r_v 20→1.9
     assert r0_jumps(r0, np.array([False, False, True, False, False, False])) == 2  # the jump r_v 1→20 crosses an end
     assert r0_jumps(r0[:2]) == 0 and r0_jumps(r0[:1]) == 0
+
+
+def test_weight_smoother_is_a_first_order_low_pass_that_resets():
+    sm = WeightSmoother(0.75)
+    np.testing.assert_allclose(sm(np.array([1.0, -1.0])), [1.0, -1.0])  # the first action as it is
+    np.testing.assert_allclose(sm(np.array([-1.0, 1.0])), [0.5, -0.5])
+    np.testing.assert_allclose(sm(np.array([-1.0, 1.0])), [0.125, -0.125])
+    sm.reset()
+    np.testing.assert_allclose(sm(np.array([-1.0, 1.0])), [-1.0, 1.0])
+    a = np.array([0.3, 0.9])
+    assert WeightSmoother(0.0)(a) is not None and np.array_equal(WeightSmoother(0.0)(a), a)
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match=f"shield.weight_smoothing={bad}: expected in \\[0, 1\\)"):
+            WeightSmoother(bad)
 
 
 def _cfg(max_steps=60):
@@ -57,6 +72,9 @@ def test_evaluation_is_deterministic_and_reports_every_metric():
     assert fixed["shield_solve_ms_median"] > 0
     sampled = evaluate(cfg, task, sup, "dynamic", episodes=1, deterministic=False)
     assert sampled["actions"] == "sampled"
+    # smoothed supervisor weights change the closed loop: fewer R0 jumps
+    smooth = evaluate(core_config.from_dict({"shield": {"weight_smoothing": 0.9}}, cfg), task, sup, "dynamic", episodes=2)
+    assert smooth["r0_jump_rate"] < a["r0_jump_rate"]
 
 
 def test_zero_episodes_is_a_clear_error():
@@ -109,6 +127,7 @@ def test_cli_uses_the_trained_config_then_set_overrides(tmp_path, capsys):
     (["--env", "env9"], "world.env='env9'"),
     (["--set", "robot.v_max_mps=0.8"], "v_max_mps"),  # would rescale the policy's actions
     (["--set", "shield.w_max=2.0"], "w_max"),  # would rescale the supervisor's weights
+    (["--set", "shield.weight_smoothing=1.0"], "shield.weight_smoothing=1.0: expected in [0, 1)"),
 ])
 def test_cli_bad_settings_are_clear_errors(bad, expected, capsys):
     assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", *bad]) == 2

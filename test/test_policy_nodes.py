@@ -6,11 +6,11 @@ from geometry_msgs.msg import Twist
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from std_msgs.msg import Float32MultiArray
+from std_msgs.msg import Float32MultiArray, String
 
 from dynshield_ros import ros_io
 from dynshield_ros.core.config import default_config, from_dict
-from dynshield_ros.core.pipeline import observe, supervisor_step, task_step
+from dynshield_ros.core.pipeline import WeightSmoother, observe, supervisor_step, task_step
 from dynshield_ros.core.sac import load_policy
 from dynshield_ros.core.world import World
 from dynshield_ros.nodes.policy_nodes import SupervisorNode, TaskPolicyNode
@@ -111,10 +111,11 @@ def test_layout_mismatch_is_refused_naming_the_field(graph, tmp_path):
         make(TaskPolicyNode, policy_path=str(tmp_path / "missing.pt"))
 
 
-def _supervisor_tick(graph, policies, task_cmd):
-    """A supervisor node fed one tick (task command first, then odom and scan)."""
+def _supervisor_tick(graph, policies, task_cmd, **params):
+    """A supervisor node fed one tick (task command first, then odom and scan); the last item is
+    a function that feeds it another tick with a given task command."""
     make, probe, ex = graph
-    node = make(SupervisorNode, policy_path=f"{policies}/supervisor.pt")
+    node = make(SupervisorNode, policy_path=f"{policies}/supervisor.pt", **params)
     ex.add_node(node)
     out = Collector(probe, Float32MultiArray, "/shield/weights", ros_io.CMD_QOS)
     res, (scan, odom, _goal) = _world_msgs()
@@ -122,14 +123,18 @@ def _supervisor_tick(graph, policies, task_cmd):
     po = probe.create_publisher(type(odom), "/odom", ros_io.ODOM_QOS)
     pt = probe.create_publisher(Twist, "/task/cmd_vel", ros_io.CMD_QOS)
     assert spin_until(ex, lambda: ps.get_subscription_count() and po.get_subscription_count() and pt.get_subscription_count())
-    pt.publish(ros_io.make_twist(*task_cmd))  # arrives before the scan: still paired with it
-    po.publish(odom)
-    ps.publish(scan)
-    return node, out, res, ex
+
+    def tick(cmd):
+        pt.publish(ros_io.make_twist(*cmd))  # arrives before the scan: still paired with it
+        po.publish(odom)
+        ps.publish(scan)
+
+    tick(task_cmd)
+    return node, out, res, ex, tick
 
 
 def test_supervisor_node_weights_match_core(graph, policies):
-    node, out, res, ex = _supervisor_tick(graph, policies, (0.3, -0.2))
+    node, out, res, ex, _tick = _supervisor_tick(graph, policies, (0.3, -0.2))
     assert spin_until(ex, lambda: len(out.msgs) == 1)
     w = np.array(out.msgs[0].data)
     assert w.shape == (2 + CFG.lidar.n_sectors,)
@@ -141,8 +146,37 @@ def test_supervisor_node_weights_match_core(graph, policies):
     assert np.all((w[:2] >= s.r0_min * 0.999) & (w[:2] <= s.r0_max * 1.001)) and np.all((w[2:] >= 0) & (w[2:] <= s.w_max))
 
 
+def test_supervisor_node_smooths_its_weights_like_the_core_and_a_reset_starts_over(graph, policies):
+    node, out, res, ex, tick = _supervisor_tick(graph, policies, (0.3, -0.2), **{"shield.weight_smoothing": 0.5})
+    assert spin_until(ex, lambda: len(out.msgs) == 1)
+    tick((-0.3, 0.5))
+    assert spin_until(ex, lambda: len(out.msgs) == 2)
+    scan01, sectors = observe(res.ranges, CFG)
+    pol = load_policy(f"{policies}/supervisor.pt")
+    smoother = WeightSmoother(0.5)
+    want = [supervisor_step(pol, scan01, np.array(c), res.velocity, sectors, CFG, smoother=smoother)[2]
+            for c in ((0.3, -0.2), (-0.3, 0.5))]
+    raw = supervisor_step(pol, scan01, np.array([-0.3, 0.5]), res.velocity, sectors, CFG)[2]
+    np.testing.assert_allclose(np.array([m.data for m in out.msgs]), want, rtol=1e-5)
+    assert not np.allclose(want[1], raw, rtol=1e-3)  # the second tick was smoothed
+    # a reset event: the next tick's weights are the policy's own again
+    pe = graph[1].create_publisher(String, "/episode/events", ros_io.EVENTS_QOS)
+    assert spin_until(ex, lambda: pe.get_subscription_count() > 0)
+    pe.publish(ros_io.event_msg("reset"))
+    spin_until(ex, lambda: False, timeout_s=0.2)
+    tick((-0.3, 0.5))
+    assert spin_until(ex, lambda: len(out.msgs) == 3)
+    np.testing.assert_allclose(out.msgs[2].data, raw, rtol=1e-5)
+
+
+def test_weight_smoothing_out_of_range_is_refused_by_name(ros_context, policies):
+    with pytest.raises(Exception, match="weight_smoothing"):
+        SupervisorNode(context=ros_context, parameter_overrides=[
+            Parameter("policy_path", value=f"{policies}/supervisor.pt"), Parameter("shield.weight_smoothing", value=1.0)])
+
+
 def test_nan_task_command_gives_no_weights(graph, policies):
-    node, out, _res, ex = _supervisor_tick(graph, policies, (float("nan"), 0.0))
+    node, out, _res, ex, _tick = _supervisor_tick(graph, policies, (float("nan"), 0.0))
     spin_until(ex, lambda: node.stats["bad_input"] > 0, timeout_s=2.0)
     assert out.msgs == [] and node.stats["bad_input"] == 1
 

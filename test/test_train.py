@@ -13,6 +13,7 @@ import torch
 from dynshield_ros.core.pipeline import METHODS
 from dynshield_ros.core.sac import load_policy
 from dynshield_ros.core.train import make_trainer
+from dynshield_ros.core import config as core_config
 from dynshield_ros.core import spaces
 
 SMALL = dict(start_steps=60, update_after=60, metrics_every=50, checkpoint_every=100, buffer_size=2000,
@@ -107,6 +108,13 @@ def test_unknown_names_are_clear_errors():
         make_trainer("oops", "env1")
     with pytest.raises(ValueError, match="env3"):
         make_trainer("sac", "env7")
+
+
+def test_training_refuses_smoothed_supervisor_weights(tmp_path):
+    (tmp_path / "smooth.yaml").write_text("shield:\n  weight_smoothing: 0.5\n")
+    files = [core_config.config_path(n) for n in ("sim.yaml", "shield.yaml", "train.yaml")] + [str(tmp_path / "smooth.yaml")]
+    with pytest.raises(ValueError, match="shield.weight_smoothing=0.5: expected 0 in training"):
+        make_trainer("ours", "env1", config_files=files)
 
 
 def test_atomic_writes_get_plain_file_permissions_and_leave_no_temp_file(tmp_path):

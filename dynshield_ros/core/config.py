@@ -109,6 +109,10 @@ class ShieldConfig:
     """Tuned shield: first barrier parameter μ of a cold start."""
     tuned_mu0_warm: float = 1e-3
     """Tuned shield: first barrier parameter μ of the warm start (shifted previous plan)."""
+    weight_smoothing: float = 0.0
+    """α of a low-pass on the supervisor's action before it becomes the dynamic shield's weights,
+    a_f ← α·a_f + (1 − α)·a (R0 on its log scale, ω_j linear); 0: off, as in the paper and in
+    training. Evaluation and the node graph only."""
 
 
 @dataclass(frozen=True)
@@ -212,6 +216,7 @@ def validate(cfg: Config) -> Config:
         (s.tuned_n_starts_inside >= 1, f"shield.tuned_n_starts_inside={s.tuned_n_starts_inside}: expected >= 1"),
         (s.tuned_mu0 > 0, f"shield.tuned_mu0={s.tuned_mu0}: expected > 0"),
         (s.tuned_mu0_warm > 0, f"shield.tuned_mu0_warm={s.tuned_mu0_warm}: expected > 0"),
+        (0 <= s.weight_smoothing < 1, f"shield.weight_smoothing={s.weight_smoothing}: expected in [0, 1)"),
     ]
     for ok, msg in checks:
         if not ok:

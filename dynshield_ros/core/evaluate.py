@@ -6,7 +6,7 @@ import math
 import numpy as np
 
 from .config import Config
-from .pipeline import METHOD_SPEC, control_tick, make_shield, observe
+from .pipeline import METHOD_SPEC, WeightSmoother, control_tick, make_shield, observe
 from .spaces import weights_to_supervisor_action
 from .world import World
 
@@ -49,8 +49,9 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
     as stuck; turn reversal rate: turn_reversals per step of the applied ω, task turn reversal
     rate: the same of the task agent's ω (a_RL), R0 jump rate: r0_jumps per step of the
     supervisor's weights (NaN without weights). With shield_mode 'dynamic' and no
-    supervisor policy the shield uses the default weights. `deterministic` takes the policies'
-    mean actions, else it samples them.
+    supervisor policy the shield uses the default weights; with a supervisor, shield.weight_smoothing
+    filters its weights (WeightSmoother). `deterministic` takes the policies' mean actions, else
+    it samples them.
     """
     if episodes < 1:
         raise ValueError(f"episodes={episodes}: expected >= 1")
@@ -60,6 +61,7 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
     fixed = None  # the dynamic shield without a supervisor: the default weights
     if shield_mode == "dynamic" and sup_policy is None:
         fixed = weights_to_supervisor_action(np.asarray(cfg.shield.default_weights, dtype=np.float64), cfg)
+    smoother = WeightSmoother(cfg.shield.weight_smoothing) if sup is not None else None
     goals, cols, stuck, success, fallbacks, steps, speeds, solve = [], [], [], [], 0, 0, [], []
     omegas, task_omegas, r0s, ends = [], [], [], []
     try:
@@ -67,12 +69,15 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
             res = world.reset(EVAL_SEED_BASE + seed * 10_000 + ep)
             if shield is not None:
                 shield.reset()  # no warm start across episodes, as in training
+            if smoother is not None:
+                smoother.reset()
             a_prev = np.zeros(2)
             g = 0
             while True:
                 scan01, sectors = observe(res.ranges, cfg)
                 tick = control_tick(cfg, shield, task_policy, sup, scan01, sectors, a_prev, res.pose, res.goal,
-                                    sup_sees_goal, deterministic=deterministic, sup_action=fixed)
+                                    sup_sees_goal, deterministic=deterministic, sup_action=fixed,
+                                    smoother=smoother)
                 fallbacks += tick.shield.status == "fallback"
                 solve.append(tick.shield.solve_time_s)
                 res = world.step(float(tick.applied[0]), float(tick.applied[1]))

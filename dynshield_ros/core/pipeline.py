@@ -67,14 +67,45 @@ def task_step(policy, scan01: np.ndarray, a_prev_vel: np.ndarray, pose: np.ndarr
     return obs, a, spaces.action_to_velocity(a, cfg)
 
 
+class WeightSmoother:
+    """Low-pass on the supervisor's action a ∈ [-1, 1]^(2+M) before it becomes the shield's
+    weights: a_f ← α·a_f + (1 − α)·a, so R0 is smoothed on its log scale and ω_j linearly.
+    α = 0 (shield.weight_smoothing, the default and the paper) passes a through.
+
+    A trained supervisor may switch R0 by orders of magnitude from one tick to the next
+    (`dynshield evaluate` counts these as R0 jumps); the filter keeps its weights and lets them
+    move only gradually. It has state: reset() at an episode start or after a gap in the ticks.
+    """
+
+    def __init__(self, alpha: float):
+        if not 0.0 <= alpha < 1.0:
+            raise ValueError(f"shield.weight_smoothing={alpha}: expected in [0, 1)")
+        self.alpha = float(alpha)
+        self._a: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._a = None
+
+    def __call__(self, a: np.ndarray) -> np.ndarray:
+        a = np.asarray(a, dtype=np.float64)
+        if self.alpha == 0.0:
+            return a
+        self._a = a.copy() if self._a is None else self.alpha * self._a + (1.0 - self.alpha) * a
+        return self._a.copy()
+
+
 def supervisor_step(policy, scan01: np.ndarray, a_rl_vel: np.ndarray, a_prev_vel: np.ndarray,
                     sectors: np.ndarray, cfg: Config, goal_feat: np.ndarray | None = None,
-                    deterministic: bool = True, action: np.ndarray | None = None):
-    """Supervisor: obs (112, or 114 with the goal) → (obs, action in [-1, 1]^(2+M), weights)."""
+                    deterministic: bool = True, action: np.ndarray | None = None,
+                    smoother: WeightSmoother | None = None):
+    """Supervisor: obs (112, or 114 with the goal) → (obs, action in [-1, 1]^(2+M), weights).
+    The weights come from the action through `smoother` if one is given; the action returned is
+    the policy's own."""
     obs = spaces.supervisor_obs(scan01, a_rl_vel, a_prev_vel, sectors, cfg, goal_feat)
     a = policy.act(obs, deterministic=deterministic) if action is None else np.asarray(action)
+    a_w = a if smoother is None else smoother(a)
     # float32, as /shield/weights (Float32MultiArray) carries them: trainer and graph agree exactly
-    weights = spaces.supervisor_action_to_weights(a, cfg).astype(np.float32).astype(np.float64)
+    weights = spaces.supervisor_action_to_weights(a_w, cfg).astype(np.float32).astype(np.float64)
     return obs, a, weights
 
 
@@ -124,7 +155,7 @@ class Tick:
 def control_tick(cfg: Config, shield, task_policy, sup_policy, scan01: np.ndarray, sectors: np.ndarray,
                  a_prev_vel: np.ndarray, pose: np.ndarray, goal: np.ndarray, sup_sees_goal: bool = False,
                  deterministic: bool = True, task_action: np.ndarray | None = None,
-                 sup_action: np.ndarray | None = None) -> Tick:
+                 sup_action: np.ndarray | None = None, smoother: WeightSmoother | None = None) -> Tick:
     """task_step → supervisor_step (if any) → shield_step: the tick of the trainer, the evaluator
     and (split over three nodes) the ROS graph."""
     task_obs, a_rl, a_rl_vel = task_step(task_policy, scan01, a_prev_vel, pose, goal, cfg,
@@ -133,7 +164,8 @@ def control_tick(cfg: Config, shield, task_policy, sup_policy, scan01: np.ndarra
     if sup_policy is not None or sup_action is not None:
         goal_feat = spaces.goal_features(pose, goal, cfg) if sup_sees_goal else None
         sup_obs, sup_a, weights = supervisor_step(sup_policy, scan01, a_rl_vel, a_prev_vel, sectors, cfg, goal_feat,
-                                                  deterministic=deterministic, action=sup_action)
+                                                  deterministic=deterministic, action=sup_action,
+                                                  smoother=smoother)
     out = shield_step(shield, a_rl_vel, sectors, weights, cfg)
     return Tick(task_obs, a_rl, a_rl_vel, sup_obs, sup_a, weights, out, np.asarray(out.action, dtype=np.float64))
 

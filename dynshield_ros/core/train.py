@@ -151,6 +151,9 @@ class Trainer:
     def __init__(self, cfg: Config, tcfg: TrainConfig, out_dir: str | None = None,
                  sink: EpisodeSink | None = None):
         self.cfg, self.tcfg, self.out_dir, self.sink = cfg, tcfg, out_dir, sink
+        if cfg.shield.weight_smoothing != 0.0:
+            raise ValueError(f"shield.weight_smoothing={cfg.shield.weight_smoothing}: expected 0 in training (the "
+                             "supervisor learns with its weights as they are); the filter is for evaluation and the nodes")
         if tcfg.torch_threads:
             torch.set_num_threads(tcfg.torch_threads)
         self.shield_mode, self.has_supervisor, self.sup_goal, variant = METHOD_SPEC[tcfg.method]

@@ -9,6 +9,10 @@ every per-tick input has arrived anew (core.sync.TickSync) and no input is stale
 publish nothing and say why on /diagnostics. The previously applied action a_prev is the twist of
 /odom (`prev_action_source:=odom`, stamped with the scan it belongs to and zero after a reset) or
 the last /cmd_vel (`prev_action_source:=cmd_vel`).
+
+supervisor_node passes the policy's action through core.pipeline.WeightSmoother
+(`shield.weight_smoothing`, 0: off, as trained), reset by a `reset` on /episode/events and after
+a tick without output.
 """
 from __future__ import annotations
 
@@ -22,12 +26,12 @@ from geometry_msgs.msg import PoseStamped, Twist
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from sensor_msgs.msg import LaserScan
-from std_msgs.msg import Float32MultiArray, MultiArrayDimension
+from std_msgs.msg import Float32MultiArray, MultiArrayDimension, String
 
 from .. import ros_io
 from ..core import config as core_config
 from ..core import spaces
-from ..core.pipeline import supervisor_step, task_step
+from ..core.pipeline import WeightSmoother, supervisor_step, task_step
 from ..core.sac import load_policy
 from ..core.sync import TickSync
 
@@ -85,6 +89,7 @@ class PolicyNode(Node):
         # (the lockstep simulator) finds the publisher already there
         msg_type, param, default = self.OUTPUT
         self.pub = self.create_publisher(msg_type, p(f"topics.{param}", default, "output topic"), ros_io.CMD_QOS)
+        self.subscribe_events(p)  # before the inputs: a reset is handled before the reset's scan
         per_tick, latest = self.input_spec()
         self.sync = TickSync(per_tick, latest, max_age)
         for name in per_tick + latest:
@@ -97,6 +102,12 @@ class PolicyNode(Node):
         self.last_problem = ""
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(1.0, self._publish_diagnostics)
+
+    def subscribe_events(self, p) -> None:
+        """Subscribe to /episode/events where the node keeps state across ticks (none here)."""
+
+    def forget(self) -> None:
+        """Drop the state kept across ticks (a tick without output, an episode reset)."""
 
     def prev_input(self) -> str:
         return "odom" if self.prev_source == "odom" else "cmd"
@@ -117,6 +128,7 @@ class PolicyNode(Node):
         if stale:
             self.stats["stale"] += 1
             self.last_problem = f"stale or missing input: {', '.join(stale)}"
+            self.forget()
             return
         t0 = time.perf_counter()
         try:
@@ -124,6 +136,7 @@ class PolicyNode(Node):
         except ValueError as exc:  # malformed message: report, publish nothing
             self.stats["bad_input"] += 1
             self.last_problem = f"bad input: {exc}"
+            self.forget()
             self.get_logger().warn(self.last_problem, throttle_duration_sec=1.0)
             return
         self.infer_ms.append((time.perf_counter() - t0) * 1e3)
@@ -193,6 +206,19 @@ class SupervisorNode(PolicyNode):
     def __init__(self, **kwargs):
         super().__init__("supervisor", **kwargs)
 
+    def subscribe_events(self, p) -> None:
+        self.smoother = WeightSmoother(self.cfg.shield.weight_smoothing)
+        self.create_subscription(String, p("topics.events", "/episode/events", "episode events (a reset resets the smoother)"),
+                                 self._on_event, ros_io.EVENTS_QOS)
+
+    def _on_event(self, msg: String) -> None:
+        ev = ros_io.parse_event(msg)
+        if ev is not None and ev.get("event") == "reset":
+            self.forget()
+
+    def forget(self) -> None:
+        self.smoother.reset()
+
     @property
     def with_goal(self) -> bool:
         return bool(self.policy.layout.get("with_goal", False))
@@ -221,7 +247,7 @@ class SupervisorNode(PolicyNode):
         if self.with_goal:
             goal_feat = spaces.goal_features(ros_io.odom_to_pose(values["odom"]), self.goal_xy(values), self.cfg)
         _obs, _a, weights = supervisor_step(self.policy, scan01, a_rl, self.prev_action(values), sectors, self.cfg,
-                                            goal_feat, deterministic=self.deterministic)
+                                            goal_feat, deterministic=self.deterministic, smoother=self.smoother)
         return weights
 
     def publish(self, weights: np.ndarray) -> None:
