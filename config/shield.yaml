@@ -16,4 +16,5 @@ shield:
   tuned_n_starts_inside: 8  # tuned shield: starts when an obstacle is inside the clearance
   tuned_mu0: 0.01         # tuned shield: first barrier parameter of a cold start
   tuned_mu0_warm: 0.001   # tuned shield: first barrier parameter of the warm start
-  weight_smoothing: 0.0   # low-pass α on the supervisor's action (evaluation, nodes); 0: off, as trained
+  weight_smoothing: 0.0   # low-pass α on the supervisor's weights; 0: off, as trained (training requires 0);
+                          # evaluate: --set shield.weight_smoothing=0.8, supervisor_node: -p shield.weight_smoothing:=0.8

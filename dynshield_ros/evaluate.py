@@ -70,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
         sup = None
         if mode == "dynamic" and args.supervisor == "policy" and os.path.exists(sup_path):
             sup = load_policy(sup_path, spaces.layout(cfg, "supervisor", with_goal=sup_goal))
+        if cfg.shield.weight_smoothing and sup is None:
+            raise ValueError(f"shield.weight_smoothing={cfg.shield.weight_smoothing}: smooths a supervisor's weights; "
+                             f"this evaluation has none (shield {mode!r}, supervisor {args.supervisor!r})")
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -134,6 +134,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         params = load_profile(args.profile, "shield")
         cfg = profile_config(params)
+        for node in ("task_policy", "supervisor"):  # their sections are checked the same way
+            try:
+                profile_config(load_profile(args.profile, node))
+            except ValueError as exc:
+                raise ValueError(f"{args.profile}, section {node}: {exc}") from None
         results.append(("profile", True, args.profile))
     except (OSError, ValueError, yaml.YAMLError) as exc:
         results.append(("profile", False, str(exc)))

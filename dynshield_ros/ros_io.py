@@ -237,6 +237,14 @@ def describe(name: str, description: str, lo=None, hi=None, read_only: bool = Fa
     return d
 
 
+def warn_if_smoothing_set(node, cfg: Config) -> None:
+    """shield.weight_smoothing is declared with every shield setting but only supervisor_node
+    applies it: a node that ignores it says so rather than seem to smooth."""
+    if cfg.shield.weight_smoothing:
+        node.get_logger().warn(f"shield.weight_smoothing={cfg.shield.weight_smoothing}: applied by supervisor_node, "
+                               f"not by {node.get_name()}; set it there")
+
+
 def default_config_files() -> list[str]:
     return [core_config.config_path(n) for n in ("sim.yaml", "shield.yaml")]
 

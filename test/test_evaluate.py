@@ -42,9 +42,12 @@ def test_weight_smoother_is_a_first_order_low_pass_that_resets():
     np.testing.assert_allclose(sm(np.array([-1.0, 1.0])), [-1.0, 1.0])
     a = np.array([0.3, 0.9])
     assert WeightSmoother(0.0)(a) is not None and np.array_equal(WeightSmoother(0.0)(a), a)
-    for bad in (1.0, -0.1):
-        with pytest.raises(ValueError, match=f"shield.weight_smoothing={bad}: expected in \\[0, 1\\)"):
+    for bad in (0.995, -0.1):
+        with pytest.raises(ValueError, match=f"shield.weight_smoothing={bad}: expected in \\[0, 0.99\\]"):
             WeightSmoother(bad)
+    with pytest.raises(ValueError, match="supervisor action \\[nan, 0.0\\]: expected finite"):
+        sm(np.array([np.nan, 0.0]))
+    np.testing.assert_allclose(sm(np.array([1.0, 1.0])), [-0.5, 1.0])  # the refused action left no trace
 
 
 def _cfg(max_steps=60):
@@ -127,7 +130,9 @@ def test_cli_uses_the_trained_config_then_set_overrides(tmp_path, capsys):
     (["--env", "env9"], "world.env='env9'"),
     (["--set", "robot.v_max_mps=0.8"], "v_max_mps"),  # would rescale the policy's actions
     (["--set", "shield.w_max=2.0"], "w_max"),  # would rescale the supervisor's weights
-    (["--set", "shield.weight_smoothing=1.0"], "shield.weight_smoothing=1.0: expected in [0, 1)"),
+    (["--set", "shield.weight_smoothing=1.0"], "shield.weight_smoothing=1.0: expected in [0, 0.99]"),
+    (["--set", "shield.weight_smoothing=0.5", "--shield", "none"], "smooths a supervisor's weights; this evaluation has none"),
+    (["--set", "shield.weight_smoothing=0.5", "--supervisor", "default"], "supervisor 'default'"),
 ])
 def test_cli_bad_settings_are_clear_errors(bad, expected, capsys):
     assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", *bad]) == 2

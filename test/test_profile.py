@@ -69,3 +69,12 @@ def test_shipped_policies_match_the_profile():
     params = dict(preflight.load_profile(PROFILE), **{"robot.v_max_mps": 0.8})
     bad = preflight.check_policies(POLICY, preflight.profile_config(params))
     assert not any(ok for _, ok, _ in bad) and all("v_max" in text for _, _, text in bad), bad
+
+
+def test_preflight_checks_the_node_sections_of_a_profile(tmp_path, capsys):
+    bad = tmp_path / "profile.yaml"
+    bad.write_text(open(PROFILE, encoding="utf-8").read().replace("weight_smoothing: 0.0", "weight_smoothing: 1.5"))
+    assert preflight.main(["--profile", str(bad), "--policy", POLICY, "--no-topics"]) == 1
+    out = capsys.readouterr().out
+    assert "section supervisor" in out and "shield.weight_smoothing=1.5: expected in [0, 0.99]" in out
+    assert preflight.main(["--profile", PROFILE, "--policy", POLICY, "--no-topics"]) == 0

@@ -216,7 +216,7 @@ def validate(cfg: Config) -> Config:
         (s.tuned_n_starts_inside >= 1, f"shield.tuned_n_starts_inside={s.tuned_n_starts_inside}: expected >= 1"),
         (s.tuned_mu0 > 0, f"shield.tuned_mu0={s.tuned_mu0}: expected > 0"),
         (s.tuned_mu0_warm > 0, f"shield.tuned_mu0_warm={s.tuned_mu0_warm}: expected > 0"),
-        (0 <= s.weight_smoothing < 1, f"shield.weight_smoothing={s.weight_smoothing}: expected in [0, 1)"),
+        (0 <= s.weight_smoothing <= 0.99, f"shield.weight_smoothing={s.weight_smoothing}: expected in [0, 0.99]"),
     ]
     for ok, msg in checks:
         if not ok:

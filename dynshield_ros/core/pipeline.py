@@ -78,8 +78,8 @@ class WeightSmoother:
     """
 
     def __init__(self, alpha: float):
-        if not 0.0 <= alpha < 1.0:
-            raise ValueError(f"shield.weight_smoothing={alpha}: expected in [0, 1)")
+        if not 0.0 <= alpha <= 0.99:
+            raise ValueError(f"shield.weight_smoothing={alpha}: expected in [0, 0.99]")
         self.alpha = float(alpha)
         self._a: np.ndarray | None = None
 
@@ -90,6 +90,8 @@ class WeightSmoother:
         a = np.asarray(a, dtype=np.float64)
         if self.alpha == 0.0:
             return a
+        if not np.all(np.isfinite(a)):  # would stay in the state until the next reset
+            raise ValueError(f"supervisor action {a.tolist()}: expected finite values")
         self._a = a.copy() if self._a is None else self.alpha * self._a + (1.0 - self.alpha) * a
         return self._a.copy()
 

@@ -1,7 +1,7 @@
 """task_policy_node and supervisor_node: a trained policy file between topics, once per scan.
 
 task_policy_node:  /scan, /odom, /goal_pose            → /task/cmd_vel (a_RL)
-supervisor_node:   /scan, /task/cmd_vel, /odom         → /shield/weights (r_v, r_ω, ω_1..ω_M)
+supervisor_node:   /scan, /task/cmd_vel, /odom, /episode/events → /shield/weights (r_v, r_ω, ω_1..ω_M)
 
 Both load `policy_path` (default: the shipped policy of the configured environment), check its
 recorded layout against this configuration and refuse a mismatch. They publish once per tick when
@@ -11,8 +11,8 @@ publish nothing and say why on /diagnostics. The previously applied action a_pre
 the last /cmd_vel (`prev_action_source:=cmd_vel`).
 
 supervisor_node passes the policy's action through core.pipeline.WeightSmoother
-(`shield.weight_smoothing`, 0: off, as trained), reset by a `reset` on /episode/events and after
-a tick without output.
+(`shield.weight_smoothing`, 0: off, as trained), reset by a `reset` on /episode/events, after a
+tick without output and when its last output is older than the longest input timeout.
 """
 from __future__ import annotations
 
@@ -92,6 +92,8 @@ class PolicyNode(Node):
         self.subscribe_events(p)  # before the inputs: a reset is handled before the reset's scan
         per_tick, latest = self.input_spec()
         self.sync = TickSync(per_tick, latest, max_age)
+        self.max_gap_s = max(max_age.values())  # longer without output: the state kept across ticks is dropped
+        self._last_out_t = -float("inf")
         for name in per_tick + latest:
             msg_type, param, default, qos = INPUTS[name]
             topic = p(f"topics.{param}", default, f"topic of the {name} input")
@@ -130,6 +132,8 @@ class PolicyNode(Node):
             self.last_problem = f"stale or missing input: {', '.join(stale)}"
             self.forget()
             return
+        if now - self._last_out_t > self.max_gap_s:
+            self.forget()
         t0 = time.perf_counter()
         try:
             out = self.compute(values)
@@ -141,6 +145,7 @@ class PolicyNode(Node):
             return
         self.infer_ms.append((time.perf_counter() - t0) * 1e3)
         self.publish(out)
+        self._last_out_t = now
         self.stats["published"] += 1
 
     @staticmethod
@@ -178,6 +183,7 @@ class TaskPolicyNode(PolicyNode):
 
     def __init__(self, **kwargs):
         super().__init__("task_policy", **kwargs)
+        ros_io.warn_if_smoothing_set(self, self.cfg)
 
     def input_spec(self):
         # the pose comes from /odom, so /odom is always per-tick (pose and scan of one tick)

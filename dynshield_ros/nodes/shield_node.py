@@ -42,6 +42,7 @@ class ShieldNode(Node):
     def __init__(self, **kwargs):
         super().__init__("shield", **kwargs)
         self.cfg = ros_io.declare_config(self, ("robot", "lidar", "shield"))
+        ros_io.warn_if_smoothing_set(self, self.cfg)
         self.params = self._declare_safety_params()
         d = ros_io.describe
         p = lambda n, v, text, *r: self._declare(n, v, d(n, text, *r))
