@@ -67,6 +67,8 @@ def node_params(args, name: str) -> dict:
             p["min_scan_subscribers"] = 3
     if name in ("task_policy_node", "supervisor_node"):
         p["policy_path"] = os.path.join(args.policy, "task.pt" if name == "task_policy_node" else "supervisor.pt")
+    if name == "supervisor_node" and args.weight_smoothing:
+        p["shield.weight_smoothing"] = args.weight_smoothing
     if name == "shield_node":
         p["mode"] = args.mode
         if args.supervisor:  # the tick waits for the weights (without a supervisor they never come)
@@ -120,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--policy", default=None, help="folder with task.pt/supervisor.pt (default: policies/<env>/ours)")
     p.add_argument("--mode", default="dynamic", choices=["dynamic", "tuned", "passthrough"], help="shield mode")
+    p.add_argument("--weight-smoothing", type=float, default=0.0, metavar="ALPHA",
+                   help="low-pass the supervisor's weights (shield.weight_smoothing, 0 to 0.99; 0: as trained)")
     p.add_argument("--out", default="demo_out", help="folder for demo.mcap, demo.png, summary.json")
     p.add_argument("--in-process", action="store_true", help="all nodes in this process (multi-threaded executor)")
     p.add_argument("--timeout", type=float, default=600.0, help="wall-clock limit [s]")
@@ -129,6 +133,10 @@ def main(argv: list[str] | None = None) -> int:
     args.supervisor = args.mode == "dynamic" and os.path.exists(os.path.join(args.policy, "supervisor.pt"))
     if not os.path.exists(os.path.join(args.policy, "task.pt")):
         print(f"error: no task policy in {args.policy}; train one (dynshield train) or pass --policy", file=sys.stderr)
+        return 2
+    if not 0.0 <= args.weight_smoothing <= 0.99 or (args.weight_smoothing and not args.supervisor):
+        print(f"error: --weight-smoothing {args.weight_smoothing}: expected 0 to 0.99, and a supervisor to smooth "
+              f"(the dynamic shield and {os.path.join(args.policy, 'supervisor.pt')})", file=sys.stderr)
         return 2
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     from .demo_monitor import run_graph  # noqa: PLC0415 (rclpy only when running)

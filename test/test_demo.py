@@ -62,6 +62,20 @@ def test_demo_refuses_a_limit_below_one():
     assert r.returncode == 2 and "--goals" in r.stderr and "expected 1 or more" in r.stderr
 
 
+def test_weight_smoothing_goes_to_the_supervisor_node_only_and_is_range_checked(capsys):
+    from argparse import Namespace  # noqa: PLC0415
+
+    from dynshield_ros import demo  # noqa: PLC0415
+
+    args = Namespace(env="env1", seed=0, mode="dynamic", supervisor=True, policy="p", weight_smoothing=0.8)
+    params = {n: demo.node_params(args, n) for n in demo.NODES}
+    assert params["supervisor_node"]["shield.weight_smoothing"] == 0.8
+    assert not any("shield.weight_smoothing" in params[n] for n in demo.NODES if n != "supervisor_node")
+    for bad in (["--weight-smoothing", "1.5"], ["--weight-smoothing", "0.5", "--mode", "tuned"]):
+        assert demo.main(bad) == 2
+        assert "--weight-smoothing" in capsys.readouterr().err
+
+
 def test_demo_runs_the_graph_and_writes_outputs(tmp_path):
     pol = make_policy_files(str(tmp_path / "pol"), default_config("env1"))
     out = tmp_path / "out"
