@@ -4,7 +4,7 @@ Starts rosbot_sim_node (lockstep), task_policy_node, supervisor_node and shield_
 processes (`--in-process`: all in this process on a multi-threaded executor), runs until N goals
 or M steps, and prints goals, collisions, their ratio, the shield's solve-time statistics and
 fallbacks. Writes an MCAP recording of the run and a PNG like the paper's real-robot figure: the
-trajectory with obstacles and goals, and the supervisor's obstacle weights over time.
+trajectory with obstacles and goals, and the supervisor's obstacle weights and R0 over time.
 Ends cleanly, also on Ctrl-C (children are stopped, outputs still written).
 """
 from __future__ import annotations

@@ -218,7 +218,8 @@ def draw(mon: Monitor, path: str, env: str) -> str:
     poses = np.array(mon.poses) if mon.poses else np.zeros((0, 3))
     eps = [int(e) for e in np.unique(poses[:, 0])] if len(poses) else []
     ep = max(eps, key=lambda e: int(np.sum(poses[:, 0] == e))) if eps else 1
-    fig, (ax, axw) = plt.subplots(2, 1, figsize=(7, 10), gridspec_kw={"height_ratios": [3, 1.3]})
+    fig, (ax, axw, axr) = plt.subplots(3, 1, figsize=(7, 12), gridspec_kw={"height_ratios": [3, 1.3, 1.0]},
+                                       sharex=False)
     obs = mon.obstacles.get(ep, {})
     for x, y, r in obs.get("circles", []):
         ax.add_patch(Circle((x, y), r, color="tab:blue", alpha=0.7))
@@ -250,9 +251,15 @@ def draw(mon: Monitor, path: str, env: str) -> str:
             axw.plot(t, W[:, j], lw=1.5, label=f"ω_{j - 1} ({names[j - 2] if W.shape[1] == 6 else j - 1})")
         axw.set_ylabel("obstacle weight")
         axw.legend(fontsize=7, ncol=2)
+        # R0 on its log scale: a supervisor that switches it by orders of magnitude per tick shows here
+        axr.semilogy(t, W[:, 0], lw=1.0, label="r_v")
+        axr.semilogy(t, W[:, 1], lw=1.0, label="r_ω")
+        axr.set_ylabel("R0 (tracking weight)")
+        axr.legend(fontsize=7, ncol=2)
     else:
-        axw.text(0.5, 0.5, "no supervisor weights (shield mode without supervisor)", ha="center", transform=axw.transAxes)
-    axw.set_xlabel("sim time [s]")
+        for a in (axw, axr):
+            a.text(0.5, 0.5, "no supervisor weights (shield mode without supervisor)", ha="center", transform=a.transAxes)
+    axr.set_xlabel("sim time [s]")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
