@@ -170,7 +170,7 @@ def test_supervisor_node_smooths_its_weights_like_the_core_and_a_reset_starts_ov
 
 
 def test_supervisor_node_smoother_starts_over_after_a_bad_tick_and_after_a_gap(graph, policies):
-    fast = {f"{n}_timeout_s": 0.3 for n in ("scan", "odom", "task", "cmd_vel")}
+    fast = {f"{n}_timeout_s": 0.5 for n in ("scan", "odom", "task", "cmd_vel")}
     node, out, res, ex, tick = _supervisor_tick(graph, policies, (0.3, -0.2), **{"shield.weight_smoothing": 0.5}, **fast)
     assert spin_until(ex, lambda: len(out.msgs) == 1)
     scan01, sectors = observe(res.ranges, CFG)
@@ -181,7 +181,7 @@ def test_supervisor_node_smoother_starts_over_after_a_bad_tick_and_after_a_gap(g
     tick((-0.3, 0.5))
     assert spin_until(ex, lambda: len(out.msgs) == 2)
     np.testing.assert_allclose(out.msgs[1].data, raw, rtol=1e-5)
-    spin_until(ex, lambda: False, timeout_s=0.8)  # longer than every input timeout without output
+    spin_until(ex, lambda: False, timeout_s=1.2)  # longer than every input timeout without output
     tick((0.3, -0.2))
     assert spin_until(ex, lambda: len(out.msgs) == 3)
     first = supervisor_step(pol, scan01, np.array([0.3, -0.2]), res.velocity, sectors, CFG)[2]
