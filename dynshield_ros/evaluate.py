@@ -84,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
              ("default weights" if mode == "dynamic" else "none"), trained_steps=task.metadata.get("steps"),
              seed=args.seed, code_version=code_version(), config=cfg.to_dict())
     for k in ("goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "shield_fallbacks",
-              "mean_speed_mps", "turn_reversal_rate", "task_turn_reversal_rate", "r0_jump_rate"):
+              "mean_speed_mps", "turn_reversal_rate", "task_turn_reversal_rate", "r0_jump_rate",
+              "intervention_rate"):
         print(f"{k:>24}: {r[k]:.4g}")
     print(json_line(r))
     return 0

@@ -163,10 +163,11 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
                   "in place of the supervisor; settings: `--set` overrides of the trained config; ± is the standard error of the "
                   "mean over episodes; turn reversals: steps per 1,000 whose applied ω reverses a strong turn of the step "
                   "before, and the same of the task agent's own ω (a_RL); R0 jumps: steps per 1,000 at which the "
-                  "supervisor's r_v or r_ω changes by more than a factor of 10.", "",
+                  "supervisor's r_v or r_ω changes by more than a factor of 10; interventions: steps per 1,000 at which the "
+                  "applied (v, ω) differs from the task agent's by more than 10% of the range of v or of ω.", "",
                   "| policy | trained steps | shield | settings | actions | episodes | goals/ep | collisions/ep | success | stuck "
-                  "| fallbacks | mean speed | turn reversals | task turn reversals | R0 jumps |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| fallbacks | mean speed | turn reversals | task turn reversals | R0 jumps | interventions |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for path in evals:
             with open(path, encoding="utf-8") as f:
                 e = json.loads(f.read().strip().splitlines()[-1])
@@ -178,7 +179,7 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
                          f"{e['episodes']} | {goals} | {e['collisions_per_episode']:.2f} | {e['success_rate']:.2f} | "
                          f"{e['stuck_rate']:.2f} | {e['shield_fallbacks']} | {e['mean_speed_mps']:.2f} | "
                          + " | ".join(_per_1000(e.get(k)) for k in ("turn_reversal_rate", "task_turn_reversal_rate",
-                                                                    "r0_jump_rate")) + " |")
+                                                                    "r0_jump_rate", "intervention_rate")) + " |")
         parts.append("")
     var = variants(runs, os.path.join(results, "variants"))
     if var:

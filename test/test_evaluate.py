@@ -9,7 +9,7 @@ import pytest
 from dynshield_ros import evaluate as evaluate_cli
 from dynshield_ros.core import config as core_config
 from dynshield_ros.core import spaces
-from dynshield_ros.core.evaluate import evaluate, r0_jumps, turn_reversals
+from dynshield_ros.core.evaluate import evaluate, interventions, r0_jumps, turn_reversals
 from dynshield_ros.core.pipeline import WeightSmoother
 from dynshield_ros.core.sac import load_policy
 
@@ -50,6 +50,13 @@ def test_weight_smoother_is_a_first_order_low_pass_that_resets():
     np.testing.assert_allclose(sm(np.array([1.0, 1.0])), [-0.5, 1.0])  # the refused action left no trace
 
 
+def test_interventions_count_steps_where_the_applied_action_left_the_proposed_one():
+    cfg = core_config.default_config()  # v in [0, 0.5], ω in [-1, 1]: 10% is 0.05 m/s and 0.2 rad/s
+    a_rl = np.array([[0.3, 0.5], [0.3, 0.5], [0.3, 0.5], [0.3, 0.5]])
+    applied = np.array([[0.3, 0.5], [0.26, 0.35], [0.24, 0.5], [0.3, 0.25]])
+    assert interventions(applied, a_rl, cfg) == 2  # v off by 0.06, ω off by 0.25; not 0.04 / 0.15
+
+
 def _cfg(max_steps=60):
     return core_config.from_dict({"world": {"env": "env1", "max_steps": max_steps}}, core_config.default_config())
 
@@ -64,13 +71,14 @@ def test_evaluation_is_deterministic_and_reports_every_metric():
     assert a == b
     assert a["actions"] == "mean" and a["episodes"] == 2 and 2 <= a["steps"] <= 120
     for k in ("goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "fallback_rate",
-              "turn_reversal_rate", "task_turn_reversal_rate", "r0_jump_rate"):
+              "turn_reversal_rate", "task_turn_reversal_rate", "r0_jump_rate", "intervention_rate"):
         assert 0.0 <= a[k] <= (1.0 if k != "goals_per_episode" else 60), k
     assert 0.0 <= a["mean_speed_mps"] <= cfg.robot.v_max_mps
     # no shield, and the dynamic shield with its default weights, for the same task policy
     none = evaluate(cfg, task, None, "passthrough", episodes=2)
     assert math.isnan(none["shield_solve_ms_median"]) and none["shield_fallbacks"] == 0
     assert math.isnan(none["r0_jump_rate"])  # no supervisor weights to judge
+    assert none["intervention_rate"] == 0.0  # a_RL is already inside the bounds
     fixed = evaluate(cfg, task, None, "dynamic", episodes=1)
     assert fixed["shield_solve_ms_median"] > 0
     sampled = evaluate(cfg, task, sup, "dynamic", episodes=1, deterministic=False)

@@ -41,6 +41,15 @@ def r0_jumps(r0: np.ndarray, ends: np.ndarray | None = None, factor: float = 10.
     return int(np.sum(jump))
 
 
+def interventions(applied: np.ndarray, a_rl: np.ndarray, cfg: Config, fraction: float = 0.1) -> int:
+    """Steps at which the applied (v, ω) differs from the task agent's a_RL by more than `fraction`
+    of the range of v or of ω: where the shield stepped in, not just rounded or clipped."""
+    r = cfg.robot
+    span = np.array([r.v_max_mps - r.v_min_mps, 2.0 * r.omega_max_radps])
+    d = np.abs(np.asarray(applied, dtype=np.float64).reshape(-1, 2) - np.asarray(a_rl, dtype=np.float64).reshape(-1, 2))
+    return int(np.sum(np.any(d > fraction * span, axis=1)))
+
+
 def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dynamic", episodes: int = 100,
              seed: int = 0, sup_sees_goal: bool = False, deterministic: bool = True) -> dict:
     """Run `episodes` episodes; returns per-episode means and rates.
@@ -48,7 +57,7 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
     success rate: episodes that reached ≥ 1 goal and did not collide; stuck rate: episodes ended
     as stuck; turn reversal rate: turn_reversals per step of the applied ω, task turn reversal
     rate: the same of the task agent's ω (a_RL), R0 jump rate: r0_jumps per step of the
-    supervisor's weights (NaN without weights). With shield_mode 'dynamic' and no
+    supervisor's weights (NaN without weights), intervention rate: interventions per step. With shield_mode 'dynamic' and no
     supervisor policy the shield uses the default weights; with a supervisor, shield.weight_smoothing
     filters its weights (WeightSmoother). `deterministic` takes the policies' mean actions, else
     it samples them.
@@ -63,7 +72,7 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
         fixed = weights_to_supervisor_action(np.asarray(cfg.shield.default_weights, dtype=np.float64), cfg)
     smoother = WeightSmoother(cfg.shield.weight_smoothing) if sup is not None else None
     goals, cols, stuck, success, fallbacks, steps, speeds, solve = [], [], [], [], 0, 0, [], []
-    omegas, task_omegas, r0s, ends = [], [], [], []
+    omegas, task_omegas, r0s, ends, applied, proposed = [], [], [], [], [], []
     try:
         for ep in range(episodes):
             res = world.reset(EVAL_SEED_BASE + seed * 10_000 + ep)
@@ -86,6 +95,8 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
                 speeds.append(res.velocity[0])
                 omegas.append(res.velocity[1])
                 task_omegas.append(tick.a_rl_vel[1])
+                applied.append(tick.applied)
+                proposed.append(tick.a_rl_vel)
                 if tick.weights is not None:
                     r0s.append(tick.weights[:2])
                 ends.append(res.terminated or res.truncated)
@@ -109,6 +120,7 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
             "task_turn_reversal_rate": turn_reversals(np.array(task_omegas), cfg.robot.omega_max_radps,
                                                       np.array(ends)) / max(steps, 1),
             "r0_jump_rate": r0_jumps(np.array(r0s), np.array(ends)) / max(steps, 1) if r0s else math.nan,
+            "intervention_rate": interventions(np.array(applied), np.array(proposed), cfg) / max(steps, 1),
             "steps": steps, "goals_to_collisions": float(np.sum(goals) / max(np.sum(cols), 1)),
             "shield_solve_ms_median": float(np.median(solve) * 1e3) if shield is not None else math.nan}
 
