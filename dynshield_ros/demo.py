@@ -134,8 +134,13 @@ def main(argv: list[str] | None = None) -> int:
     if not os.path.exists(os.path.join(args.policy, "task.pt")):
         print(f"error: no task policy in {args.policy}; train one (dynshield train) or pass --policy", file=sys.stderr)
         return 2
-    if not 0.0 <= args.weight_smoothing <= 0.99 or (args.weight_smoothing and not args.supervisor):
-        print(f"error: --weight-smoothing {args.weight_smoothing}: expected 0 to 0.99, and a supervisor to smooth "
+    try:  # the config's own range check, the one the supervisor node applies
+        core_config.from_dict({"shield": {"weight_smoothing": args.weight_smoothing}})
+    except ValueError as exc:
+        print(f"error: --weight-smoothing: {exc}", file=sys.stderr)
+        return 2
+    if args.weight_smoothing and not args.supervisor:
+        print(f"error: --weight-smoothing {args.weight_smoothing}: expected a supervisor to smooth "
               f"(the dynamic shield and {os.path.join(args.policy, 'supervisor.pt')})", file=sys.stderr)
         return 2
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")

@@ -369,7 +369,7 @@ def _run_graph(args, start_processes, stop_processes, stop: _StopSignals) -> dic
     t = mon.tally()
     d = mon.shield_diag
     return {"env": args.env, "mode": args.mode, "seed": args.seed, "policy": args.policy,
-            "weight_smoothing": getattr(args, "weight_smoothing", 0.0), "in_process": bool(args.in_process), "stopped_by": reason,
+            "weight_smoothing": args.weight_smoothing, "in_process": bool(args.in_process), "stopped_by": reason,
             "steps": mon.steps, **t, "goals_to_collisions": t["goals"] / max(t["collisions"], 1),
             "shield_solve_ms_median": _diag_value(d, "solve", "median"),
             "shield_solve_ms_p99": _diag_value(d, "solve", "p99"),

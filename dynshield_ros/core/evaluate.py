@@ -72,7 +72,7 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
         fixed = weights_to_supervisor_action(np.asarray(cfg.shield.default_weights, dtype=np.float64), cfg)
     smoother = WeightSmoother(cfg.shield.weight_smoothing) if sup is not None else None
     goals, cols, stuck, success, fallbacks, steps, speeds, solve = [], [], [], [], 0, 0, [], []
-    omegas, task_omegas, r0s, ends, applied, proposed = [], [], [], [], [], []
+    omegas, r0s, ends, applied, proposed = [], [], [], [], []
     try:
         for ep in range(episodes):
             res = world.reset(EVAL_SEED_BASE + seed * 10_000 + ep)
@@ -94,7 +94,6 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
                 steps += 1
                 speeds.append(res.velocity[0])
                 omegas.append(res.velocity[1])
-                task_omegas.append(tick.a_rl_vel[1])
                 applied.append(tick.applied)
                 proposed.append(tick.a_rl_vel)
                 if tick.weights is not None:
@@ -110,6 +109,7 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
             success.append(int(g > 0 and not collided))
     finally:
         world.close()
+    proposed = np.array(proposed).reshape(-1, 2)  # a_RL (v, ω) of every step
     return {"episodes": episodes, "shield": shield_mode, "actions": "mean" if deterministic else "sampled",
             "goals_per_episode": float(np.mean(goals)),
             "goals_per_episode_sem": float(np.std(goals, ddof=1) / math.sqrt(episodes)) if episodes > 1 else math.nan,
@@ -117,10 +117,10 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
             "stuck_rate": float(np.mean(stuck)), "shield_fallbacks": int(fallbacks),
             "fallback_rate": fallbacks / max(steps, 1), "mean_speed_mps": float(np.mean(speeds)),
             "turn_reversal_rate": turn_reversals(np.array(omegas), cfg.robot.omega_max_radps, np.array(ends)) / max(steps, 1),
-            "task_turn_reversal_rate": turn_reversals(np.array(task_omegas), cfg.robot.omega_max_radps,
+            "task_turn_reversal_rate": turn_reversals(proposed[:, 1], cfg.robot.omega_max_radps,
                                                       np.array(ends)) / max(steps, 1),
             "r0_jump_rate": r0_jumps(np.array(r0s), np.array(ends)) / max(steps, 1) if r0s else math.nan,
-            "intervention_rate": interventions(np.array(applied), np.array(proposed), cfg) / max(steps, 1),
+            "intervention_rate": interventions(np.array(applied), proposed, cfg) / max(steps, 1),
             "steps": steps, "goals_to_collisions": float(np.sum(goals) / max(np.sum(cols), 1)),
             "shield_solve_ms_median": float(np.median(solve) * 1e3) if shield is not None else math.nan}
 
