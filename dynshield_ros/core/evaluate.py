@@ -14,19 +14,23 @@ EVAL_SEED_BASE = 1_000_000
 """Evaluation episodes use seeds EVAL_SEED_BASE + i: never a training episode's seed."""
 
 
+def _count_within_episodes(change: np.ndarray, ends: np.ndarray | None) -> int:
+    """How many of the step-to-step changes (entry i: from step i to i + 1) are true, not counting
+    those across an episode end (`ends[i]` true: step i ended its episode)."""
+    if ends is not None:
+        change = change & ~np.asarray(ends, dtype=bool)[:-1]
+    return int(np.sum(change))
+
+
 def turn_reversals(omega: np.ndarray, omega_max: float, ends: np.ndarray | None = None) -> int:
     """Steps whose commanded ω reverses a strong turn of the step before: both |ω| ≥ ω_max / 2,
-    opposite signs. A deterministic closed loop that alternates left and right in front of an
-    obstacle (a two-step limit cycle through a_prev) shows up here; `ends` marks episode ends,
-    where the next step does not count."""
+    opposite signs. A closed loop that alternates left and right in front of an obstacle shows up
+    here; `ends` marks episode ends, where the next step does not count."""
     w = np.asarray(omega, dtype=np.float64)
     if len(w) < 2:
         return 0
     strong = np.abs(w) >= 0.5 * omega_max
-    flip = strong[1:] & strong[:-1] & (np.sign(w[1:]) != np.sign(w[:-1]))
-    if ends is not None:
-        flip &= ~np.asarray(ends, dtype=bool)[:-1]
-    return int(np.sum(flip))
+    return _count_within_episodes(strong[1:] & strong[:-1] & (np.sign(w[1:]) != np.sign(w[:-1])), ends)
 
 
 def r0_jumps(r0: np.ndarray, ends: np.ndarray | None = None, factor: float = 10.0) -> int:
@@ -35,10 +39,7 @@ def r0_jumps(r0: np.ndarray, ends: np.ndarray | None = None, factor: float = 10.
     r = np.log10(np.asarray(r0, dtype=np.float64).reshape(-1, 2))
     if len(r) < 2:
         return 0
-    jump = np.any(np.abs(r[1:] - r[:-1]) > np.log10(factor), axis=1)
-    if ends is not None:
-        jump &= ~np.asarray(ends, dtype=bool)[:-1]
-    return int(np.sum(jump))
+    return _count_within_episodes(np.any(np.abs(r[1:] - r[:-1]) > np.log10(factor), axis=1), ends)
 
 
 def interventions(applied: np.ndarray, a_rl: np.ndarray, cfg: Config, fraction: float = 0.1) -> int:
