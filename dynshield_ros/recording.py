@@ -557,7 +557,8 @@ class TopicInfo:
 
 
 class _Scan:
-    """Walks the records of one file in order; `problem` describes the damage that stopped it."""
+    """Walks the records of one file in order; `problem` describes the damage it met and what it
+    did about it."""
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = os.fspath(path)
@@ -604,41 +605,75 @@ class _Scan:
 
     def events(self, topics: Sequence[str] | None = None) -> Iterator[RawMessage]:
         """Every complete message (filtered by topic) in file order; schemas, channels and metadata
-        are collected on the way. Damage ends the iteration and sets `problem`."""
+        are collected on the way. A record whose framing (opcode, length) is intact but whose
+        content is damaged (a chunk failing its CRC, a metadata record that does not parse, a
+        message on a channel lost that way) is skipped and the walk reads on; damage to the
+        framing ends it. Either sets `problem`."""
         wanted = set(topics) if topics is not None else None
+        skipped, first_skip, stop = 0, "", ""
+        self._summary_channels()
         try:
             for opcode, body, offset, cut in self._split(self.data, 8, 0, "the file"):
                 if cut is not None:  # the last chunk is cut: keep its complete messages
                     try:
                         yield from self._chunk(body, offset, wanted, whole=False)
-                    except (_Damaged, struct.error):
+                    except (_Damaged, struct.error, ValueError):
                         pass
                     raise _Damaged(cut)
-                if opcode == 0x06:
-                    yield from self._chunk(body, offset, wanted, whole=True)
-                elif opcode == 0x02:
-                    self._footer(offset, len(body))
+                if opcode == 0x02:
+                    self._footer(offset, len(body), check_count=not skipped)
                     self.complete = True
                     return
-                else:
-                    msg = self._record(opcode, body, offset, wanted)
-                    if msg is not None:
-                        yield msg
+                try:
+                    if opcode == 0x06:
+                        yield from self._chunk(body, offset, wanted, whole=True)
+                    else:
+                        msg = self._record(opcode, body, offset, wanted)
+                        if msg is not None:
+                            yield msg
+                except (_Damaged, struct.error, ValueError) as exc:
+                    skipped += 1
+                    first_skip = first_skip or (f"the {_OPCODES.get(opcode, '?')} record at byte {offset} "
+                                                f"is damaged ({exc}): skipped it and read on")
             raise _Damaged(f"the file ends at byte {len(self.data)} without a footer")
         except _Damaged as exc:
-            self.problem = self.problem or f"{self.path}: {exc}"  # the first problem found is reported
+            stop = f"{exc}: read the messages before it"
         except (struct.error, ValueError) as exc:
-            self.problem = self.problem or f"{self.path}: corrupt record ({exc})"
+            stop = f"corrupt record ({exc}): read the messages before it"
+        finally:
+            if skipped > 1:
+                first_skip += f" ({skipped - 1} more damaged records skipped)"
+            found = "; then ".join(part for part in (first_skip, stop) if part)
+            if found:
+                self.problem = f"{self.problem}; {found}" if self.problem else f"{self.path}: {found}"
 
-    def _footer(self, offset: int, length: int) -> None:
+    def _summary_channels(self) -> None:
+        """Schemas and channels from the summary section of a file that ends with an intact footer,
+        so that a damaged chunk that held a channel's definition does not lose the messages after
+        it. A summary that does not parse is ignored: the walk then finds what it can on its own."""
+        foot = len(self.data) - len(MCAP_MAGIC) - 29  # a footer record: opcode, length 20, 20 bytes
+        if foot <= 8 or bytes(self.data[-len(MCAP_MAGIC):]) != MCAP_MAGIC or self.data[foot] != 0x02:
+            return
+        summary_start = struct.unpack_from("<Q", self.data, foot + 9)[0]
+        if not 8 < summary_start < foot:
+            return
+        try:
+            for opcode, body, offset, _cut in self._split(self.data[:foot], summary_start, 0, "the summary"):
+                if opcode in (0x03, 0x04):
+                    self._record(opcode, body, offset, None)
+        except (_Damaged, struct.error, ValueError):
+            pass
+
+    def _footer(self, offset: int, length: int, check_count: bool = True) -> None:
         """A Footer ends the file: it must be followed by the closing magic and nothing else, and
-        the messages read must be as many as the Statistics record counts."""
+        (`check_count`: no record was skipped) the messages read must be as many as the Statistics
+        record counts."""
         end = offset + 9 + length
         if end + len(MCAP_MAGIC) != len(self.data) or bytes(self.data[end:]) != MCAP_MAGIC:
             raise _Damaged(f"a footer record at byte {offset} is not followed by the closing magic "
                            f"at the end of the file ({len(self.data)} bytes)")
         read = sum(t.count for t in self.channels.values())
-        if self.stats_count is not None and read != self.stats_count:
+        if check_count and self.stats_count is not None and read != self.stats_count:
             raise _Damaged(f"{read} messages could be read, the file's statistics count {self.stats_count}")
 
     def _record(self, opcode: int, body: memoryview, offset: int, wanted: set | None) -> RawMessage | None:
@@ -716,13 +751,14 @@ class _Scan:
 
 
 def _default_problem(text: str) -> None:
-    warnings.warn(RecordingDamagedWarning(text + "; read the messages before it"), stacklevel=3)
+    warnings.warn(RecordingDamagedWarning(text), stacklevel=3)
 
 
 def iter_raw(path: str | os.PathLike, topics: Sequence[str] | None = None,
              on_problem: Callable[[str], None] | None = None) -> Iterator[RawMessage]:
-    """Serialised messages of a recording in file order. A damaged file yields what precedes the
-    damage, then calls `on_problem` with a description (default: RecordingDamagedWarning)."""
+    """Serialised messages of a recording in file order. Of a damaged file it yields what it can
+    read (_Scan.events), then calls `on_problem` with a description of the damage and of what was
+    read (default: RecordingDamagedWarning)."""
     scan = _Scan(path)
     yield from scan.events(topics)
     if scan.problem:

@@ -82,7 +82,7 @@ class RecordingPlayer:
 
         def problem(text: str) -> None:
             self.problem = text
-            (on_problem or (lambda t: node.get_logger().warning(t + "; playing the messages before it")))(text)
+            (on_problem or (lambda t: node.get_logger().warning(t + "; playing what was read")))(text)
 
         info = read_info(path)
         everything = list(iter_raw(path, on_problem=problem))

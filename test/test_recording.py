@@ -279,19 +279,72 @@ def test_truncated_file_yields_every_complete_message_before_the_cut(tmp_path):
     assert info.message_count == len(msgs)
 
 
-def test_corrupt_chunk_stops_with_a_clear_error(tmp_path):
+def records(data: bytes) -> list[tuple[int, int, int]]:
+    """(opcode, offset, length) of the top-level records of an MCAP file, walked after the magic."""
+    out, pos = [], 8
+    while pos + 9 <= len(data) - 8:
+        length = int.from_bytes(data[pos + 1:pos + 9], "little")
+        out.append((data[pos], pos, length))
+        pos += 9 + length
+    return out
+
+
+def test_a_corrupt_chunk_is_skipped_and_the_rest_is_read(tmp_path):
     path = tmp_path / "ep.mcap"
     write_episode(path, n_steps=40, chunk_size=8192)
     data = bytearray(path.read_bytes())
-    full = list(iter_raw(path))
-    data[len(data) // 2] ^= 0xFF
+    full = [(m.topic, m.t_ns, m.data) for m in iter_raw(path)]
+    chunks = [(off, n) for op, off, n in records(data) if op == 0x06]
+    assert len(chunks) >= 3
+    off, n = chunks[1]
+    # a byte of the second chunk, which also defines the channels of the later topics (they are read
+    # from the summary section): its CRC no longer matches
+    data[off + 9 + n // 2] ^= 0xFF
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
     problems = []
-    got = list(iter_raw(bad, on_problem=problems.append))
-    assert len(problems) == 1 and ("corrupt" in problems[0] or "unknown" in problems[0])
-    assert 0 < len(got) < len(full)
-    assert [(m.topic, m.t_ns) for m in got] == [(m.topic, m.t_ns) for m in full[:len(got)]]
+    got = [(m.topic, m.t_ns, m.data) for m in iter_raw(bad, on_problem=problems.append)]
+    assert len(problems) == 1 and f"Chunk record at byte {off}" in problems[0] and "CRC" in problems[0]
+    assert "skipped it and read on" in problems[0]
+    lost = len(full) - len(got)
+    assert 0 < lost < len(full) // 2
+    first = next(i for i, (a, b) in enumerate(zip(got, full)) if a != b)
+    assert got == full[:first] + full[first + lost:]  # exactly one run of messages is missing
+    info = read_info(bad)
+    assert not info.complete and info.message_count == len(got) and "CRC" in info.problem
+
+
+def test_a_corrupt_metadata_record_loses_the_metadata_only(tmp_path):
+    path = tmp_path / "ep.mcap"
+    write_episode(path, n_steps=10)
+    data = bytearray(path.read_bytes())
+    full = [(m.topic, m.t_ns, m.data) for m in iter_raw(path)]
+    off = next(off for op, off, _n in records(data) if op == 0x0C)  # the run metadata, before the messages
+    assert read_info(path).run["method"] == "ours"
+    data[off + 9 + 4] ^= 0xFF  # the first byte of its name: no longer UTF-8
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.warns(RecordingDamagedWarning, match=f"Metadata record at byte {off} is damaged"):
+        got = [(m.topic, m.t_ns, m.data) for m in iter_raw(bad)]
+    assert got == full
+    info = read_info(bad)
+    assert not info.complete and info.run == {} and info.message_count == len(full)
+
+
+def test_damaged_framing_stops_with_what_was_read_before_it(tmp_path):
+    path = tmp_path / "ep.mcap"
+    write_episode(path, n_steps=40, chunk_size=8192)
+    data = bytearray(path.read_bytes())
+    full = [(m.topic, m.t_ns) for m in iter_raw(path)]
+    off = [off for op, off, _n in records(data) if op == 0x06][1]
+    data[off] = 0x42  # the second chunk's opcode: no record type, the walk cannot go on
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    problems = []
+    got = [(m.topic, m.t_ns) for m in iter_raw(bad, on_problem=problems.append)]
+    assert len(problems) == 1 and "unknown record opcode 0x42" in problems[0]
+    assert "read the messages before it" in problems[0]
+    assert 0 < len(got) < len(full) and got == full[:len(got)]
 
 
 def test_not_an_mcap_file_or_missing_is_a_clear_error(tmp_path):
