@@ -7,17 +7,20 @@
     use_sim_time: false
     # Jazzy's diff-drive controller takes TwistStamped on /cmd_vel
     cmd_vel_stamped: true
-    # a_prev is what the shield last commanded (the tracker's twist is noisy)
+    # a_prev is what the shield last commanded (the tracker's twist is noisy); no /cmd_vel within
+    # cmd_vel_timeout_s (start-up, the shield restarted) reads as a_prev = 0
     prev_action_source: cmd_vel
     topics:
-      scan: /scan                 # the ROSbot XL's lidar driver (RPLIDAR S1/S2/S3)
+      scan: /scan                 # the ROSbot XL's lidar driver (RPLIDAR S1/S2/S3); if the lidar sees
+                                  # the robot's own body or antenna, use a laser_filters box filter's output
       odom: /odometry/filtered    # robot_localization EKF; use the tracker's odometry topic if one is fitted
       goal: /goal_pose            # RViz "2D Goal Pose" or any PoseStamped in the odom frame
       cmd_vel: /cmd_vel
     # The RPLIDAR's 0° points to the cable side, i.e. backwards on the ROSbot XL mount; the scan
     # adapter rotates every beam by this yaw into base_link. Verify with an object in front.
     lidar_yaw_offset_rad: 3.14159
-    # input freshness on a real robot: the lidar runs at 10 Hz, the EKF at 20+ Hz
+    # input freshness on a real robot: the lidar runs at 10 Hz (the task node uses every other scan:
+    # the loop runs at the trained 5 Hz), the EKF at 20+ Hz
     scan_timeout_s: 0.3
     odom_timeout_s: 0.3
     robot:
@@ -37,6 +40,11 @@
 shield:
   ros__parameters:
     mode: dynamic
+
+task_policy:
+  ros__parameters:
+    # stop within world.goal_tolerance_m (0.3 m) of the goal; in training the goal was moved on instead
+    stop_at_goal: true
 
 supervisor:
   ros__parameters:

@@ -17,6 +17,7 @@ import yaml
 from .cli import json_line
 from .core import config as core_config
 from .core import spaces
+from .core.sync import ScanDecimator, tick_min_interval_ns
 
 
 def load_profile(path: str, node_name: str = "") -> dict:
@@ -88,7 +89,7 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float) -> lis
     node.create_subscription(LaserScan, scan_t, lambda m: got["scan"].append((time.monotonic(), m)), ros_io.SENSOR_QOS)
     node.create_subscription(Odometry, odom_t, lambda m: got["odom"].append((time.monotonic(), m)), ros_io.ODOM_QOS)
     end = time.monotonic() + timeout_s
-    while time.monotonic() < end and (len(got["scan"]) < 5 or len(got["odom"]) < 5):
+    while time.monotonic() < end and (len(got["scan"]) < 12 or len(got["odom"]) < 5):
         rclpy.spin_once(node, timeout_sec=0.05)
     results = []
     if got["scan"]:
@@ -97,9 +98,11 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float) -> lis
             scan01, sectors = ros_io.scan_msg_to_arrays(m, cfg, yaw)
             rate = (len(got["scan"]) - 1) / max(got["scan"][-1][0] - got["scan"][0][0], 1e-9)
             near = float(scan01.min() * cfg.lidar.range_max_m)
-            ok = rate >= 1.0 / cfg.robot.dt_s * 0.9 if len(got["scan"]) > 1 else False
+            loop, why = loop_rate([ros_io.stamp_to_ns(s.header.stamp) for _, s in got["scan"]], cfg.robot.dt_s)
+            need = 0.9 / cfg.robot.dt_s
+            ok = len(got["scan"]) > 1 and rate >= need and loop >= need
             results.append((f"scan {scan_t}", ok, f"{len(m.ranges)} raw beams, {math.degrees(m.angle_increment):.2f}° step, "
-                            f"{rate:.1f} Hz (need ≥ {0.9 / cfg.robot.dt_s:.1f}), nearest {near:.2f} m"))
+                            f"{rate:.1f} Hz, loop {loop:.1f} Hz (need ≥ {need:.1f}{why}), nearest {near:.2f} m"))
         except ValueError as exc:
             results.append((f"scan {scan_t}", False, str(exc)))
     else:
@@ -120,6 +123,18 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float) -> lis
     node.destroy_node()
     rclpy.try_shutdown()
     return results
+
+
+def loop_rate(stamps_ns: list[int], dt_s: float) -> tuple[float, str]:
+    """The rate [Hz] the task node ticks at from scans with these header stamps (its tick_at_dt
+    decimation, by stamp), and a note when it cannot keep the loop at 1/dt."""
+    dec = ScanDecimator(tick_min_interval_ns(dt_s))
+    used = [t for t in stamps_ns if not dec.skip(t)]
+    span_s = (max(used) - min(used)) * 1e-9 if len(used) > 1 else 0.0
+    if span_s <= 0:
+        return 0.0, "; the scans' stamps do not advance"
+    rate = (len(used) - 1) / span_s
+    return rate, "" if rate >= 0.9 / dt_s else f"; the lidar's period does not divide dt = {dt_s:g} s"
 
 
 def main(argv: list[str] | None = None) -> int:

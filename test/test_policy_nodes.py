@@ -225,3 +225,42 @@ def test_stamps_round_trip_and_clamp_to_the_int32_seconds_of_a_time_message():
     t = ros_io.ns_to_stamp(bad_clock)
     assert (t.sec, t.nanosec) == (2**31 - 1, 999_999_999)
     assert ros_io.ns_to_stamp(-(10**30)).sec == -(2**31)
+
+
+@pytest.mark.parametrize("tick_at_dt, expected", [(True, 5), (False, 10)])
+def test_task_node_ticks_at_dt_whatever_the_lidar_rate(graph, policies, tick_at_dt, expected):
+    """A 10 Hz lidar (scans 0.1 s apart): the loop keeps the trained 5 Hz; the same stamp again
+    (the lockstep simulator repeating an unanswered observation) is answered."""
+    node, out, pubs, ex = _task_rig(graph, policies, tick_at_dt=tick_at_dt)
+    _, (scan, odom, goal) = _world_msgs()
+    pubs["/goal_pose"].publish(goal)
+    for k in range(10):
+        scan.header.stamp = odom.header.stamp = ros_io.ns_to_stamp(k * 100_000_000)
+        pubs["/odom"].publish(odom)
+        pubs["/scan"].publish(scan)
+        assert spin_until(ex, lambda: node.stats["published"] + node.stats["scans_skipped"] == k + 1, timeout_s=3.0), (k, node.stats)
+        assert spin_until(ex, lambda: len(out.msgs) == node.stats["published"], timeout_s=3.0)  # depth 1: one at a time
+    assert len(out.msgs) == expected and node.stats["scans_skipped"] == 10 - expected
+    scan.header.stamp = odom.header.stamp = ros_io.ns_to_stamp((8 if tick_at_dt else 9) * 100_000_000)
+    pubs["/odom"].publish(odom)
+    pubs["/scan"].publish(scan)  # the stamp of the last scan answered, again
+    assert spin_until(ex, lambda: len(out.msgs) == expected + 1, timeout_s=3.0)
+
+
+def test_task_node_stops_at_the_goal_when_asked(graph, policies):
+    node, out, pubs, ex = _task_rig(graph, policies, stop_at_goal=True)
+    res, (scan, odom, goal) = _world_msgs()
+    near = ros_io.make_goal_msg(res.pose[:2] + np.array([0.2, 0.1]), goal.header.stamp)  # 0.22 m < 0.3 m
+    pubs["/goal_pose"].publish(near)
+    pubs["/odom"].publish(odom)
+    pubs["/scan"].publish(scan)
+    assert spin_until(ex, lambda: len(out.msgs) == 1)
+    assert ros_io.twist_to_vel(out.msgs[0]).tolist() == [0.0, 0.0] and node.stats["at_goal"] == 1
+    assert "at the goal" in node.status_note()
+    pubs["/goal_pose"].publish(goal)  # a goal farther away: the policy drives again
+    spin_until(ex, lambda: False, timeout_s=0.2)
+    scan.header.stamp = odom.header.stamp = ros_io.ns_to_stamp(400_000_000)
+    pubs["/odom"].publish(odom)
+    pubs["/scan"].publish(scan)
+    assert spin_until(ex, lambda: len(out.msgs) == 2)
+    assert np.any(ros_io.twist_to_vel(out.msgs[1]) != 0) and node.status_note() == ""

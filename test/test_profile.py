@@ -78,3 +78,79 @@ def test_preflight_checks_the_node_sections_of_a_profile(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "section supervisor" in out and "shield.weight_smoothing=1.5: expected in [0, 0.99]" in out
     assert preflight.main(["--profile", PROFILE, "--policy", POLICY, "--no-topics"]) == 0
+
+
+def test_the_profile_loop_starts_without_a_cmd_vel_and_then_uses_it(ros_context):
+    """prev_action_source=cmd_vel: the first tick cannot wait for the loop's own output. With no
+    /cmd_vel within cmd_vel_timeout_s, a_prev is zero; once one comes, it is a_prev."""
+    import numpy as np
+    from geometry_msgs.msg import PoseStamped, TwistStamped
+    from nav_msgs.msg import Odometry
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from sensor_msgs.msg import LaserScan
+    from std_msgs.msg import Float32MultiArray
+
+    from dynshield_ros import ros_io
+    from dynshield_ros.core.pipeline import task_step
+    from dynshield_ros.core.sac import load_policy
+    from dynshield_ros.core.world import World
+    from rosutil import Collector, spin_until
+
+    task, params = _make(ros_context, "task_policy")
+    sup, _ = _make(ros_context, "supervisor")
+    probe = Node("probe", context=ros_context)
+    ex = SingleThreadedExecutor(context=ros_context)
+    for n in (task, sup, probe):
+        ex.add_node(n)
+    try:
+        out = Collector(probe, ros_io.twist_type(False), "/task/cmd_vel", ros_io.CMD_QOS)
+        weights = Collector(probe, Float32MultiArray, "/shield/weights", ros_io.CMD_QOS)
+        pubs = {"scan": probe.create_publisher(LaserScan, params["topics.scan"], ros_io.SENSOR_QOS),
+                "odom": probe.create_publisher(Odometry, params["topics.odom"], ros_io.ODOM_QOS),
+                "goal": probe.create_publisher(PoseStamped, params["topics.goal"], ros_io.GOAL_QOS),
+                "cmd": probe.create_publisher(TwistStamped, params["topics.cmd_vel"], ros_io.CMD_QOS)}
+        assert spin_until(ex, lambda: all(p.get_subscription_count() > 0 for p in pubs.values()))
+        w = World(task.cfg)
+        res = w.reset(0)
+        w.close()
+        goal = res.goal
+        pubs["goal"].publish(ros_io.make_goal_msg(goal, ros_io.ns_to_stamp(0)))
+        policy = load_policy(params["policy_path"])
+
+        def tick(k):
+            stamp = ros_io.ns_to_stamp(k * 200_000_000)
+            scan = ros_io.make_scan_msg(res.ranges, stamp, "laser", task.cfg)
+            pubs["odom"].publish(ros_io.make_odom_msg(res.pose, res.velocity, stamp))
+            pubs["scan"].publish(scan)
+            scan01, _ = ros_io.scan_msg_to_arrays(scan, task.cfg, task.yaw_offset)
+            return scan01
+
+        scan01 = tick(1)
+        assert spin_until(ex, lambda: len(out.msgs) == 1 and len(weights.msgs) == 0, timeout_s=5.0), task.stats
+        assert task.stats["prev_action_zero"] == 1
+        want = task_step(policy, scan01, np.zeros(2), res.pose, goal, task.cfg)[2]
+        np.testing.assert_allclose(ros_io.twist_to_vel(out.msgs[0]), want, atol=1e-5)
+        assert spin_until(ex, lambda: len(weights.msgs) == 1, timeout_s=5.0), sup.stats  # no /cmd_vel either
+
+        cmd = TwistStamped()
+        cmd.twist.linear.x, cmd.twist.angular.z = 0.3, 0.2
+        pubs["cmd"].publish(cmd)  # the shield's answer to the first tick
+        spin_until(ex, lambda: False, timeout_s=0.2)
+        scan01 = tick(2)
+        assert spin_until(ex, lambda: len(out.msgs) == 2, timeout_s=5.0), task.stats
+        want = task_step(policy, scan01, np.array([0.3, 0.2]), res.pose, goal, task.cfg)[2]
+        np.testing.assert_allclose(ros_io.twist_to_vel(out.msgs[1]), want, atol=1e-5)
+        assert task.stats["prev_action_zero"] == 1
+    finally:
+        ex.shutdown()
+        for n in (task, sup, probe):
+            n.destroy_node()
+
+
+@pytest.mark.parametrize("lidar_hz, loop_hz, note", [(10.0, 5.0, ""), (5.0, 5.0, ""), (20.0, 5.0, ""),
+                                                     (7.0, 3.5, "does not divide"), (None, 0.0, "do not advance")])
+def test_preflight_reports_the_loop_rate_the_task_node_will_tick_at(lidar_hz, loop_hz, note):
+    stamps = [0] * 12 if lidar_hz is None else [int(round(k * 1e9 / lidar_hz)) for k in range(12)]
+    rate, why = preflight.loop_rate(stamps, 0.2)
+    assert rate == pytest.approx(loop_hz, rel=1e-6) and (note in why if note else why == "")

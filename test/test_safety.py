@@ -130,7 +130,7 @@ def test_one_command_per_scan_with_the_supervisor_weights():
         np.testing.assert_allclose(sh.calls[-1][1], GOOD_W)
         assert lay.watchdog(k * DT + 0.1) is None  # healthy: the watchdog is silent
     lay.put_odom(1.0)
-    assert lay.put_scan(1.0, scan(10)) is None  # a scan alone does not tick
+    assert lay.put_scan(1.0, scan(int(1e9))) is None  # a scan alone does not tick
     assert lay.put_weights(1.01, GOOD_W) is None
     assert lay.counts["commands"] == 5
     level, msg, values = lay.diagnostics(1.05)
@@ -292,6 +292,45 @@ def test_task_timeout_decelerates_within_limits_then_stops_then_silence():
     zero_at = next(t for t, a, _ in out if np.allclose(a, 0))
     assert zero_at - out[0][0] == pytest.approx(0.75, abs=0.051)  # 0.8 rad/s at 1 rad/s²
     assert out[-1][0] - zero_at == pytest.approx(0.5, abs=0.051)
+    # silent now, but the diagnostics keep saying that the task command is missing
+    assert "decelerate to zero" in lay.diagnostics(now)[1]  # this window: what was published
+    lay.put_odom(now + 0.05)
+    lay.put_scan(now + 0.05, scan(int((now + 0.05) * 1e9)))
+    level, msg, values = lay.diagnostics(now + 0.1)  # the next window: nothing was published
+    assert level == safety.WARN and "task:" in msg and "not commanding" in msg
+    assert values["source_task"] == "task_stale"
+
+
+def test_a_task_command_never_received_is_a_warning_not_ok():
+    lay = layer("passthrough")
+    for k in range(5):
+        lay.put_odom(k * DT)
+        assert lay.put_scan(k * DT, scan(int(k * DT * 1e9))) is None
+    level, msg, _ = lay.diagnostics(1.0)
+    assert level == safety.WARN and "task: no message received" in msg
+
+
+def test_a_tick_whose_scan_grew_stale_waiting_for_the_task_command_stops():
+    lay = layer("passthrough", scan_timeout_s=0.3)
+    lay.put_odom(0.0)
+    assert lay.put_scan(0.0, scan(0)) is None
+    lay.put_odom(0.45)
+    cmd = lay.put_task(0.45, np.array([0.5, 0.0]))  # e.g. slow inference: the scan is 0.45 s old
+    assert cmd.decision == "stop" and cmd.reasons == ["scan_stale"] and np.all(cmd.action == 0)
+    assert cmd.level == safety.ERROR and "0.45 s old" in cmd.detail
+
+
+def test_a_scan_stamped_before_the_previous_one_stops_and_says_why():
+    lay = layer("passthrough")
+    (cmd,) = tick(lay, 0.0, stamp_ns=5_000_000_000)
+    assert cmd.decision == "passthrough"
+    (cmd,) = tick(lay, DT, stamp_ns=1_000_000_000)  # a second publisher on /scan, or a replay
+    assert cmd.decision == "stop" and cmd.reasons == ["scan_invalid"]
+    assert "before the previous scan's 5.000 s" in cmd.detail
+    (cmd,) = tick(lay, 2 * DT, stamp_ns=1_200_000_000)  # later than the last one received: usable
+    assert cmd.decision == "passthrough"
+    (cmd,) = tick(lay, 3 * DT, stamp_ns=1_200_000_000)  # the same stamp again (a repeated scan): usable
+    assert cmd.decision == "passthrough"
 
 
 def test_nothing_is_published_before_the_loop_was_ever_active():

@@ -5,8 +5,11 @@ why, is decided here so that every rule can be tested without ROS. Organised lik
 collision_monitor, in three named pieces that the layer only combines:
 
 - **sources** (`Source`): each input owns its timeout and validity. /scan and /odom missing,
-  stale or malformed → stop (ERROR); /task/cmd_vel older than `velocity_timeout_s` → decelerate
-  to zero within the deceleration limits (WARN), like Nav2's velocity_smoother.
+  stale or malformed → stop (ERROR), also at a tick whose scan grew stale waiting for the task
+  command; a scan stamped before the previous one (a second publisher on /scan, a replay) is
+  malformed; /task/cmd_vel older than `velocity_timeout_s` → decelerate to zero within the
+  deceleration limits (WARN), like Nav2's velocity_smoother, and WARN on /diagnostics for as long
+  as it stays missing.
 - **optimisation** (`GuardedShield`): one shield solve with its failure modes — an exception, a
   non-finite action, the dynamic shield's own fallback (no start converged), the tuned shield's
   solver failure, or a solve slower than `shield.time_budget_s` — turned into the fallback chain
@@ -390,9 +393,16 @@ class SafetyLayer:
         self.window_notes: dict[str, str] = {}
         self.last_decision = "none"
         self.last_reasons: list[str] = []
+        self.last_scan_stamp_ns: int | None = None
 
     # ----- inputs -------------------------------------------------------------------------------
     def put_scan(self, now: float, scan: ScanInput) -> Command | None:
+        if scan.sectors is not None and scan.stamp_ns is not None and self.last_scan_stamp_ns is not None \
+                and scan.stamp_ns < self.last_scan_stamp_ns:  # two publishers on /scan, or a replay
+            scan = ScanInput(None, f"stamp {scan.stamp_ns * 1e-9:.3f} s is before the previous scan's "
+                                   f"{self.last_scan_stamp_ns * 1e-9:.3f} s (a second publisher?)", scan.stamp_ns)
+        if scan.stamp_ns is not None:
+            self.last_scan_stamp_ns = scan.stamp_ns
         self.sources["scan"].put(now, scan.problem if scan.sectors is None else "")
         self.sync.put("scan", scan, now)
         return self._maybe_tick(now)
@@ -443,12 +453,8 @@ class SafetyLayer:
         self.counts["ticks"] += 1
         scan: ScanInput = values["scan"]
         received = self.sync.slots["scan"].t
-        faults = []
-        if scan.sectors is None:
-            faults.append(("scan_invalid", f"scan: {scan.problem}"))
-        odom = self.sources["odom"].fault(now)
-        if odom:
-            faults.append(odom)
+        # the tick's scan is the newest (put_scan updates both); it may have waited for the task command
+        faults = [f for f in (self.sources["scan"].fault(now), self.sources["odom"].fault(now)) if f]
         if faults:
             cmd = Command(self.policy.stop(), "stop", [f[0] for f in faults], ERROR, "tick",
                           scan_stamp_ns=scan.stamp_ns, scan_received=received, detail="; ".join(f[1] for f in faults))
@@ -561,10 +567,13 @@ class SafetyLayer:
     def diagnostics(self, now: float) -> tuple[int, str, dict[str, Any]]:
         """(level, message, key → value) of the last window; starts a new window."""
         state = [f for f in (self.sources["scan"].fault(now), self.sources["odom"].fault(now)) if f]
-        level = max(self.window_level, ERROR if state else OK)
+        task = self.sources["task"].fault(now)  # after the bounded stop the watchdog is silent; say so here
+        level = max(self.window_level, ERROR if state else OK, WARN if task else OK)
         notes = dict(self.window_notes)
         for code, text in state:
             notes.setdefault(code, text)
+        if task:
+            notes.setdefault("task_timeout", f"{task[1]} → not commanding the robot")
         msg = "; ".join(notes.values()) if notes else f"ok: {self.mode} shield"
         solve, lat = self.solve_stats.summary(1e3), self.latency_stats.summary(1e3)
         over, s2c = self.overhead_stats.summary(1e3), self.scan_to_cmd_stats.summary(1e3)

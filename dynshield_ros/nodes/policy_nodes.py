@@ -8,7 +8,15 @@ recorded layout against this configuration and refuse a mismatch. They publish o
 every per-tick input has arrived anew (core.sync.TickSync) and no input is stale; otherwise they
 publish nothing and say why on /diagnostics. The previously applied action a_prev is the twist of
 /odom (`prev_action_source:=odom`, stamped with the scan it belongs to and zero after a reset) or
-the last /cmd_vel (`prev_action_source:=cmd_vel`).
+the last /cmd_vel (`prev_action_source:=cmd_vel`), which reads as zero while none has come within
+`cmd_vel_timeout_s` (at start-up, or after the shield stopped publishing): the loop's own output
+cannot hold back its first tick.
+
+The loop runs at the trained rate 1/robot.dt_s whatever the lidar's rate: task_policy_node skips a
+scan stamped less than 0.9·dt after the last scan it used (`tick_at_dt`, on by default; a scan
+with the same stamp, which the lockstep simulator repeats, is used). The supervisor and the shield
+tick on its output, so they follow. A 10 Hz lidar gives a 5 Hz loop; a lidar whose period does
+not divide dt gives a slower one (`dynshield preflight` reports it).
 
 supervisor_node passes the policy's action through core.pipeline.WeightSmoother
 (`shield.weight_smoothing`, 0: off, as trained), reset by a `reset` on /episode/events, after a
@@ -33,7 +41,7 @@ from ..core import config as core_config
 from ..core import spaces
 from ..core.pipeline import WeightSmoother, supervisor_step, task_step
 from ..core.sac import load_policy
-from ..core.sync import TickSync
+from ..core.sync import ScanDecimator, TickSync, tick_min_interval_ns
 
 
 def default_policy_path(env: str, method: str, agent: str) -> str:
@@ -53,11 +61,13 @@ INPUTS = {
 class PolicyNode(Node):
     """What both policy nodes share: parameters, policy loading, the tick gate, diagnostics.
 
-    Subclasses define AGENT, OUTPUT, `input_spec()` → (per-tick inputs, latest inputs), `expected_layout()`,
-    `compute(values)` and `publish(out)`.
+    Subclasses define AGENT, OUTPUT, TICKS_ON_SCAN, `input_spec()` → (per-tick inputs, latest inputs),
+    `expected_layout()`, `compute(values)` and `publish(out)`.
     """
 
     AGENT = ""
+    TICKS_ON_SCAN = False
+    """The node's tick follows the scan alone (it heads the loop): it keeps the loop at 1/dt."""
     OUTPUT: tuple = ()
     """(message type, topic parameter, default topic) of what the node publishes."""
 
@@ -75,6 +85,8 @@ class PolicyNode(Node):
             raise ValueError(f"parameter prev_action_source={self.prev_source!r}: expected 'odom' or 'cmd_vel'")
         self.stamped = bool(p("cmd_vel_stamped", False, "/cmd_vel is TwistStamped"))
         self.goal_per_tick = bool(p("goal_per_tick", False, "wait for a /goal_pose every tick (lockstep simulation)"))
+        self.decimator = ScanDecimator(tick_min_interval_ns(self.cfg.robot.dt_s) if self.TICKS_ON_SCAN and bool(
+            p("tick_at_dt", True, "skip scans stamped less than 0.9·robot.dt_s after the last one used")) else 0)
         self.yaw_offset = float(p("lidar_yaw_offset_rad", 0.0, "lidar mounting yaw in base_link", -3.1416, 3.1416))
         max_age = {"scan": float(p("scan_timeout_s", 0.5, "max age of /scan", 0.01, 60.0)),
                    "odom": float(p("odom_timeout_s", 0.5, "max age of /odom", 0.01, 60.0)),
@@ -91,7 +103,9 @@ class PolicyNode(Node):
         self.pub = self.create_publisher(msg_type, p(f"topics.{param}", default, "output topic"), ros_io.CMD_QOS)
         self.subscribe_events(p)  # before the inputs: a reset is handled before the reset's scan
         per_tick, latest = self.input_spec()
-        self.sync = TickSync(per_tick, latest, max_age)
+        # a_prev from /cmd_vel: none within its timeout reads as zero (the robot is not being driven)
+        defaults = {"cmd": ros_io.twist_type(self.stamped)()} if "cmd" in per_tick + latest else {}
+        self.sync = TickSync(per_tick, latest, max_age, defaults)
         self.max_gap_s = max(max_age.values())  # longer without output: the state kept across ticks is dropped
         self._last_out_t = -float("inf")
         for name in per_tick + latest:
@@ -99,7 +113,7 @@ class PolicyNode(Node):
             topic = p(f"topics.{param}", default, f"topic of the {name} input")
             self.create_subscription(msg_type or ros_io.twist_type(self.stamped), topic,
                                      lambda m, n=name: self._put(n, m), qos)
-        self.stats = {"published": 0, "stale": 0, "bad_input": 0}
+        self.stats = {"published": 0, "stale": 0, "bad_input": 0, "prev_action_zero": 0, "scans_skipped": 0}
         self.infer_ms: list[float] = []
         self.last_problem = ""
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -110,6 +124,10 @@ class PolicyNode(Node):
 
     def forget(self) -> None:
         """Drop the state kept across ticks (a tick without output, an episode reset)."""
+
+    def status_note(self) -> str:
+        """What the diagnostics say while all is well ("" → "ok")."""
+        return ""
 
     def prev_input(self) -> str:
         return "odom" if self.prev_source == "odom" else "cmd"
@@ -122,10 +140,15 @@ class PolicyNode(Node):
 
     def _put(self, name: str, msg) -> None:
         now = time.monotonic()
-        self.sync.put(name, msg, now)
-        if not self.sync.ready():
+        if name == "scan" and self.decimator.skip(ros_io.stamp_to_ns(msg.header.stamp)):
+            self.stats["scans_skipped"] += 1
             return
-        values = self.sync.take()
+        self.sync.put(name, msg, now)
+        if not self.sync.ready(now):
+            return
+        if self.sync.defaulted(now):
+            self.stats["prev_action_zero"] += 1
+        values = self.sync.take(now)
         stale = self.sync.stale(now)
         if stale:
             self.stats["stale"] += 1
@@ -171,7 +194,7 @@ class PolicyNode(Node):
         values = {"policy": self.policy_path, "inference_ms_median": float(np.median(ms)),
                   "inference_ms_p99": float(np.percentile(ms, 99)), **self.stats,
                   **{f"age_{n}_s": self.sync.age(n, now) for n in self.sync.slots}}
-        msg = self.last_problem or ("stale or missing input: " + ", ".join(stale) if stale else "ok")
+        msg = self.last_problem or ("stale or missing input: " + ", ".join(stale) if stale else self.status_note() or "ok")
         self.last_problem = ""
         self.pub_diag.publish(ros_io.diagnostic_array(
             self.get_clock().now().to_msg(), [ros_io.diagnostic(self.get_name(), level, msg, values)]))
@@ -179,11 +202,20 @@ class PolicyNode(Node):
 
 class TaskPolicyNode(PolicyNode):
     AGENT = "task"
+    TICKS_ON_SCAN = True
     OUTPUT = (Twist, "task_cmd_vel", "/task/cmd_vel")
 
     def __init__(self, **kwargs):
         super().__init__("task_policy", **kwargs)
         ros_io.warn_if_smoothing_set(self, self.cfg)
+        self.stop_at_goal = bool(self.declare_parameter("stop_at_goal", False, ros_io.describe(
+            "stop_at_goal", "within world.goal_tolerance_m of the goal publish zero, not the policy's action "
+            "(a real robot; the simulator moves the goal on instead)")).value)
+        self.stats["at_goal"] = 0
+        self.at_goal = False
+
+    def status_note(self) -> str:
+        return f"at the goal (within {self.cfg.world.goal_tolerance_m:g} m): publishing zero" if self.at_goal else ""
 
     def input_spec(self):
         # the pose comes from /odom, so /odom is always per-tick (pose and scan of one tick)
@@ -197,6 +229,10 @@ class TaskPolicyNode(PolicyNode):
         scan01, _sectors = ros_io.scan_msg_to_arrays(values["scan"], self.cfg, self.yaw_offset)
         pose = ros_io.odom_to_pose(values["odom"])
         goal = self.goal_xy(values)
+        self.at_goal = self.stop_at_goal and np.hypot(*(goal - pose[:2])) <= self.cfg.world.goal_tolerance_m
+        if self.at_goal:  # the policy never learnt to stand at a goal: in training it was moved on
+            self.stats["at_goal"] += 1
+            return np.zeros(2)
         _obs, _a, a_vel = task_step(self.policy, scan01, self.prev_action(values), pose, goal, self.cfg,
                                     deterministic=self.deterministic)
         return a_vel
