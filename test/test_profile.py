@@ -154,3 +154,49 @@ def test_preflight_reports_the_loop_rate_the_task_node_will_tick_at(lidar_hz, lo
     stamps = [0] * 12 if lidar_hz is None else [int(round(k * 1e9 / lidar_hz)) for k in range(12)]
     rate, why = preflight.loop_rate(stamps, 0.2)
     assert rate == pytest.approx(loop_hz, rel=1e-6) and (note in why if note else why == "")
+
+
+def test_the_profile_drives_the_simulated_robot_in_realtime(ros_context):
+    """The three nodes with the real-robot profile (TwistStamped, a_prev from /cmd_vel, the
+    profile's topics and timeouts, stop_at_goal), wall clock, no lockstep: the simulator stands
+    in for the robot's drivers. The loop must start on its own and keep the robot moving."""
+    import numpy as np
+    from geometry_msgs.msg import TwistStamped
+    from nav_msgs.msg import Odometry
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.node import Node
+
+    from dynshield_ros import ros_io
+    from dynshield_ros.nodes.rosbot_sim_node import RosbotSimNode
+    from rosutil import Collector, spin_until
+
+    sim_yaw = {"lidar_yaw_offset_rad": 0.0}  # the simulated lidar is mounted without a turn
+    params = preflight.load_profile(PROFILE, "task_policy")
+    nodes = []
+    for name in NODES:
+        cls, agent = NODES[name]
+        p = {**preflight.load_profile(PROFILE, name), **sim_yaw}
+        if agent:
+            p["policy_path"] = os.path.join(POLICY, f"{agent}.pt")
+        nodes.append(cls(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in p.items()]))
+    sim = RosbotSimNode(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in {
+        "mode": "realtime", "cmd_vel_stamped": True, "topics.odom": params["topics.odom"], "seed": 0}.items()])
+    nodes.append(sim)
+    probe = Node("probe", context=ros_context)
+    cmds = Collector(probe, TwistStamped, params["topics.cmd_vel"], ros_io.CMD_QOS)
+    odoms = Collector(probe, Odometry, params["topics.odom"], ros_io.ODOM_QOS)
+    ex = MultiThreadedExecutor(num_threads=4, context=ros_context)
+    for n in nodes + [probe]:
+        ex.add_node(n)
+    try:
+        assert spin_until(ex, lambda: sum(c.twist.linear.x > 0.05 for c in cmds.msgs) >= 10, timeout_s=30.0), \
+            (len(cmds.msgs), nodes[0].stats)
+        task_node = nodes[0]
+        assert task_node.stats["prev_action_zero"] >= 1  # the first tick, before any /cmd_vel
+        assert task_node.stats["published"] > task_node.stats["prev_action_zero"]  # then the shield's
+        xy = np.array([[o.pose.pose.position.x, o.pose.pose.position.y] for o in odoms.msgs])
+        assert np.max(np.linalg.norm(xy - xy[0], axis=1)) > 0.2  # the robot moved
+    finally:
+        ex.shutdown()
+        for n in nodes + [probe]:
+            n.destroy_node()
