@@ -69,7 +69,8 @@ def check_policies(policy_dir: str, cfg: core_config.Config) -> list[tuple[str, 
     return out
 
 
-def check_topics(params: dict, cfg: core_config.Config, timeout_s: float) -> list[tuple[str, bool, str]]:
+def check_topics(params: dict, cfg: core_config.Config, timeout_s: float,
+                 tick_at_dt: bool = True) -> list[tuple[str, bool, str]]:
     import numpy as np  # noqa: PLC0415
     import rclpy  # noqa: PLC0415
     from rclpy.node import Node  # noqa: PLC0415
@@ -98,9 +99,10 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float) -> lis
             scan01, sectors = ros_io.scan_msg_to_arrays(m, cfg, yaw)
             rate = (len(got["scan"]) - 1) / max(got["scan"][-1][0] - got["scan"][0][0], 1e-9)
             near = float(scan01.min() * cfg.lidar.range_max_m)
-            loop, why = loop_rate([ros_io.stamp_to_ns(s.header.stamp) for _, s in got["scan"]], cfg.robot.dt_s)
+            loop, why = loop_rate([ros_io.stamp_to_ns(s.header.stamp) for _, s in got["scan"]], cfg.robot.dt_s,
+                                  tick_at_dt)
             need = 0.9 / cfg.robot.dt_s
-            ok = len(got["scan"]) > 1 and rate >= need and loop >= need
+            ok = len(got["scan"]) > 1 and rate >= need and not why
             results.append((f"scan {scan_t}", ok, f"{len(m.ranges)} raw beams, {math.degrees(m.angle_increment):.2f}° step, "
                             f"{rate:.1f} Hz, loop {loop:.1f} Hz (need ≥ {need:.1f}{why}), nearest {near:.2f} m"))
         except ValueError as exc:
@@ -125,16 +127,20 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float) -> lis
     return results
 
 
-def loop_rate(stamps_ns: list[int], dt_s: float) -> tuple[float, str]:
-    """The rate [Hz] the task node ticks at from scans with these header stamps (its tick_at_dt
-    decimation, by stamp), and a note when it cannot keep the loop at 1/dt."""
-    dec = ScanDecimator(tick_min_interval_ns(dt_s))
+def loop_rate(stamps_ns: list[int], dt_s: float, tick_at_dt: bool = True) -> tuple[float, str]:
+    """The rate [Hz] the task node ticks at from scans with these header stamps (with `tick_at_dt`,
+    after its decimation by stamp), and a note when that is not the trained 1/dt."""
+    dec = ScanDecimator(tick_min_interval_ns(dt_s) if tick_at_dt else 0)
     used = [t for t in stamps_ns if not dec.skip(t)]
-    span_s = (max(used) - min(used)) * 1e-9 if len(used) > 1 else 0.0
+    span_s = (used[-1] - used[0]) * 1e-9 if len(used) > 1 else 0.0
     if span_s <= 0:
         return 0.0, "; the scans' stamps do not advance"
     rate = (len(used) - 1) / span_s
-    return rate, "" if rate >= 0.9 / dt_s else f"; the lidar's period does not divide dt = {dt_s:g} s"
+    if rate < 0.9 / dt_s:
+        return rate, f"; below 1/dt = {1 / dt_s:g} Hz: a lidar period that does not divide dt, or scans lost"
+    if rate > 1.1 / dt_s:
+        return rate, f"; above 1/dt = {1 / dt_s:g} Hz: the policies were trained at dt = {dt_s:g} s (tick_at_dt)"
+    return rate, ""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -162,7 +168,8 @@ def main(argv: list[str] | None = None) -> int:
         policy = args.policy or os.path.join(core_config.share_dir(), "policies", cfg.world.env, "ours")
         results += check_policies(policy, cfg)
         if not args.no_topics:
-            results += check_topics(params, cfg, args.timeout)
+            decimate = bool(load_profile(args.profile, "task_policy").get("tick_at_dt", True))
+            results += check_topics(params, cfg, args.timeout, decimate)
     for name, ok, text in results:
         print(f"[{'PASS' if ok else 'FAIL'}] {name}: {text}")
     failed = [n for n, ok, _ in results if not ok]

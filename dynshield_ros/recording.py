@@ -15,8 +15,10 @@ Layout (DESIGN §7), so that `ros2 bag info/play`, Foxglove and rosbags open the
 
 Crash safety: an episode is written to `NAME.mcap.tmp` and renamed to `NAME.mcap` when it ends, so a
 crash loses at most the episode in progress and never touches finished files. The reader scans
-records linearly instead of trusting the summary, so a truncated or damaged file (a `.tmp` left by a
-crash, a copy cut short) yields every complete message before the damage and reports where it is.
+records linearly instead of trusting the summary, so a truncated file (a `.tmp` left by a crash, a
+copy cut short) yields every complete message before the cut; a record whose content is damaged
+but whose framing is intact is skipped and the rest read (channels it defined come from the
+summary section when that passes its CRC). What was lost is reported.
 """
 from __future__ import annotations
 
@@ -74,7 +76,7 @@ class RecordingError(Exception):
 
 
 class RecordingDamagedWarning(UserWarning):
-    """A recording is truncated or corrupt; the messages before the damage were read."""
+    """A recording is truncated or corrupt; the message says what could be read."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -487,7 +489,7 @@ class EpisodeRecorder:
 
 
 # ---------------------------------------------------------------------------------------------
-# Reader: a linear record scan that stops at the first damaged record
+# Reader: a linear record scan that skips damaged records and stops where the framing is lost
 # ---------------------------------------------------------------------------------------------
 
 _OPCODES = {0x01: "Header", 0x02: "Footer", 0x03: "Schema", 0x04: "Channel", 0x05: "Message",
@@ -498,6 +500,10 @@ _OPCODES = {0x01: "Header", 0x02: "Footer", 0x03: "Schema", 0x04: "Channel", 0x0
 
 class _Damaged(Exception):
     pass
+
+
+class _UnknownChannel(_Damaged):
+    """A message on a channel that no intact record defines: that message alone is lost."""
 
 
 class _Buf:
@@ -578,6 +584,9 @@ class _Scan:
         self.problem: str | None = None
         self.complete = False
         self.stats_count: int | None = None  # message_count of the Statistics record, if any
+        self._spare: dict[int, TopicInfo] = {}  # channels of a summary that passed its CRC
+        self.lost_messages = 0  # on channels no intact record defines
+        self._summary_problem = ""
 
     def _split(self, buf: memoryview, pos: int, base: int, where: str
                ) -> Iterator[tuple[int, memoryview, int, str | None]]:
@@ -621,7 +630,7 @@ class _Scan:
                         pass
                     raise _Damaged(cut)
                 if opcode == 0x02:
-                    self._footer(offset, len(body), check_count=not skipped)
+                    self._footer(offset, len(body), check_count=not (skipped or self.lost_messages))
                     self.complete = True
                     return
                 try:
@@ -631,6 +640,8 @@ class _Scan:
                         msg = self._record(opcode, body, offset, wanted)
                         if msg is not None:
                             yield msg
+                except _UnknownChannel:
+                    self.lost_messages += 1
                 except (_Damaged, struct.error, ValueError) as exc:
                     skipped += 1
                     first_skip = first_skip or (f"the {_OPCODES.get(opcode, '?')} record at byte {offset} "
@@ -643,26 +654,39 @@ class _Scan:
         finally:
             if skipped > 1:
                 first_skip += f" ({skipped - 1} more damaged records skipped)"
-            found = "; then ".join(part for part in (first_skip, stop) if part)
+            lost = (f"{self.lost_messages} messages on channels that no intact record defines were skipped"
+                    if self.lost_messages else "")
+            found = "; then ".join(part for part in (self._summary_problem, first_skip, lost, stop) if part)
+            if found and self.stats_count is not None:
+                read = sum(t.count for t in self.channels.values())
+                found += f" ({read} of the {self.stats_count} messages the statistics count were read)"
             if found:
                 self.problem = f"{self.problem}; {found}" if self.problem else f"{self.path}: {found}"
 
     def _summary_channels(self) -> None:
-        """Schemas and channels from the summary section of a file that ends with an intact footer,
-        so that a damaged chunk that held a channel's definition does not lose the messages after
-        it. A summary that does not parse is ignored: the walk then finds what it can on its own."""
+        """Schemas and channels of the summary section, kept aside (`_spare`) for messages whose
+        channel no intact record of the data section defines (a damaged chunk held it). Only a
+        summary that passes the footer's CRC is used; the data section's definitions always win."""
         foot = len(self.data) - len(MCAP_MAGIC) - 29  # a footer record: opcode, length 20, 20 bytes
         if foot <= 8 or bytes(self.data[-len(MCAP_MAGIC):]) != MCAP_MAGIC or self.data[foot] != 0x02:
             return
-        summary_start = struct.unpack_from("<Q", self.data, foot + 9)[0]
+        summary_start, _offsets, crc = struct.unpack_from("<QQI", self.data, foot + 9)
         if not 8 < summary_start < foot:
             return
+        if crc != 0 and zlib.crc32(self.data[summary_start:foot + 9 + 16]) != crc:
+            self._summary_problem = "the summary section fails its CRC (not used here; other readers may misread the file)"
+            return
+        mine = self.schemas, self.channels
+        self.schemas, self.channels = {}, {}
         try:
             for opcode, body, offset, _cut in self._split(self.data[:foot], summary_start, 0, "the summary"):
                 if opcode in (0x03, 0x04):
                     self._record(opcode, body, offset, None)
         except (_Damaged, struct.error, ValueError):
-            pass
+            self.schemas, self.channels = {}, {}
+        finally:
+            self._spare = self.channels
+            self.schemas, self.channels = mine
 
     def _footer(self, offset: int, length: int, check_count: bool = True) -> None:
         """A Footer ends the file: it must be followed by the closing magic and nothing else, and
@@ -676,6 +700,14 @@ class _Scan:
         if check_count and self.stats_count is not None and read != self.stats_count:
             raise _Damaged(f"{read} messages could be read, the file's statistics count {self.stats_count}")
 
+    def _add_channel(self, cid: int, info: TopicInfo) -> TopicInfo:
+        for other in self.channels.values():
+            if other.name == info.name and other.type != info.type:
+                raise RecordingError(f"{self.path}: topic {info.name!r} is recorded with two types, "
+                                     f"{other.type!r} and {info.type!r}: expected one type per topic")
+        self.channels[cid] = info
+        return info
+
     def _record(self, opcode: int, body: memoryview, offset: int, wanted: set | None) -> RawMessage | None:
         b = _Buf(body)
         if opcode == 0x03:
@@ -688,16 +720,14 @@ class _Scan:
                 if sid != 0 and sid not in self.schemas:  # schema 0: a channel without a schema
                     raise _Damaged(f"channel {topic!r} at byte {offset} names unknown schema {sid}")
                 type_name = self.schemas[sid][0] if sid else ""
-                for other in self.channels.values():
-                    if other.name == topic and other.type != type_name:
-                        raise RecordingError(f"{self.path}: topic {topic!r} is recorded with two types, "
-                                             f"{other.type!r} and {type_name!r}: expected one type per topic")
-                self.channels[cid] = TopicInfo(topic, type_name, 0, meta.get("offered_qos_profiles", ""), enc)
+                self._add_channel(cid, TopicInfo(topic, type_name, 0, meta.get("offered_qos_profiles", ""), enc))
         elif opcode == 0x05:
             cid, _seq, log_time, _pub = b.u16(), b.u32(), b.u64(), b.u64()
             info = self.channels.get(cid)
+            if info is None and cid in self._spare:  # its Channel record was lost; the summary has it
+                info = self._add_channel(cid, dataclasses.replace(self._spare[cid], count=0))
             if info is None:
-                raise _Damaged(f"message at byte {offset} is on unknown channel {cid}")
+                raise _UnknownChannel(f"message at byte {offset} is on unknown channel {cid}")
             info.count += 1
             if wanted is None or info.name in wanted:
                 return RawMessage(info.name, info.type, bytes(body[b.pos:]), log_time)
@@ -745,7 +775,11 @@ class _Scan:
         if whole and crc != 0 and zlib.crc32(data) != crc:
             raise _Damaged(f"chunk at byte {offset} is corrupt (CRC mismatch)")
         for opcode, rec, roff, _cut in self._split(data, 0, offset, f"the chunk at byte {offset}"):
-            msg = self._record(opcode, rec, roff, wanted)
+            try:
+                msg = self._record(opcode, rec, roff, wanted)
+            except _UnknownChannel:
+                self.lost_messages += 1
+                continue
             if msg is not None:
                 yield msg
 

@@ -7,7 +7,7 @@
 Playback is like `ros2 bag play --clock`: each message is published at its recorded (sim) time
 scaled by 1/rate, on a publisher with the recorded QoS (SensorDataQoS for /scan), and /clock
 carries the recorded time so nodes with use_sim_time follow it. A damaged file is reported and
-what precedes the damage is played.
+what could be read of it is played.
 
 --reshield runs the shield offline on the recorded inputs: for each recorded /cmd_vel it takes the
 latest /scan (through the scan adapter), /task/cmd_vel and /shield/weights at or before that time,

@@ -258,9 +258,25 @@ def test_task_node_stops_at_the_goal_when_asked(graph, policies):
     assert ros_io.twist_to_vel(out.msgs[0]).tolist() == [0.0, 0.0] and node.stats["at_goal"] == 1
     assert "at the goal" in node.status_note()
     pubs["/goal_pose"].publish(goal)  # a goal farther away: the policy drives again
-    spin_until(ex, lambda: False, timeout_s=0.2)
+    assert spin_until(ex, lambda: node.sync.slots["goal"].value.pose.position.x == goal.pose.position.x)
     scan.header.stamp = odom.header.stamp = ros_io.ns_to_stamp(400_000_000)
     pubs["/odom"].publish(odom)
     pubs["/scan"].publish(scan)
     assert spin_until(ex, lambda: len(out.msgs) == 2)
     assert np.any(ros_io.twist_to_vel(out.msgs[1]) != 0) and node.status_note() == ""
+
+
+def test_a_cmd_vel_that_never_answers_is_reported_and_a_too_short_timeout_refused(graph, policies):
+    node, out, pubs, ex = _task_rig(graph, policies, prev_action_source="cmd_vel")  # nobody publishes /cmd_vel
+    _, (scan, odom, goal) = _world_msgs()
+    pubs["/goal_pose"].publish(goal)
+    for k in (1, 2):
+        scan.header.stamp = odom.header.stamp = ros_io.ns_to_stamp(k * 200_000_000)
+        pubs["/odom"].publish(odom)
+        pubs["/scan"].publish(scan)
+        assert spin_until(ex, lambda: node.stats["published"] == k, timeout_s=3.0)
+        # the first tick of a loop has no answer to wait for; the second should have had one
+        assert ("a_prev read as zero" in node.last_problem) == (k == 2)
+    assert node.stats["prev_action_zero"] == 2
+    with pytest.raises(ValueError, match="cmd_vel_timeout_s=0.2: expected > robot.dt_s"):
+        graph[0](TaskPolicyNode, policy_path=f"{policies}/task.pt", prev_action_source="cmd_vel", cmd_vel_timeout_s=0.2)

@@ -136,7 +136,7 @@ def test_the_profile_loop_starts_without_a_cmd_vel_and_then_uses_it(ros_context)
         cmd = TwistStamped()
         cmd.twist.linear.x, cmd.twist.angular.z = 0.3, 0.2
         pubs["cmd"].publish(cmd)  # the shield's answer to the first tick
-        spin_until(ex, lambda: False, timeout_s=0.2)
+        assert spin_until(ex, lambda: task.sync.slots["cmd"].value is not None)
         scan01 = tick(2)
         assert spin_until(ex, lambda: len(out.msgs) == 2, timeout_s=5.0), task.stats
         want = task_step(policy, scan01, np.array([0.3, 0.2]), res.pose, goal, task.cfg)[2]
@@ -148,11 +148,12 @@ def test_the_profile_loop_starts_without_a_cmd_vel_and_then_uses_it(ros_context)
             n.destroy_node()
 
 
-@pytest.mark.parametrize("lidar_hz, loop_hz, note", [(10.0, 5.0, ""), (5.0, 5.0, ""), (20.0, 5.0, ""),
-                                                     (7.0, 3.5, "does not divide"), (None, 0.0, "do not advance")])
-def test_preflight_reports_the_loop_rate_the_task_node_will_tick_at(lidar_hz, loop_hz, note):
+@pytest.mark.parametrize("lidar_hz, tick_at_dt, loop_hz, note", [
+    (10.0, True, 5.0, ""), (5.0, True, 5.0, ""), (20.0, True, 5.0, ""), (7.0, True, 3.5, "does not divide"),
+    (None, True, 0.0, "do not advance"), (10.0, False, 10.0, "trained at dt = 0.2 s")])
+def test_preflight_reports_the_loop_rate_the_task_node_will_tick_at(lidar_hz, tick_at_dt, loop_hz, note):
     stamps = [0] * 12 if lidar_hz is None else [int(round(k * 1e9 / lidar_hz)) for k in range(12)]
-    rate, why = preflight.loop_rate(stamps, 0.2)
+    rate, why = preflight.loop_rate(stamps, 0.2, tick_at_dt)
     assert rate == pytest.approx(loop_hz, rel=1e-6) and (note in why if note else why == "")
 
 

@@ -314,6 +314,47 @@ def test_a_corrupt_chunk_is_skipped_and_the_rest_is_read(tmp_path):
     assert not info.complete and info.message_count == len(got) and "CRC" in info.problem
 
 
+def test_a_summary_that_fails_its_crc_is_not_used_and_is_reported(tmp_path):
+    path = tmp_path / "ep.mcap"
+    write_episode(path, n_steps=10)
+    data = bytearray(path.read_bytes())
+    full = [(m.topic, m.t_ns, m.data) for m in iter_raw(path)]
+    summary_start = int.from_bytes(data[-8 - 20:-8 - 12], "little")
+    at = data.index(b"/scan", summary_start)  # the summary's copy of the /scan channel
+    data[at + 1] ^= 0x01  # "/rcan"
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    problems = []
+    got = [(m.topic, m.t_ns, m.data) for m in iter_raw(bad, on_problem=problems.append)]
+    assert got == full  # the data section's own definitions
+    assert len(problems) == 1 and "summary section fails its CRC" in problems[0]
+    assert not read_info(bad).complete
+
+
+def test_a_damaged_chunk_of_a_crashed_file_loses_only_its_own_messages(tmp_path):
+    """A .tmp (no summary): the channels the damaged chunk defined are gone, but the messages of
+    every channel defined before it are read one by one from the chunks after it."""
+    path = tmp_path / "ep.mcap"
+    write_episode(path, n_steps=40, chunk_size=8192)
+    data = bytearray(path.read_bytes())
+    full = [(m.topic, m.t_ns) for m in iter_raw(path)]
+    recs = records(data)
+    data_end = next(off for op, off, _n in recs if op == 0x0F)  # DataEnd: the summary follows
+    (off0, n0), (off1, n1) = [(off, n) for op, off, n in recs if op == 0x06][:2]
+    data[off1 + 9 + n1 // 2] ^= 0xFF
+    crashed = tmp_path / "ep.mcap.tmp"
+    crashed.write_bytes(bytes(data[:data_end]))
+    problems = []
+    got = [(m.topic, m.t_ns) for m in iter_raw(crashed, on_problem=problems.append)]
+    early = {t for t, _ in full[:2]}  # the topics of the first chunk's messages, defined there
+    assert early == {"/scan", "/odom"} and len(got) > 2 * 30
+    for topic in early:
+        in_full = [m for m in full if m[0] == topic]
+        assert len([m for m in got if m[0] == topic]) >= len(in_full) - 2  # at most the damaged chunk's
+    assert len(problems) == 1 and "skipped it and read on" in problems[0] and "unknown channel" not in problems[0]
+    assert "messages on channels that no intact record defines were skipped" in problems[0]
+
+
 def test_a_corrupt_metadata_record_loses_the_metadata_only(tmp_path):
     path = tmp_path / "ep.mcap"
     write_episode(path, n_steps=10)

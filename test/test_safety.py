@@ -326,11 +326,24 @@ def test_a_scan_stamped_before_the_previous_one_stops_and_says_why():
     assert cmd.decision == "passthrough"
     (cmd,) = tick(lay, DT, stamp_ns=1_000_000_000)  # a second publisher on /scan, or a replay
     assert cmd.decision == "stop" and cmd.reasons == ["scan_invalid"]
-    assert "before the previous scan's 5.000 s" in cmd.detail
-    (cmd,) = tick(lay, 2 * DT, stamp_ns=1_200_000_000)  # later than the last one received: usable
+    assert "before the 5.000 s of a recent scan" in cmd.detail
+    (cmd,) = tick(lay, 2 * DT, stamp_ns=1_200_000_000)  # its next one: still before the live scans
+    assert cmd.decision == "stop" and cmd.reasons == ["scan_invalid"]
+    (cmd,) = tick(lay, 3 * DT, stamp_ns=5_200_000_000)  # the live lidar again
     assert cmd.decision == "passthrough"
-    (cmd,) = tick(lay, 3 * DT, stamp_ns=1_200_000_000)  # the same stamp again (a repeated scan): usable
+    (cmd,) = tick(lay, 4 * DT, stamp_ns=5_200_000_000)  # the same stamp again (a repeated scan): usable
     assert cmd.decision == "passthrough"
+    t = 4 * DT + lay.p.scan_timeout_s + 0.1  # the live source quiet for longer than scan_timeout_s:
+    (cmd,) = tick(lay, t, stamp_ns=1_000_000)  # a restarted clock is taken
+    assert cmd.decision == "passthrough"
+
+
+def test_a_scan_without_sectors_stops_even_without_a_problem_text():
+    lay = layer("passthrough")
+    lay.put_odom(0.0)
+    lay.put_scan(0.0, safety.ScanInput(None, "", 0))
+    cmd = lay.put_task(0.001, np.array([0.4, 0.0]))
+    assert cmd.decision == "stop" and cmd.reasons == ["scan_invalid"] and "malformed scan" in cmd.detail
 
 
 def test_nothing_is_published_before_the_loop_was_ever_active():

@@ -6,8 +6,8 @@ collision_monitor, in three named pieces that the layer only combines:
 
 - **sources** (`Source`): each input owns its timeout and validity. /scan and /odom missing,
   stale or malformed → stop (ERROR), also at a tick whose scan grew stale waiting for the task
-  command; a scan stamped before the previous one (a second publisher on /scan, a replay) is
-  malformed; /task/cmd_vel older than `velocity_timeout_s` → decelerate to zero within the
+  command; a scan stamped before one received in the last `scan_timeout_s` (a second publisher
+  on /scan, a replay) is malformed; /task/cmd_vel older than `velocity_timeout_s` → decelerate to zero within the
   deceleration limits (WARN), like Nav2's velocity_smoother, and WARN on /diagnostics for as long
   as it stays missing.
 - **optimisation** (`GuardedShield`): one shield solve with its failure modes — an exception, a
@@ -393,17 +393,19 @@ class SafetyLayer:
         self.window_notes: dict[str, str] = {}
         self.last_decision = "none"
         self.last_reasons: list[str] = []
-        self.last_scan_stamp_ns: int | None = None
+        self.scan_high_water: tuple[int, float] | None = None
 
     # ----- inputs -------------------------------------------------------------------------------
     def put_scan(self, now: float, scan: ScanInput) -> Command | None:
-        if scan.sectors is not None and scan.stamp_ns is not None and self.last_scan_stamp_ns is not None \
-                and scan.stamp_ns < self.last_scan_stamp_ns:  # two publishers on /scan, or a replay
-            scan = ScanInput(None, f"stamp {scan.stamp_ns * 1e-9:.3f} s is before the previous scan's "
-                                   f"{self.last_scan_stamp_ns * 1e-9:.3f} s (a second publisher?)", scan.stamp_ns)
-        if scan.stamp_ns is not None:
-            self.last_scan_stamp_ns = scan.stamp_ns
-        self.sources["scan"].put(now, scan.problem if scan.sectors is None else "")
+        hw = self.scan_high_water  # (newest stamp used, when it came)
+        if scan.sectors is not None and scan.stamp_ns is not None:
+            if hw is not None and scan.stamp_ns < hw[0] and now - hw[1] <= self.p.scan_timeout_s:
+                # older than a scan of the last scan_timeout_s: a second publisher on /scan, or a replay
+                scan = ScanInput(None, f"stamp {scan.stamp_ns * 1e-9:.3f} s is before the {hw[0] * 1e-9:.3f} s "
+                                       "of a recent scan (a second publisher?)", scan.stamp_ns)
+            else:  # newer, or the newest one's source has gone quiet (a restarted clock)
+                self.scan_high_water = (scan.stamp_ns, now)
+        self.sources["scan"].put(now, (scan.problem or "malformed scan") if scan.sectors is None else "")
         self.sync.put("scan", scan, now)
         return self._maybe_tick(now)
 

@@ -8,10 +8,11 @@ A node computes once per tick from several topics. Inputs are of two kinds:
   deterministic (the parity test relies on it).
 - *latest* inputs (e.g. /goal_pose): the newest message is used; it only has to exist.
 Every input has a maximum age; `stale()` names the inputs that are missing or too old.
-An input with a *default* never holds a tick back and is never stale: while it is missing or older
-than its max age it reads as the default (e.g. the last /cmd_vel as a_prev: none within its
-timeout means the robot is not being driven, a_prev = 0). Without it, a node whose per-tick input
-is the loop's own output could never start the loop.
+An input with a *default* is never stale: while it is missing or older than its max age it reads
+as the default and does not hold the tick back (e.g. the last /cmd_vel as a_prev: none within its
+timeout means the robot is not being driven, a_prev = 0); within its max age a per-tick one is
+waited for as usual. Without it, a node whose per-tick input is the loop's own output could never
+start the loop.
 """
 from __future__ import annotations
 
@@ -74,7 +75,7 @@ class TickSync:
 
 
 class ScanDecimator:
-    """Keeps a loop at its period whatever the lidar's rate: a scan stamped less than
+    """Keeps a loop at its period with a faster lidar: a scan stamped less than
     `min_interval_ns` after the last one used is skipped. The same stamp again (a repeated scan)
     and an earlier one (a restarted clock) are used. 0 disables it."""
 

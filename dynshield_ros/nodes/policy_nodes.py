@@ -12,7 +12,7 @@ the last /cmd_vel (`prev_action_source:=cmd_vel`), which reads as zero while non
 `cmd_vel_timeout_s` (at start-up, or after the shield stopped publishing): the loop's own output
 cannot hold back its first tick.
 
-The loop runs at the trained rate 1/robot.dt_s whatever the lidar's rate: task_policy_node skips a
+The loop runs at the trained rate 1/robot.dt_s with a faster lidar: task_policy_node skips a
 scan stamped less than 0.9·dt after the last scan it used (`tick_at_dt`, on by default; a scan
 with the same stamp, which the lockstep simulator repeats, is used). The supervisor and the shield
 tick on its output, so they follow. A 10 Hz lidar gives a 5 Hz loop; a lidar whose period does
@@ -92,6 +92,9 @@ class PolicyNode(Node):
                    "odom": float(p("odom_timeout_s", 0.5, "max age of /odom", 0.01, 60.0)),
                    "task": float(p("task_timeout_s", 0.5, "max age of /task/cmd_vel", 0.01, 60.0)),
                    "cmd": float(p("cmd_vel_timeout_s", 1.0, "max age of /cmd_vel (a_prev)", 0.01, 60.0))}
+        if self.prev_source == "cmd_vel" and max_age["cmd"] <= self.cfg.robot.dt_s:
+            raise ValueError(f"parameter cmd_vel_timeout_s={max_age['cmd']}: expected > robot.dt_s={self.cfg.robot.dt_s} "
+                             "(a_prev is the shield's answer to the tick before, about one dt old)")
         threads = int(p("torch_threads", 1, "torch threads for inference (1: no thread-pool wake-ups for a tiny network)", 1, 64))
         import torch  # noqa: PLC0415
 
@@ -146,8 +149,7 @@ class PolicyNode(Node):
         self.sync.put(name, msg, now)
         if not self.sync.ready(now):
             return
-        if self.sync.defaulted(now):
-            self.stats["prev_action_zero"] += 1
+        defaulted = self.sync.defaulted(now)
         values = self.sync.take(now)
         stale = self.sync.stale(now)
         if stale:
@@ -157,6 +159,11 @@ class PolicyNode(Node):
             return
         if now - self._last_out_t > self.max_gap_s:
             self.forget()
+        elif defaulted:  # the loop runs, yet no answer came: a wrong topic or type, or the shield is down
+            self.last_problem = ("a_prev read as zero: no /cmd_vel within cmd_vel_timeout_s while this node "
+                                 "publishes (check the shield, topics.cmd_vel and cmd_vel_stamped)")
+        if defaulted:
+            self.stats["prev_action_zero"] += 1
         t0 = time.perf_counter()
         try:
             out = self.compute(values)

@@ -4,7 +4,7 @@
         [-p topics:="['/scan', '/cmd_vel']"] [-p start_offset:=3.5] [-p clock:=false] [-p delay:=0.5]
 
 Publishes /clock with the recorded sim time unless clock is false. Shuts down when playback ends
-(never with loop). A damaged file is logged and what precedes the damage is played.
+(never with loop). A damaged file is logged and what could be read of it is played.
 """
 from __future__ import annotations
 
