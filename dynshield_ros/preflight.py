@@ -17,6 +17,7 @@ import yaml
 from .cli import json_line
 from .core import config as core_config
 from .core import spaces
+from .core.scan import beam_angles
 from .core.sync import ScanDecimator, tick_min_interval_ns
 
 
@@ -99,12 +100,15 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float,
             scan01, sectors = ros_io.scan_msg_to_arrays(m, cfg, yaw)
             rate = (len(got["scan"]) - 1) / max(got["scan"][-1][0] - got["scan"][0][0], 1e-9)
             near = float(scan01.min() * cfg.lidar.range_max_m)
+            bearing = math.degrees(float(beam_angles(len(scan01))[int(np.argmin(scan01))]))
             loop, why = loop_rate([ros_io.stamp_to_ns(s.header.stamp) for _, s in got["scan"]], cfg.robot.dt_s,
                                   tick_at_dt)
             need = 0.9 / cfg.robot.dt_s
             ok = len(got["scan"]) > 1 and rate >= need and not why
             results.append((f"scan {scan_t}", ok, f"{len(m.ranges)} raw beams, {math.degrees(m.angle_increment):.2f}° step, "
-                            f"{rate:.1f} Hz, loop {loop:.1f} Hz (need ≥ {need:.1f}{why}), nearest {near:.2f} m"))
+                            f"{rate:.1f} Hz, loop {loop:.1f} Hz (need ≥ {need:.1f}{why}), nearest {near:.2f} m "
+                            f"at {bearing:+.0f}° in base_link (0° ahead, +90° left: check lidar_yaw_offset_rad "
+                            f"with an object in front)"))
         except ValueError as exc:
             results.append((f"scan {scan_t}", False, str(exc)))
     else:

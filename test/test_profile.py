@@ -201,3 +201,60 @@ def test_the_profile_drives_the_simulated_robot_in_realtime(ros_context):
         ex.shutdown()
         for n in nodes + [probe]:
             n.destroy_node()
+
+
+def test_preflight_topic_checks_against_live_topics(ros_context):
+    """A 10 Hz lidar mounted backwards (the profile's yaw) with an object 0.5 m ahead of the robot,
+    odometry and a TwistStamped controller: every check passes, the loop is 5 Hz and the object is
+    reported ahead; a Twist controller fails the cmd_vel check."""
+    import threading
+
+    import numpy as np
+    from geometry_msgs.msg import Twist, TwistStamped
+    from nav_msgs.msg import Odometry
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from sensor_msgs.msg import LaserScan
+
+    from dynshield_ros import ros_io
+
+    params = preflight.load_profile(PROFILE)
+    cfg = preflight.profile_config(params)
+    robot = Node("robot", context=ros_context)
+    ranges = np.full(100, 4.0)
+    ranges[0] = 0.5  # raw beam at ±180° in the lidar's frame: straight ahead once turned by the yaw
+    pub_scan = robot.create_publisher(LaserScan, params["topics.scan"], ros_io.SENSOR_QOS)
+    pub_odom = robot.create_publisher(Odometry, params["topics.odom"], ros_io.ODOM_QOS)
+    t = {"ns": 1_000_000_000}
+
+    def publish():
+        stamp = ros_io.ns_to_stamp(t["ns"])
+        pub_scan.publish(ros_io.make_scan_msg(ranges, stamp, "laser", cfg))
+        pub_odom.publish(ros_io.make_odom_msg(np.zeros(3), np.zeros(2), stamp))
+        t["ns"] += 100_000_000
+
+    robot.create_timer(0.1, publish)
+
+    def checks():
+        """check_topics while the robot node spins in a thread (nothing is created meanwhile)."""
+        ex = SingleThreadedExecutor(context=ros_context)
+        ex.add_node(robot)
+        spinning = threading.Thread(target=ex.spin, daemon=True)
+        spinning.start()
+        try:
+            return {name.split()[0]: (ok, text) for name, ok, text in preflight.check_topics(params, cfg, 5.0)}
+        finally:
+            ex.shutdown()
+            spinning.join(timeout=2.0)
+
+    try:
+        controller = robot.create_subscription(TwistStamped, params["topics.cmd_vel"], lambda m: None, 1)
+        results = checks()
+        assert all(ok for ok, _ in results.values()), results
+        assert "loop 5.0 Hz" in results["scan"][1] and "nearest 0.50 m at +0°" in results["scan"][1]
+        robot.destroy_subscription(controller)
+        robot.create_subscription(Twist, params["topics.cmd_vel"], lambda m: None, 1)
+        results = checks()
+        assert not results["cmd_vel"][0] and "geometry_msgs/msg/Twist'" in results["cmd_vel"][1]
+    finally:
+        robot.destroy_node()
