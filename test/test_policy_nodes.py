@@ -280,3 +280,15 @@ def test_a_cmd_vel_that_never_answers_is_reported_and_a_too_short_timeout_refuse
     assert node.stats["prev_action_zero"] == 2
     with pytest.raises(ValueError, match="cmd_vel_timeout_s=0.2: expected > robot.dt_s"):
         graph[0](TaskPolicyNode, policy_path=f"{policies}/task.pt", prev_action_source="cmd_vel", cmd_vel_timeout_s=0.2)
+
+
+def test_diagnostics_keep_coming_while_sim_time_stands_still(graph, policies):
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    make, probe, ex = graph
+    node = make(TaskPolicyNode, policy_path=f"{policies}/task.pt", use_sim_time=True)  # no /clock at all
+    ex.add_node(node)
+    diags = Collector(probe, DiagnosticArray, "/diagnostics", 10)
+    assert spin_until(ex, lambda: any(s.name == node.get_name() for m in diags.msgs for s in m.status), timeout_s=5.0)
+    status = next(s for m in diags.msgs for s in m.status if s.name == node.get_name())
+    assert status.level == ros_io.WARN and "stale or missing input" in status.message

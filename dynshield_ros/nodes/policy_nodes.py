@@ -32,6 +32,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, Twist
 from nav_msgs.msg import Odometry
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, String
@@ -120,7 +121,8 @@ class PolicyNode(Node):
         self.infer_ms: list[float] = []
         self.last_problem = ""
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_timer(1.0, self._publish_diagnostics)
+        # steady: with use_sim_time a paused /clock, or a system clock stepped back, would stop it
+        self.create_timer(1.0, self._publish_diagnostics, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def subscribe_events(self, p) -> None:
         """Subscribe to /episode/events where the node keeps state across ticks (none here)."""
