@@ -106,9 +106,10 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float,
             need = 0.9 / cfg.robot.dt_s
             ok = len(got["scan"]) > 1 and rate >= need and not why
             results.append((f"scan {scan_t}", ok, f"{len(m.ranges)} raw beams, {math.degrees(m.angle_increment):.2f}° step, "
-                            f"{rate:.1f} Hz, loop {loop:.1f} Hz (need ≥ {need:.1f}{why}), nearest {near:.2f} m "
-                            f"at {bearing:+.0f}° in base_link (0° ahead, +90° left: check lidar_yaw_offset_rad "
-                            f"with an object in front)"))
+                            f"{rate:.1f} Hz, loop {loop:.1f} Hz (need ≥ {need:.1f}{why}), " + (
+                                f"nearest {near:.2f} m at {bearing:+.0f}° in base_link (0° ahead, +90° left: "
+                                "check lidar_yaw_offset_rad with an object in front)" if scan01.min() < 1.0 else
+                                f"no return within {cfg.lidar.range_max_m:g} m")))
         except ValueError as exc:
             results.append((f"scan {scan_t}", False, str(exc)))
     else:

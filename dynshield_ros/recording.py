@@ -587,6 +587,8 @@ class _Scan:
         self._spare: dict[int, TopicInfo] = {}  # channels of a summary that passed its CRC
         self.lost_messages = 0  # on channels no intact record defines
         self._summary_problem = ""
+        self._summary_start: int | None = None  # from an intact-looking footer
+        self._summary_trusted = False
 
     def _split(self, buf: memoryview, pos: int, base: int, where: str
                ) -> Iterator[tuple[int, memoryview, int, str | None]]:
@@ -619,7 +621,7 @@ class _Scan:
         message on a channel lost that way) is skipped and the walk reads on; damage to the
         framing ends it. Either sets `problem`."""
         wanted = set(topics) if topics is not None else None
-        skipped, first_skip, stop = 0, "", ""
+        skipped, first_skip, stop, in_summary = 0, "", "", False
         self._summary_channels()
         try:
             for opcode, body, offset, cut in self._split(self.data, 8, 0, "the file"):
@@ -633,6 +635,10 @@ class _Scan:
                     self._footer(offset, len(body), check_count=not (skipped or self.lost_messages))
                     self.complete = True
                     return
+                in_summary = in_summary or opcode == 0x0F or (self._summary_start is not None
+                                                              and offset >= self._summary_start)
+                if in_summary and (opcode in (0x03, 0x04) or (opcode == 0x0B and not self._summary_trusted)):
+                    continue  # the summary's copies: _spare holds them where they can be trusted
                 try:
                     if opcode == 0x06:
                         yield from self._chunk(body, offset, wanted, whole=True)
@@ -666,16 +672,20 @@ class _Scan:
     def _summary_channels(self) -> None:
         """Schemas and channels of the summary section, kept aside (`_spare`) for messages whose
         channel no intact record of the data section defines (a damaged chunk held it). Only a
-        summary that passes the footer's CRC is used; the data section's definitions always win."""
+        summary that passes the footer's CRC (or has none) is used; the data section's definitions
+        always win: the walk ignores the summary's schemas and channels, and its statistics unless
+        they are trusted."""
         foot = len(self.data) - len(MCAP_MAGIC) - 29  # a footer record: opcode, length 20, 20 bytes
         if foot <= 8 or bytes(self.data[-len(MCAP_MAGIC):]) != MCAP_MAGIC or self.data[foot] != 0x02:
             return
         summary_start, _offsets, crc = struct.unpack_from("<QQI", self.data, foot + 9)
         if not 8 < summary_start < foot:
             return
+        self._summary_start = summary_start
         if crc != 0 and zlib.crc32(self.data[summary_start:foot + 9 + 16]) != crc:
             self._summary_problem = "the summary section fails its CRC (not used here; other readers may misread the file)"
             return
+        self._summary_trusted = True  # its CRC passes, or it has none (CRC 0: allowed by the format)
         mine = self.schemas, self.channels
         self.schemas, self.channels = {}, {}
         try:

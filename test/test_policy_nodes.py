@@ -278,8 +278,8 @@ def test_a_cmd_vel_that_never_answers_is_reported_and_a_too_short_timeout_refuse
         # the first tick of a loop has no answer to wait for; the second should have had one
         assert ("a_prev read as zero" in node.last_problem) == (k == 2)
     assert node.stats["prev_action_zero"] == 2
-    with pytest.raises(ValueError, match="cmd_vel_timeout_s=0.2: expected > robot.dt_s"):
-        graph[0](TaskPolicyNode, policy_path=f"{policies}/task.pt", prev_action_source="cmd_vel", cmd_vel_timeout_s=0.2)
+    with pytest.raises(ValueError, match="cmd_vel_timeout_s=0.4: expected > 2·robot.dt_s = 0.4"):
+        graph[0](TaskPolicyNode, policy_path=f"{policies}/task.pt", prev_action_source="cmd_vel", cmd_vel_timeout_s=0.4)
 
 
 def test_diagnostics_keep_coming_while_sim_time_stands_still(graph, policies):

@@ -1,5 +1,6 @@
 """The real-robot profile config/rosbot_xl.yaml: every parameter in it is one the nodes declare
 (a typo would be ignored silently by ROS), its values are valid, and the shipped policies fit it."""
+import math
 import os
 
 import pytest
@@ -141,7 +142,7 @@ def test_the_profile_loop_starts_without_a_cmd_vel_and_then_uses_it(ros_context)
         assert spin_until(ex, lambda: len(out.msgs) == 2, timeout_s=5.0), task.stats
         want = task_step(policy, scan01, np.array([0.3, 0.2]), res.pose, goal, task.cfg)[2]
         np.testing.assert_allclose(ros_io.twist_to_vel(out.msgs[1]), want, atol=1e-5)
-        assert task.stats["prev_action_zero"] == 1
+        assert task.stats["prev_action_zero"] == 1 and task.last_problem == ""  # answered: nothing to report
     finally:
         ex.shutdown()
         for n in (task, sup, probe):
@@ -203,10 +204,11 @@ def test_the_profile_drives_the_simulated_robot_in_realtime(ros_context):
             n.destroy_node()
 
 
-def test_preflight_topic_checks_against_live_topics(ros_context):
-    """A 10 Hz lidar mounted backwards (the profile's yaw) with an object 0.5 m ahead of the robot,
-    odometry and a TwistStamped controller: every check passes, the loop is 5 Hz and the object is
-    reported ahead; a Twist controller fails the cmd_vel check."""
+@pytest.mark.parametrize("yaw, beam", [(3.14159, 0), (math.pi / 2, 25)])
+def test_preflight_topic_checks_against_live_topics(ros_context, yaw, beam):
+    """A 10 Hz lidar mounted backwards (the profile's yaw) or turned left, with an object 0.5 m
+    ahead of the robot, odometry and a TwistStamped controller: every check passes, the loop is
+    5 Hz and the object is reported ahead; a Twist controller fails the cmd_vel check."""
     import threading
 
     import numpy as np
@@ -218,11 +220,11 @@ def test_preflight_topic_checks_against_live_topics(ros_context):
 
     from dynshield_ros import ros_io
 
-    params = preflight.load_profile(PROFILE)
+    params = dict(preflight.load_profile(PROFILE), lidar_yaw_offset_rad=yaw)
     cfg = preflight.profile_config(params)
     robot = Node("robot", context=ros_context)
     ranges = np.full(100, 4.0)
-    ranges[0] = 0.5  # raw beam at ±180° in the lidar's frame: straight ahead once turned by the yaw
+    ranges[beam] = 0.5  # raw beam at −180° (−90°) in the lidar's frame: straight ahead once turned by the yaw
     pub_scan = robot.create_publisher(LaserScan, params["topics.scan"], ros_io.SENSOR_QOS)
     pub_odom = robot.create_publisher(Odometry, params["topics.odom"], ros_io.ODOM_QOS)
     t = {"ns": 1_000_000_000}

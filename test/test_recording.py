@@ -330,6 +330,34 @@ def test_a_summary_that_fails_its_crc_is_not_used_and_is_reported(tmp_path):
     assert len(problems) == 1 and "summary section fails its CRC" in problems[0]
     assert not read_info(bad).complete
 
+    # the summary's /scan channel given another id: no phantom channel, the counts stay right
+    data = bytearray(path.read_bytes())
+    off = next(off for op, off, _n in records(data) if op == 0x04 and off >= summary_start
+               and b"/scan" in data[off:off + 40])
+    data[off + 10] ^= 0x01  # the high byte of the channel id
+    bad.write_bytes(bytes(data))
+    info = read_info(bad)
+    assert sorted(info.topics) == sorted({t for t, _, _ in full})
+    assert info.topics["/scan"].count == sum(t == "/scan" for t, _, _ in full) and "fails its CRC" in info.problem
+
+
+def test_a_damaged_chunk_and_a_damaged_summary_lose_the_chunk_s_channels(tmp_path):
+    path = tmp_path / "ep.mcap"
+    write_episode(path, n_steps=40, chunk_size=8192)
+    data = bytearray(path.read_bytes())
+    full = [(m.topic, m.t_ns) for m in iter_raw(path)]
+    off, n = [(off, n) for op, off, n in records(data) if op == 0x06][1]  # it defines the later topics
+    data[off + 9 + n // 2] ^= 0xFF
+    summary_start = int.from_bytes(data[-8 - 20:-8 - 12], "little")
+    data[data.index(b"/scan", summary_start) + 1] ^= 0x01
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    got = [(m.topic, m.t_ns) for m in iter_raw(bad, on_problem=lambda text: None)]
+    info = read_info(bad)
+    assert set(info.topics) == {"/scan", "/odom"} | {t for t, _ in got}  # none taken from the summary
+    assert {t for t, _ in got} <= {"/scan", "/odom", "/episode/events"} and len(got) < len(full) // 2
+    assert "fails its CRC" in info.problem and "messages on channels that no intact record defines" in info.problem
+
 
 def test_a_damaged_chunk_of_a_crashed_file_loses_only_its_own_messages(tmp_path):
     """A .tmp (no summary): the channels the damaged chunk defined are gone, but the messages of

@@ -93,9 +93,10 @@ class PolicyNode(Node):
                    "odom": float(p("odom_timeout_s", 0.5, "max age of /odom", 0.01, 60.0)),
                    "task": float(p("task_timeout_s", 0.5, "max age of /task/cmd_vel", 0.01, 60.0)),
                    "cmd": float(p("cmd_vel_timeout_s", 1.0, "max age of /cmd_vel (a_prev)", 0.01, 60.0))}
-        if self.prev_source == "cmd_vel" and max_age["cmd"] <= self.cfg.robot.dt_s:
-            raise ValueError(f"parameter cmd_vel_timeout_s={max_age['cmd']}: expected > robot.dt_s={self.cfg.robot.dt_s} "
-                             "(a_prev is the shield's answer to the tick before, about one dt old)")
+        if self.prev_source == "cmd_vel" and max_age["cmd"] <= 2.0 * self.cfg.robot.dt_s:
+            raise ValueError(f"parameter cmd_vel_timeout_s={max_age['cmd']}: expected > 2·robot.dt_s = "
+                             f"{2.0 * self.cfg.robot.dt_s:g} (a_prev is the shield's answer to the tick before, "
+                             "one tick old, and a tick may take up to 2·dt with a lidar whose period does not divide dt)")
         threads = int(p("torch_threads", 1, "torch threads for inference (1: no thread-pool wake-ups for a tiny network)", 1, 64))
         import torch  # noqa: PLC0415
 
@@ -164,6 +165,7 @@ class PolicyNode(Node):
         elif defaulted:  # the loop runs, yet no answer came: a wrong topic or type, or the shield is down
             self.last_problem = ("a_prev read as zero: no /cmd_vel within cmd_vel_timeout_s while this node "
                                  "publishes (check the shield, topics.cmd_vel and cmd_vel_stamped)")
+            self.get_logger().warn(self.last_problem, throttle_duration_sec=5.0)
         if defaulted:
             self.stats["prev_action_zero"] += 1
         t0 = time.perf_counter()
