@@ -205,13 +205,12 @@ def main(argv: list[str] | None = None) -> int:
                 export(futures[fut])
                 print(f"{r['env']}/{r['method']}/{r['seed']}: {r['status']} at step {r['step']}", file=sys.stderr)
     os.makedirs(args.results, exist_ok=True)
-    from .plot import collect, plot_main  # noqa: PLC0415
+    from .plot import collect, plot_ablation, plot_main  # noqa: PLC0415
 
     data = collect(args.export or args.runs)
     figs = [plot_main(data, os.path.join(args.results, "figure.png"))]
     if any(m == "ours_goal" for _, m in data):
-        abl = {k: v for k, v in data.items() if k[1] in ("ours", "ours_goal")}
-        figs.append(plot_main(abl, os.path.join(args.results, "ablation.png"), methods=("ours", "ours_goal")))
+        figs.append(plot_ablation(data, os.path.join(args.results, "ablation.png")))
     write_summary(os.path.join(args.results, "summary.md"), args.export or args.runs)
     print(json_line({"runs": len(results), "trained": sum(r["status"] == "trained" for r in results),
                       "figures": figs, "summary": os.path.join(args.results, "summary.md")}))

@@ -2,7 +2,8 @@
 
 RUNS holds <env>/<method>/<seed>/metrics.csv. Rows: goals-to-collisions ratio, accumulated
 collisions, accumulated goals; columns: environments; one line per method (mean ± std over seeds)
-in the paper's colours. `--ablation` writes the env1 comparison of ours and ours_goal beside it.
+in the paper's colours. `--ablation` writes the comparison of ours and ours_goal beside it (every
+environment with an ours_goal run; the paper's is env1).
 """
 from __future__ import annotations
 
@@ -108,6 +109,15 @@ def plot_main(data: dict, out: str, methods=MAIN_METHODS) -> str:
     return out
 
 
+def plot_ablation(data: dict, path: str) -> str:
+    """ours against ours_goal in every environment that has an ours_goal run (the paper: env1)."""
+    envs = {e for e, m in data if m == "ours_goal"}
+    if not envs:
+        raise ValueError("no ours_goal run: the ablation compares ours with ours_goal")
+    return plot_main({k: v for k, v in data.items() if k[0] in envs and k[1] in ("ours", "ours_goal")}, path,
+                     methods=("ours", "ours_goal"))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="dynshield plot", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -118,7 +128,6 @@ def main(argv: list[str] | None = None) -> int:
     data = collect(args.runs)
     written = [plot_main(data, args.out)]
     if args.ablation:
-        abl = {k: v for k, v in data.items() if k[1] in ("ours", "ours_goal") and k[0] == "env1"}
-        written.append(plot_main(abl, args.ablation, methods=("ours", "ours_goal")))
+        written.append(plot_ablation(data, args.ablation))
     print(json_line({"figures": written, "runs": {f"{e}/{m}": len(v) for (e, m), v in sorted(data.items())}}))
     return 0

@@ -1,0 +1,35 @@
+"""`dynshield plot`: the paper-layout figure and the ablation figure from metrics.csv files."""
+import json
+import os
+import shutil
+import struct
+
+import pytest
+
+from dynshield_ros import plot
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CSV = os.path.join(ROOT, "results", "runs", "env1", "ours", "0", "metrics.csv")
+
+
+def _png_width(path) -> int:
+    with open(path, "rb") as f:
+        head = f.read(24)
+    assert head[:8] == b"\x89PNG\r\n\x1a\n"
+    return struct.unpack(">I", head[16:20])[0]
+
+
+def test_the_ablation_covers_every_environment_with_an_ours_goal_run(tmp_path, capsys):
+    for env, method in [("env1", "ours"), ("env1", "ours_goal"), ("env2", "ours"), ("env2", "ours_goal"),
+                        ("env3", "ours"), ("env3", "sac")]:
+        d = tmp_path / "runs" / env / method / "0"
+        d.mkdir(parents=True)
+        shutil.copy(CSV, d / "metrics.csv")
+    out, abl = tmp_path / "fig.png", tmp_path / "abl.png"
+    assert plot.main([str(tmp_path / "runs"), "--out", str(out), "--ablation", str(abl)]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["figures"] == [str(out), str(abl)]
+    assert _png_width(abl) / _png_width(out) == pytest.approx(2 / 3, rel=0.05)  # env1 and env2 of three
+    shutil.rmtree(tmp_path / "runs" / "env1" / "ours_goal")
+    shutil.rmtree(tmp_path / "runs" / "env2" / "ours_goal")
+    with pytest.raises(ValueError, match="no ours_goal run"):
+        plot.main([str(tmp_path / "runs"), "--out", str(out), "--ablation", str(abl)])
