@@ -227,7 +227,11 @@ def recorded_config(info: RecordingInfo, config_files: Sequence[str] = ()):
             print(f"warning: the recorded config does not load ({exc}); using the defaults", file=sys.stderr)
     if cfg is None:
         env = info.run.get("env")
-        cfg = core_config.default_config(env if env in core_config.ENVIRONMENTS else None)
+        env = env if env in core_config.ENVIRONMENTS else None
+        if not isinstance(recorded, dict):
+            print(f"warning: {info.path} holds no run config (its dynshield metadata is missing or damaged); "
+                  f"using the defaults of {env or 'the default environment'}", file=sys.stderr)
+        cfg = core_config.default_config(env)
     for path in config_files:
         cfg = core_config.overlay_file(path, cfg)
     return cfg

@@ -311,7 +311,9 @@ def test_reshield_pairs_each_cmd_vel_with_its_inputs(tmp_path, monkeypatch, caps
     assert res["mean_abs_dv"] == pytest.approx(dv.mean()) and res["max_abs_dv"] == pytest.approx(dv.max())
     assert res["mean_abs_dw"] == pytest.approx(0.2) and res["frac_differ"] == 1.0
     assert replay.main(["--reshield", str(path), "--mode", "dynamic"]) == 0
-    out = capsys.readouterr().out.strip().splitlines()
+    cap = capsys.readouterr()
+    assert "holds no run config" in cap.err  # this recording has no config to re-run with: said, not silent
+    out = cap.out.strip().splitlines()
     last = json.loads(out[-1])
     assert last["mode"] == "dynamic" and last["steps"] == n and last["default_weight_steps"] == 0
     with pytest.raises(ValueError, match="mode='fast'"):
