@@ -338,6 +338,15 @@ def test_a_scan_stamped_before_the_previous_one_stops_and_says_why():
     assert cmd.decision == "passthrough"
 
 
+def test_refused_scans_do_not_keep_the_old_source_alive():
+    """The window in which an earlier stamp is refused runs from the last *accepted* scan: a run
+    of refused scans does not extend it, so a restarted clock is taken after scan_timeout_s."""
+    lay = layer("passthrough", scan_timeout_s=0.3)
+    (cmd,) = tick(lay, 0.0, stamp_ns=5_000_000_000)
+    decisions = [tick(lay, t, stamp_ns=int(t * 1e9))[0].decision for t in (0.1, 0.2, 0.3, 0.4)]
+    assert decisions == ["stop", "stop", "stop", "passthrough"]  # 0.4 s after the last accepted one
+
+
 def test_a_scan_without_sectors_stops_even_without_a_problem_text():
     lay = layer("passthrough")
     lay.put_odom(0.0)
