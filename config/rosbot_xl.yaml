@@ -19,6 +19,10 @@
     # The RPLIDAR's 0° points to the cable side, i.e. backwards on the ROSbot XL mount; the scan
     # adapter rotates every beam by this yaw into base_link. Verify with an object in front.
     lidar_yaw_offset_rad: 3.14159
+    # the frame that yaw is for: a /scan stamped in another frame stops the robot (empty: any).
+    # Set it to your lidar driver's frame_id once checked (preflight prints what it receives).
+    frames:
+      scan: ""
     # input freshness on a real robot: the lidar runs at 10 Hz (the task node uses every other scan:
     # the loop runs at the trained 5 Hz), the EKF at 20+ Hz
     scan_timeout_s: 0.3

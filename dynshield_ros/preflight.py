@@ -97,7 +97,7 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float,
     if got["scan"]:
         m = got["scan"][-1][1]
         try:
-            scan01, sectors = ros_io.scan_msg_to_arrays(m, cfg, yaw)
+            scan01, sectors = ros_io.scan_msg_to_arrays(m, cfg, yaw, str(params.get("frames.scan", "")))
             rate = (len(got["scan"]) - 1) / max(got["scan"][-1][0] - got["scan"][0][0], 1e-9)
             near = float(scan01.min() * cfg.lidar.range_max_m)
             bearing = math.degrees(float(beam_angles(len(scan01))[int(np.argmin(scan01))]))
@@ -105,7 +105,7 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float,
                                   tick_at_dt)
             need = 0.9 / cfg.robot.dt_s
             ok = len(got["scan"]) > 1 and rate >= need and not why
-            results.append((f"scan {scan_t}", ok, f"{len(m.ranges)} raw beams, {math.degrees(m.angle_increment):.2f}° step, "
+            results.append((f"scan {scan_t}", ok, f"frame {m.header.frame_id!r}, {len(m.ranges)} raw beams, {math.degrees(m.angle_increment):.2f}° step, "
                             f"{rate:.1f} Hz, loop {loop:.1f} Hz (need ≥ {need:.1f}{why}), " + (
                                 f"nearest {near:.2f} m at {bearing:+.0f}° in base_link (0° ahead, +90° left: "
                                 "check lidar_yaw_offset_rad with an object in front)" if scan01.min() < 1.0 else

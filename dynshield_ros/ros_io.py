@@ -56,8 +56,12 @@ def ns_to_stamp(ns: int) -> Time:
 
 
 # ----- scan --------------------------------------------------------------------------------------
-def scan_msg_to_arrays(msg: LaserScan, cfg: Config, yaw_offset_rad: float = 0.0):
-    """LaserScan → (scan01 (N,), sector points (M, 2)). Raises ValueError for a malformed scan."""
+def scan_msg_to_arrays(msg: LaserScan, cfg: Config, yaw_offset_rad: float = 0.0, frame: str = ""):
+    """LaserScan → (scan01 (N,), sector points (M, 2)). Raises ValueError for a malformed scan, and
+    with `frame` for a scan stamped in another frame (the yaw offset is that frame's mounting)."""
+    if frame and msg.header.frame_id.lstrip("/") != frame.lstrip("/"):
+        raise ValueError(f"scan frame_id {msg.header.frame_id!r}: expected {frame!r} (frames.scan, the frame "
+                         "lidar_yaw_offset_rad describes)")
     scan01 = adapt_scan(msg.ranges, float(msg.angle_min), float(msg.angle_increment),
                         float(msg.range_min), float(msg.range_max), cfg, yaw_offset_rad)
     return scan01, sector_points(scan01, cfg)

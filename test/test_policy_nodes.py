@@ -292,3 +292,14 @@ def test_diagnostics_keep_coming_while_sim_time_stands_still(graph, policies):
     assert spin_until(ex, lambda: any(s.name == node.get_name() for m in diags.msgs for s in m.status), timeout_s=5.0)
     status = next(s for m in diags.msgs for s in m.status if s.name == node.get_name())
     assert status.level == ros_io.WARN and "stale or missing input" in status.message
+
+
+def test_a_scan_in_another_frame_than_frames_scan_is_bad_input(graph, policies):
+    node, out, pubs, ex = _task_rig(graph, policies, **{"frames.scan": "laser"})
+    _, (scan, odom, goal) = _world_msgs()
+    scan.header.frame_id = "camera_depth_frame"
+    pubs["/goal_pose"].publish(goal)
+    pubs["/odom"].publish(odom)
+    pubs["/scan"].publish(scan)
+    assert spin_until(ex, lambda: node.stats["bad_input"] == 1, timeout_s=3.0)
+    assert out.msgs == [] and "scan frame_id 'camera_depth_frame': expected 'laser'" in node.last_problem

@@ -238,12 +238,14 @@ def test_nan_and_inf_scans_are_adapted_not_fatal(rig, value):
     assert_safe(a)
 
 
-@pytest.mark.parametrize("kind", ["no_ranges", "zero_increment", "inverted_limits"])
+@pytest.mark.parametrize("kind", ["no_ranges", "zero_increment", "inverted_limits", "other_frame"])
 def test_malformed_scan_stops_with_an_error_naming_the_scan(rig, kind):
-    r = rig(mode="passthrough")
+    r = rig(mode="passthrough", **{"frames.scan": "laser"})  # the rig's scans are in laser
     r.run_healthy(2, task=(0.4, 0.0))
     msg = ros_io.make_scan_msg(ring_ranges(), ros_io.ns_to_stamp(10**9), "laser", CFG)
-    if kind == "no_ranges":
+    if kind == "other_frame":  # e.g. a second scanner's topic: the yaw offset is not its mounting
+        msg.header.frame_id = "camera_depth_frame"
+    elif kind == "no_ranges":
         msg.ranges = []
     elif kind == "zero_increment":
         msg.angle_increment = 0.0
@@ -256,6 +258,8 @@ def test_malformed_scan_stops_with_an_error_naming_the_scan(rig, kind):
     status, values = r.diag_values()
     # ≥ 1: the watchdog may already have repeated the stop for the still-invalid source
     assert status.level == ros_io.ERROR and "scan" in status.message and int(values["fallback_scan_invalid"]) >= 1
+    if kind == "other_frame":
+        assert "frame_id 'camera_depth_frame': expected 'laser'" in status.message
 
 
 def test_stale_odom_stops_within_one_control_period(rig):

@@ -48,6 +48,7 @@ class ShieldNode(Node):
         p = lambda n, v, text, *r: self._declare(n, v, d(n, text, *r))
         self.stamped = bool(p("cmd_vel_stamped", False, "publish /cmd_vel as TwistStamped"))
         self.yaw_offset = float(p("lidar_yaw_offset_rad", 0.0, "lidar mounting yaw in base_link", -3.1416, 3.1416))
+        self.scan_frame = p("frames.scan", "", "required frame_id of /scan; empty: any")
         self.base_frame = p("frames.base", "base_link", "frame of /cmd_vel, /shield/plan and /shield/obstacles")
         self.publish_viz = bool(p("publish_plan", True, "publish /shield/plan and /shield/obstacles"))
         topic = lambda name, default: p(f"topics.{name}", default, f"topic of {default}")
@@ -98,7 +99,7 @@ class ShieldNode(Node):
     def _on_scan(self, msg: LaserScan) -> None:
         t0 = time.perf_counter()
         try:
-            _scan01, sectors = ros_io.scan_msg_to_arrays(msg, self.cfg, self.yaw_offset)
+            _scan01, sectors = ros_io.scan_msg_to_arrays(msg, self.cfg, self.yaw_offset, self.scan_frame)
             problem = "" if np.all(np.isfinite(sectors)) else "non-finite sector points"
         except Exception as exc:  # noqa: BLE001 — a malformed scan is a bad source, never a crash
             sectors, problem = None, f"malformed: {exc}"
