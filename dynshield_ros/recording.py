@@ -643,11 +643,9 @@ class _Scan:
                     if opcode == 0x06:
                         yield from self._chunk(body, offset, wanted, whole=True)
                     else:
-                        msg = self._record(opcode, body, offset, wanted)
+                        msg = self._record_or_lose(opcode, body, offset, wanted)
                         if msg is not None:
                             yield msg
-                except _UnknownChannel:
-                    self.lost_messages += 1
                 except (_Damaged, struct.error, ValueError) as exc:
                     skipped += 1
                     first_skip = first_skip or (f"the {_OPCODES.get(opcode, '?')} record at byte {offset} "
@@ -718,6 +716,15 @@ class _Scan:
         self.channels[cid] = info
         return info
 
+    def _record_or_lose(self, opcode: int, body: memoryview, offset: int, wanted: set | None) -> RawMessage | None:
+        """_record, except that a message on a channel no intact record defines is counted in
+        lost_messages and read as nothing: it costs only itself."""
+        try:
+            return self._record(opcode, body, offset, wanted)
+        except _UnknownChannel:
+            self.lost_messages += 1
+            return None
+
     def _record(self, opcode: int, body: memoryview, offset: int, wanted: set | None) -> RawMessage | None:
         b = _Buf(body)
         if opcode == 0x03:
@@ -785,11 +792,7 @@ class _Scan:
         if whole and crc != 0 and zlib.crc32(data) != crc:
             raise _Damaged(f"chunk at byte {offset} is corrupt (CRC mismatch)")
         for opcode, rec, roff, _cut in self._split(data, 0, offset, f"the chunk at byte {offset}"):
-            try:
-                msg = self._record(opcode, rec, roff, wanted)
-            except _UnknownChannel:
-                self.lost_messages += 1
-                continue
+            msg = self._record_or_lose(opcode, rec, roff, wanted)
             if msg is not None:
                 yield msg
 

@@ -55,11 +55,16 @@ def ns_to_stamp(ns: int) -> Time:
     return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
+def same_frame(a: str, b: str) -> bool:
+    """Frame ids name the same frame: "/odom" is odom (a leading slash is ROS 1 style)."""
+    return a.lstrip("/") == b.lstrip("/")
+
+
 # ----- scan --------------------------------------------------------------------------------------
 def scan_msg_to_arrays(msg: LaserScan, cfg: Config, yaw_offset_rad: float = 0.0, frame: str = ""):
     """LaserScan → (scan01 (N,), sector points (M, 2)). Raises ValueError for a malformed scan, and
     with `frame` for a scan stamped in another frame (the yaw offset is that frame's mounting)."""
-    if frame and msg.header.frame_id.lstrip("/") != frame.lstrip("/"):
+    if frame and not same_frame(msg.header.frame_id, frame):
         raise ValueError(f"scan frame_id {msg.header.frame_id!r}: expected {frame!r} (frames.scan, the frame "
                          "lidar_yaw_offset_rad describes)")
     scan01 = adapt_scan(msg.ranges, float(msg.angle_min), float(msg.angle_increment),
@@ -130,7 +135,7 @@ def make_goal_msg(goal: np.ndarray, stamp: Time, frame_id: str = "odom") -> Pose
 def goal_to_xy(msg: PoseStamped, frame: str | None = None) -> np.ndarray:
     """The goal's (x, y). With `frame` (the /odom frame), a goal stamped in another frame is a
     ValueError: no transform is applied, so it would be driven to in the wrong place."""
-    if frame and msg.header.frame_id and msg.header.frame_id.lstrip("/") != frame.lstrip("/"):  # "/odom" is odom
+    if frame and msg.header.frame_id and not same_frame(msg.header.frame_id, frame):
         raise ValueError(f"goal frame_id {msg.header.frame_id!r}: expected {frame!r} (the /odom frame; "
                          f"goals are not transformed)")
     g = np.array([msg.pose.position.x, msg.pose.position.y])
