@@ -21,6 +21,7 @@ COMMANDS = {
     "plot": ("dynshield_ros.plot", "plot training metrics like the paper's figure"),
     "preflight": ("dynshield_ros.preflight", "check topics and policy files before the robot moves"),
     "report": ("dynshield_ros.report", "generate docs/results.md from the committed runs"),
+    "params": ("dynshield_ros.params", "the nodes' parameter reference (docs/parameters.md)"),
 }
 BENCHES = ("sim", "shield", "sac", "pendulum", "train", "loop")
 

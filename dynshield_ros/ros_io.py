@@ -303,7 +303,8 @@ def run_node(node_factory, doc: str, args: list[str] | None = None, executor=Non
     argv = list(sys.argv if args is None else args)
     if "-h" in argv or "--help" in argv:
         print(doc.strip())
-        print("\nParameters are set with --ros-args -p name:=value (see `ros2 param describe`).")
+        print("\nParameters are set with --ros-args -p name:=value or --params-file FILE; all of them, with\n"
+              "defaults and ranges: `dynshield params` (docs/parameters.md).")
         return 0
     rclpy.init(args=argv)
     node = None
