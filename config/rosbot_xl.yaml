@@ -44,6 +44,9 @@
 shield:
   ros__parameters:
     mode: dynamic
+    # a scan stamped more than this from the shield's clock stops the robot (a frozen lidar driver
+    # repeating its last scan, a replay, unsynchronised clocks); preflight prints the stamps' age
+    scan_stamp_max_age_s: 0.5
 
 task_policy:
   ros__parameters:

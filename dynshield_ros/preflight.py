@@ -88,7 +88,9 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float,
     from nav_msgs.msg import Odometry  # noqa: PLC0415
     from sensor_msgs.msg import LaserScan  # noqa: PLC0415
 
-    node.create_subscription(LaserScan, scan_t, lambda m: got["scan"].append((time.monotonic(), m)), ros_io.SENSOR_QOS)
+    clock = node.get_clock()
+    node.create_subscription(LaserScan, scan_t, lambda m: got["scan"].append(
+        (time.monotonic(), m, (clock.now().nanoseconds - ros_io.stamp_to_ns(m.header.stamp)) * 1e-9)), ros_io.SENSOR_QOS)
     node.create_subscription(Odometry, odom_t, lambda m: got["odom"].append((time.monotonic(), m)), ros_io.ODOM_QOS)
     end = time.monotonic() + timeout_s
     while time.monotonic() < end and (len(got["scan"]) < 12 or len(got["odom"]) < 5):
@@ -101,12 +103,17 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float,
             rate = (len(got["scan"]) - 1) / max(got["scan"][-1][0] - got["scan"][0][0], 1e-9)
             near = float(scan01.min() * cfg.lidar.range_max_m)
             bearing = math.degrees(float(beam_angles(len(scan01))[int(np.argmin(scan01))]))
-            loop, why = loop_rate([ros_io.stamp_to_ns(s.header.stamp) for _, s in got["scan"]], cfg.robot.dt_s,
+            loop, why = loop_rate([ros_io.stamp_to_ns(s.header.stamp) for _, s, _ in got["scan"]], cfg.robot.dt_s,
                                   tick_at_dt)
             need = 0.9 / cfg.robot.dt_s
-            ok = len(got["scan"]) > 1 and rate >= need and not why
+            ages = [a for _, _, a in got["scan"]]
+            max_age = float(params.get("scan_stamp_max_age_s", 0.0))
+            age_ok = not max_age or max(abs(a) for a in ages) <= max_age
+            age_text = f"stamps {np.median(ages):+.3f} s behind this clock (max {max(ages, key=abs):+.3f}" + (
+                f", allowed ±{max_age:g}: the shield would stop)" if not age_ok else ")")
+            ok = len(got["scan"]) > 1 and rate >= need and not why and age_ok
             results.append((f"scan {scan_t}", ok, f"frame {m.header.frame_id!r}, {len(m.ranges)} raw beams, {math.degrees(m.angle_increment):.2f}° step, "
-                            f"{rate:.1f} Hz, loop {loop:.1f} Hz (need ≥ {need:.1f}{why}), " + (
+                            f"{rate:.1f} Hz, loop {loop:.1f} Hz (need ≥ {need:.1f}{why}), {age_text}, " + (
                                 f"nearest {near:.2f} m at {bearing:+.0f}° in base_link (0° ahead, +90° left: "
                                 "check lidar_yaw_offset_rad with an object in front)" if scan01.min() < 1.0 else
                                 f"no return within {cfg.lidar.range_max_m:g} m")))

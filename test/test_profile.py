@@ -172,7 +172,8 @@ def test_the_profile_drives_the_simulated_robot_in_realtime(ros_context):
     from dynshield_ros.nodes.rosbot_sim_node import RosbotSimNode
     from rosutil import Collector, spin_until
 
-    sim_yaw = {"lidar_yaw_offset_rad": 0.0}  # the simulated lidar is mounted without a turn
+    # the simulated lidar is mounted without a turn and stamps with sim time (from 0), not this clock
+    sim_yaw = {"lidar_yaw_offset_rad": 0.0, "scan_stamp_max_age_s": 0.0}
     params = preflight.load_profile(PROFILE, "task_policy")
     nodes = []
     for name in NODES:
@@ -208,7 +209,8 @@ def test_the_profile_drives_the_simulated_robot_in_realtime(ros_context):
 def test_preflight_topic_checks_against_live_topics(ros_context, yaw, beam):
     """A 10 Hz lidar mounted backwards (the profile's yaw) or turned left, with an object 0.5 m
     ahead of the robot, odometry and a TwistStamped controller: every check passes, the loop is
-    5 Hz and the object is reported ahead; a Twist controller fails the cmd_vel check."""
+    5 Hz and the object is reported ahead; scans stamped long ago fail the scan check, a Twist
+    controller the cmd_vel check."""
     import threading
 
     import numpy as np
@@ -220,14 +222,14 @@ def test_preflight_topic_checks_against_live_topics(ros_context, yaw, beam):
 
     from dynshield_ros import ros_io
 
-    params = dict(preflight.load_profile(PROFILE), lidar_yaw_offset_rad=yaw)
+    params = dict(preflight.load_profile(PROFILE, "shield"), lidar_yaw_offset_rad=yaw)
     cfg = preflight.profile_config(params)
     robot = Node("robot", context=ros_context)
     ranges = np.full(100, 4.0)
     ranges[beam] = 0.5  # raw beam at −180° (−90°) in the lidar's frame: straight ahead once turned by the yaw
     pub_scan = robot.create_publisher(LaserScan, params["topics.scan"], ros_io.SENSOR_QOS)
     pub_odom = robot.create_publisher(Odometry, params["topics.odom"], ros_io.ODOM_QOS)
-    t = {"ns": 1_000_000_000}
+    t = {"ns": robot.get_clock().now().nanoseconds}  # a driver stamps with the robot's clock
 
     def publish():
         stamp = ros_io.ns_to_stamp(t["ns"])
@@ -254,6 +256,10 @@ def test_preflight_topic_checks_against_live_topics(ros_context, yaw, beam):
         results = checks()
         assert all(ok for ok, _ in results.values()), results
         assert "loop 5.0 Hz" in results["scan"][1] and "nearest 0.50 m at +0°" in results["scan"][1]
+        assert "behind this clock" in results["scan"][1]
+        t["ns"] -= 10_000_000_000  # scans stamped 10 s ago: the shield (scan_stamp_max_age_s) would stop
+        results = checks()
+        assert not results["scan"][0] and "allowed ±0.5: the shield would stop" in results["scan"][1]
         robot.destroy_subscription(controller)
         robot.create_subscription(Twist, params["topics.cmd_vel"], lambda m: None, 1)
         results = checks()

@@ -338,6 +338,27 @@ def test_a_scan_stamped_before_the_previous_one_stops_and_says_why():
     assert cmd.decision == "passthrough"
 
 
+def test_a_scan_stamped_far_from_the_clock_stops_when_the_check_is_on():
+    """A frozen driver republishing its last scan (same stamp, fresh arrival) is caught by the
+    stamp's age; off (0), as in simulation, the same scans drive."""
+    def run(**params):
+        lay = layer("passthrough", **params)
+        out = []
+        for k, age in enumerate((0.05, 0.25, 0.45, 0.65, -0.6, 0.1)):  # the driver froze at 0.05 s
+            t = k * DT
+            lay.put_odom(t)
+            lay.put_scan(t, safety.ScanInput(np.array(OBST), "", 1_000_000_000, age))
+            out.append(lay.put_task(t + 0.002, np.array([0.4, 0.2])))
+        return out
+    on = run(scan_stamp_max_age_s=0.5)
+    assert [c.decision for c in on] == ["passthrough", "passthrough", "passthrough", "stop", "stop", "passthrough"]
+    assert on[3].reasons == ["scan_invalid"] and "+0.650 s behind the node's clock" in on[3].detail
+    assert "-0.600 s" in on[4].detail  # a stamp ahead of the clock: unsynchronised clocks
+    assert [c.decision for c in run()] == ["passthrough"] * 6
+    with pytest.raises(ValueError, match="scan_stamp_max_age_s"):
+        safety.validate_params(safety.SafetyParams(scan_stamp_max_age_s=-1.0))
+
+
 def test_refused_scans_do_not_keep_the_old_source_alive():
     """The window in which an earlier stamp is refused runs from the last *accepted* scan: a run
     of refused scans does not extend it, so a restarted clock is taken after scan_timeout_s."""

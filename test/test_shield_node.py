@@ -262,6 +262,21 @@ def test_malformed_scan_stops_with_an_error_naming_the_scan(rig, kind):
         assert "frame_id 'camera_depth_frame': expected 'laser'" in status.message
 
 
+def test_a_scan_stamped_long_before_the_clock_stops_the_robot(rig):
+    """scan_stamp_max_age_s (the real-robot profile sets it): a frozen lidar driver republishing its
+    last scan arrives fresh but keeps its stamp."""
+    r = rig(mode="passthrough", scan_stamp_max_age_s=0.5)
+    scan_at = lambda age_s: ros_io.make_scan_msg(  # noqa: E731
+        ring_ranges(), ros_io.ns_to_stamp(r.node.get_clock().now().nanoseconds - int(age_s * 1e9)), "laser", CFG)
+    for _ in range(2):
+        a = r.tick(scan_msg=scan_at(0.05), task=(0.4, 0.0))
+        assert a is not None and a[0] == pytest.approx(0.4)
+    a = r.tick(scan_msg=scan_at(3.0), task=(0.4, 0.0))
+    assert a is not None and np.all(a == 0)
+    status, _ = r.diag_values(scan_msg=scan_at(3.0), task=(0.4, 0.0))
+    assert status.level == ros_io.ERROR and "behind the node's clock" in status.message
+
+
 def test_stale_odom_stops_within_one_control_period(rig):
     r = rig(mode="passthrough", odom_timeout_s=0.3)
     r.run_healthy(3)

@@ -7,7 +7,8 @@ collision_monitor, in three named pieces that the layer only combines:
 - **sources** (`Source`): each input owns its timeout and validity. /scan and /odom missing,
   stale or malformed → stop (ERROR), also at a tick whose scan grew stale waiting for the task
   command; a scan stamped before one received in the last `scan_timeout_s` (a second publisher
-  on /scan, a replay) is malformed; /task/cmd_vel older than `velocity_timeout_s` → decelerate to zero within the
+  on /scan, a replay) is malformed, and so is one stamped more than `scan_stamp_max_age_s` from
+  the node's clock where that is set (a frozen driver that repeats its last scan); /task/cmd_vel older than `velocity_timeout_s` → decelerate to zero within the
   deceleration limits (WARN), like Nav2's velocity_smoother, and WARN on /diagnostics for as long
   as it stays missing.
 - **optimisation** (`GuardedShield`): one shield solve with its failure modes — an exception, a
@@ -99,6 +100,8 @@ class SafetyParams:
     """Deceleration limit of ω when the task command times out."""
     pair_window_s: float = 0.05
     """A task command or weights may arrive up to this long before the scan they answer."""
+    scan_stamp_max_age_s: float = 0.0
+    """A scan stamped more than this before (or after) the node's clock is malformed: a frozen lidar driver repeating its last scan, a replay, unsynchronised clocks. 0: off (the simulator's stamps are sim time)."""
     stop_publish_duration_s: float = 2.0
     """After a fault, the watchdog publishes zero velocity this long, then stays silent."""
     watchdog_rate_hz: float = 50.0
@@ -109,7 +112,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "scan_timeout_s": (0.01, 60.0), "odom_timeout_s": (0.01, 60.0), "velocity_timeout_s": (0.01, 60.0),
     "weights_timeout_s": (0.01, 60.0), "weights_wait_s": (0.0, 10.0), "decel_v_mps2": (0.01, 100.0),
     "decel_omega_radps2": (0.01, 100.0), "stop_publish_duration_s": (0.0, 3600.0),
-    "watchdog_rate_hz": (1.0, 1000.0), "pair_window_s": (0.0, 1.0),
+    "watchdog_rate_hz": (1.0, 1000.0), "pair_window_s": (0.0, 1.0), "scan_stamp_max_age_s": (0.0, 60.0),
 }
 CHOICES: dict[str, tuple[str, ...]] = {"mode": MODES, "weights_fallback": WEIGHTS_FALLBACKS,
                                        "solver_fallback": SOLVER_FALLBACKS}
@@ -165,6 +168,8 @@ class ScanInput:
     """Why the scan is malformed ("" when valid)."""
     stamp_ns: int | None = None
     """header.stamp of the scan (stamps the published command, plan and markers)."""
+    stamp_age_s: float | None = None
+    """The node's clock minus header.stamp when the scan came (None: not known)."""
 
 
 # ----------------------------------------------------------------------------- fallback policy
@@ -398,6 +403,11 @@ class SafetyLayer:
     # ----- inputs -------------------------------------------------------------------------------
     def put_scan(self, now: float, scan: ScanInput) -> Command | None:
         hw = self.scan_high_water  # (newest stamp used, when it came)
+        max_age, age = self.p.scan_stamp_max_age_s, scan.stamp_age_s
+        if scan.sectors is not None and max_age > 0 and age is not None and not abs(age) <= max_age:
+            scan = ScanInput(None, f"stamp {age:+.3f} s behind the node's clock (expected within ±{max_age:g} s, "
+                                   "scan_stamp_max_age_s): a frozen driver, a replay or unsynchronised clocks",
+                             scan.stamp_ns, age)
         if scan.sectors is not None and scan.stamp_ns is not None:
             if hw is not None and scan.stamp_ns < hw[0] and now - hw[1] <= self.p.scan_timeout_s:
                 # older than a scan of the last scan_timeout_s: a second publisher on /scan, or a replay

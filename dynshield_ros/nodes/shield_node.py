@@ -105,7 +105,9 @@ class ShieldNode(Node):
             sectors, problem = None, f"malformed: {exc}"
         if problem:
             sectors = None
-        scan = safety.ScanInput(sectors, problem, ros_io.stamp_to_ns(msg.header.stamp))
+        stamp_ns = ros_io.stamp_to_ns(msg.header.stamp)
+        age_s = (self.get_clock().now().nanoseconds - stamp_ns) * 1e-9
+        scan = safety.ScanInput(sectors, problem, stamp_ns, age_s)
         self._publish(self.layer.put_scan(time.monotonic(), scan), t0)
 
     def _on_odom(self, msg: Odometry) -> None:
