@@ -19,6 +19,10 @@
     # The RPLIDAR's 0° points to the cable side, i.e. backwards on the ROSbot XL mount; the scan
     # adapter rotates every beam by this yaw into base_link. Verify with an object in front.
     lidar_yaw_offset_rad: 3.14159
+    # the lidar's position (x, y) in base_link [m]: the laser joint's origin in your URDF. Each
+    # return is re-centred on base_link (the shield keeps radius_m from the robot's centre, and the
+    # policies were trained with the lidar there). Measure it on your robot.
+    lidar_offset_xy_m: [0.0, 0.0]
     # the frame that yaw is for: a /scan stamped in another frame stops the robot (empty: any).
     # Set it to your lidar driver's frame_id once checked (preflight prints what it receives).
     frames:

@@ -81,7 +81,7 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float,
     topics = {k.split(".", 1)[1]: v for k, v in params.items() if k.startswith("topics.")}
     scan_t, odom_t, cmd_t = topics.get("scan", "/scan"), topics.get("odom", "/odom"), topics.get("cmd_vel", "/cmd_vel")
     stamped = bool(params.get("cmd_vel_stamped", False))
-    yaw = float(params.get("lidar_yaw_offset_rad", 0.0))
+    mount = ros_io.lidar_mount(params)
     rclpy.init()
     node = Node("dynshield_preflight")
     got: dict = {"scan": [], "odom": []}
@@ -99,7 +99,7 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float,
     if got["scan"]:
         m = got["scan"][-1][1]
         try:
-            scan01, sectors = ros_io.scan_msg_to_arrays(m, cfg, yaw, str(params.get("frames.scan", "")))
+            scan01, sectors = ros_io.scan_msg_to_arrays(m, cfg, mount)
             rate = (len(got["scan"]) - 1) / max(got["scan"][-1][0] - got["scan"][0][0], 1e-9)
             near = float(scan01.min() * cfg.lidar.range_max_m)
             bearing = math.degrees(float(beam_angles(len(scan01))[int(np.argmin(scan01))]))
@@ -167,6 +167,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         params = load_profile(args.profile, "shield")
         cfg = profile_config(params)
+        from . import ros_io  # noqa: PLC0415
+
+        ros_io.lidar_mount(params)  # the mounting values, refused by name as the nodes would
         for node in ("task_policy", "supervisor"):  # their sections are checked the same way
             try:
                 profile_config(load_profile(args.profile, node))

@@ -61,14 +61,57 @@ def same_frame(a: str, b: str) -> bool:
 
 
 # ----- scan --------------------------------------------------------------------------------------
-def scan_msg_to_arrays(msg: LaserScan, cfg: Config, yaw_offset_rad: float = 0.0, frame: str = ""):
-    """LaserScan → (scan01 (N,), sector points (M, 2)). Raises ValueError for a malformed scan, and
-    with `frame` for a scan stamped in another frame (the yaw offset is that frame's mounting)."""
-    if frame and not same_frame(msg.header.frame_id, frame):
-        raise ValueError(f"scan frame_id {msg.header.frame_id!r}: expected {frame!r} (frames.scan, the frame "
-                         "lidar_yaw_offset_rad describes)")
+@dataclasses.dataclass(frozen=True)
+class LidarMount:
+    """Where the lidar sits on the robot (the node parameters below): its returns are turned into
+    base_link, as the simulated lidar at the robot's centre saw them in training."""
+
+    yaw_rad: float = 0.0
+    xy_m: tuple[float, float] = (0.0, 0.0)
+    frame: str = ""
+    """The frame_id /scan must have (the frame the yaw and position describe); empty: any."""
+
+
+# parameter → (default, description, range)
+MOUNT_PARAMS = {
+    "lidar_yaw_offset_rad": (0.0, "lidar mounting yaw in base_link", -3.1416, 3.1416),
+    "lidar_offset_xy_m": ([0.0, 0.0], "lidar position (x, y) in base_link [m] (the laser joint's origin in the "
+                          "URDF); returns are re-centred on base_link"),
+    "frames.scan": ("", "required frame_id of /scan (the frame the mounting values describe); empty: any"),
+}
+
+
+def lidar_mount(values: dict) -> LidarMount:
+    """A LidarMount from parameter values (missing ones: the defaults); ValueError names a bad one."""
+    v = {n: values.get(n, d[0]) for n, d in MOUNT_PARAMS.items()}
+    xy = v["lidar_offset_xy_m"]
+    try:
+        xy = tuple(float(c) for c in xy)
+    except (TypeError, ValueError):
+        xy = ()
+    if len(xy) != 2 or not all(math.isfinite(c) and abs(c) <= 2.0 for c in xy):
+        raise ValueError(f"parameter lidar_offset_xy_m={v['lidar_offset_xy_m']!r}: expected [x, y] in metres, "
+                         "each within ±2 m")
+    yaw = float(v["lidar_yaw_offset_rad"])
+    if not (math.isfinite(yaw) and abs(yaw) <= 3.1416):
+        raise ValueError(f"parameter lidar_yaw_offset_rad={yaw!r}: expected radians within ±3.1416")
+    return LidarMount(yaw, xy, str(v["frames.scan"]))
+
+
+def declare_lidar_mount(node) -> LidarMount:
+    """Declare the mounting parameters on `node` and return them."""
+    return lidar_mount({n: node.declare_parameter(n, d[0], describe(n, d[1], *d[2:])).value
+                        for n, d in MOUNT_PARAMS.items()})
+
+
+def scan_msg_to_arrays(msg: LaserScan, cfg: Config, mount: LidarMount = LidarMount()):
+    """LaserScan → (scan01 (N,), sector points (M, 2)) in base_link. Raises ValueError for a malformed
+    scan, and with `mount.frame` for a scan stamped in another frame (the mount is that frame's)."""
+    if mount.frame and not same_frame(msg.header.frame_id, mount.frame):
+        raise ValueError(f"scan frame_id {msg.header.frame_id!r}: expected {mount.frame!r} (frames.scan, the frame "
+                         "lidar_yaw_offset_rad and lidar_offset_xy_m describe)")
     scan01 = adapt_scan(msg.ranges, float(msg.angle_min), float(msg.angle_increment),
-                        float(msg.range_min), float(msg.range_max), cfg, yaw_offset_rad)
+                        float(msg.range_min), float(msg.range_max), cfg, mount.yaw_rad, mount.xy_m)
     return scan01, sector_points(scan01, cfg)
 
 

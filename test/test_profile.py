@@ -56,7 +56,7 @@ def test_the_policy_nodes_take_the_profile_as_a_real_robot_needs(ros_context, na
     node, _ = _make(ros_context, name)
     try:
         assert node.stamped and node.prev_source == "cmd_vel"
-        assert node.yaw_offset == pytest.approx(3.14159)
+        assert node.mount.yaw_rad == pytest.approx(3.14159) and node.mount.xy_m == (0.0, 0.0)
         assert node.get_parameter("use_sim_time").value is False
     finally:
         node.destroy_node()
@@ -124,7 +124,7 @@ def test_the_profile_loop_starts_without_a_cmd_vel_and_then_uses_it(ros_context)
             scan = ros_io.make_scan_msg(res.ranges, stamp, "laser", task.cfg)
             pubs["odom"].publish(ros_io.make_odom_msg(res.pose, res.velocity, stamp))
             pubs["scan"].publish(scan)
-            scan01, _ = ros_io.scan_msg_to_arrays(scan, task.cfg, task.yaw_offset)
+            scan01, _ = ros_io.scan_msg_to_arrays(scan, task.cfg, task.mount)
             return scan01
 
         scan01 = tick(1)

@@ -65,6 +65,31 @@ def test_single_obstacle_lands_in_right_beam_and_sector(beam, dist, n_raw, clock
     assert abs(np.angle(np.exp(1j * (bearing - target)))) < 1e-9
 
 
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 719), st.floats(0.3, 4.0), st.floats(-0.3, 0.3), st.floats(-0.3, 0.3),
+       st.sampled_from([0.0, math.pi, math.pi / 2]))
+def test_an_offset_lidar_reports_points_from_the_base_link_origin(k, r, tx, ty, yaw):
+    """A lidar mounted at (tx, ty) in base_link: its return becomes the base_link point it hit, at
+    that point's range and bearing from the robot's centre (as the simulated, centred lidar)."""
+    n_raw, inc = 720, 2 * math.pi / 720
+    ranges = np.full(n_raw, np.inf)
+    ranges[k] = r
+    a = -math.pi + k * inc + yaw
+    px, py = tx + r * math.cos(a), ty + r * math.sin(a)
+    out = adapt_scan(ranges, -math.pi, inc, 0.1, 10.0, CFG, yaw_offset_rad=yaw, offset_xy_m=(tx, ty))
+    beam = int(np.argmin(out))
+    assert out[beam] * RMAX == pytest.approx(math.hypot(px, py))
+    assert np.sum(out < 1.0) == 1  # the rays without return stay free space
+    assert abs(np.angle(np.exp(1j * (beam_angles(N)[beam] - math.atan2(py, px))))) <= math.pi / N + 1e-9
+    centred = adapt_scan(ranges, -math.pi, inc, 0.1, 10.0, CFG, yaw_offset_rad=yaw)
+    assert np.array_equal(centred, adapt_scan(ranges, -math.pi, inc, 0.1, 10.0, CFG, yaw, (0.0, 0.0)))
+
+
+def test_an_offset_is_checked_like_the_other_mounting_values():
+    with pytest.raises(ValueError, match="offset_y_m=nan"):
+        adapt_scan([1.0] * 10, -0.1, 0.02, 0.1, 5.0, CFG, offset_xy_m=(0.0, math.nan))
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.floats(0.0, 30.0), min_size=1, max_size=1000), st.data())
 def test_min_pooling_never_hides_a_closer_return(values, data):

@@ -205,6 +205,20 @@ def test_one_command_per_tick_equal_to_the_core_shield_with_plan_and_markers(rig
     assert values["mode"] == "dynamic" and float(values["solve_ms_median"]) > 0
 
 
+def test_the_obstacles_are_where_the_lidar_mount_puts_them_in_base_link(rig):
+    """A lidar 0.3 m ahead of base_link, turned half round: a return 1 m along its 0° ray (backwards
+    on the robot) is an obstacle 0.7 m behind the robot's centre."""
+    r = rig(mode="passthrough", lidar_yaw_offset_rad=math.pi, lidar_offset_xy_m=[0.3, 0.0])
+    ranges = np.full(CFG.lidar.n_beams, np.inf)
+    ranges[CFG.lidar.n_beams // 2] = 1.0  # the simulated lidar's beam at 0°
+    a = r.tick(ranges=ranges, task=(0.2, 0.0))
+    assert a is not None
+    assert r.spin_until(lambda: r.markers, 2.0)
+    pts = [(p.x, p.y) for p in r.markers[-1].markers[0].points]
+    nearest = min(pts, key=lambda q: math.hypot(*q))
+    assert nearest[0] == pytest.approx(-0.7, abs=0.02) and abs(nearest[1]) < 0.03
+
+
 def test_stamped_output_and_invalid_parameters(rig, ros_context):
     from geometry_msgs.msg import TwistStamped
 
@@ -214,7 +228,9 @@ def test_stamped_output_and_invalid_parameters(rig, ros_context):
     got = r.raw_cmds
     assert isinstance(got[0], TwistStamped) and got[0].header.frame_id == "base_link" and got[0].twist.linear.x == pytest.approx(R.v_max_mps)
     for bad, word in (({"mode": "fast"}, "mode"), ({"scan_timeout_s": -1.0}, "scan_timeout_s"),
-                      ({"weights_fallback": "none"}, "weights_fallback")):
+                      ({"weights_fallback": "none"}, "weights_fallback"),
+                      ({"lidar_offset_xy_m": [0.1]}, "lidar_offset_xy_m"),
+                      ({"lidar_offset_xy_m": [0.1, 5.0]}, "lidar_offset_xy_m")):
         with pytest.raises(ValueError, match=word):
             ShieldNode(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in bad.items()])
 

@@ -24,19 +24,24 @@ def beam_angles(n_beams: int) -> np.ndarray:
 
 
 def adapt_scan(ranges, angle_min: float, angle_increment: float, range_min: float,
-               range_max: float, cfg: Config, yaw_offset_rad: float = 0.0) -> np.ndarray:
+               range_max: float, cfg: Config, yaw_offset_rad: float = 0.0,
+               offset_xy_m: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
     """Raw LaserScan fields → (N,) float64 in [0, 1], N = cfg.lidar.n_beams.
 
-    `angle_increment` may be negative (a lidar scanning clockwise); `yaw_offset_rad` is the
-    lidar's mounting yaw in base_link. Raises ValueError for a geometry that cannot be a scan.
+    `angle_increment` may be negative (a lidar scanning clockwise); `yaw_offset_rad` and
+    `offset_xy_m` are the lidar's mounting yaw and position in base_link: each return becomes a
+    point in base_link and is binned by its bearing and range from the base_link origin, as the
+    simulated lidar at the robot's centre sees it (a ray without return stays free space in its
+    direction). Raises ValueError for a geometry that cannot be a scan.
     """
     n_out = cfg.lidar.n_beams
     r_max = cfg.lidar.range_max_m
     raw = np.asarray(ranges, dtype=np.float64).reshape(-1)
     if raw.size == 0:
         raise ValueError("scan has 0 ranges: expected at least 1")
+    tx, ty = (float(v) for v in offset_xy_m)
     for name, value in (("angle_min", angle_min), ("angle_increment", angle_increment),
-                        ("yaw_offset_rad", yaw_offset_rad)):
+                        ("yaw_offset_rad", yaw_offset_rad), ("offset_x_m", tx), ("offset_y_m", ty)):
         if not math.isfinite(value):
             raise ValueError(f"scan {name}={value!r}: expected a finite number")
     if raw.size > 1 and angle_increment == 0.0:
@@ -61,6 +66,11 @@ def adapt_scan(ranges, angle_min: float, angle_increment: float, range_min: floa
     if not np.all(np.abs(angles) < 1e6):  # also catches inf/nan from huge fields
         raise ValueError(f"scan angles from angle_min={angle_min!r} and angle_increment={angle_increment!r} over "
                          f"{raw.size} ranges reach {float(np.max(np.abs(angles)))!r} rad: expected within ±1e6 rad")
+    if tx or ty:  # returns seen from the base_link origin; a return at range 0 stays at 0
+        hit = (vals > 0.0) & (vals < r_max)
+        x, y = vals * np.cos(angles) + tx, vals * np.sin(angles) + ty
+        vals = np.where(hit, np.minimum(np.hypot(x, y), r_max), vals)
+        angles = np.where(hit, np.arctan2(y, x), angles)
     idx = np.floor((angles + math.pi) / step + 0.5).astype(np.int64) % n_out
     out = np.full(n_out, r_max)
     np.minimum.at(out, idx, vals)

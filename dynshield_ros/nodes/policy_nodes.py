@@ -88,8 +88,7 @@ class PolicyNode(Node):
         self.goal_per_tick = bool(p("goal_per_tick", False, "wait for a /goal_pose every tick (lockstep simulation)"))
         self.decimator = ScanDecimator(tick_min_interval_ns(self.cfg.robot.dt_s) if self.TICKS_ON_SCAN and bool(
             p("tick_at_dt", True, "skip scans stamped less than 0.9·robot.dt_s after the last one used")) else 0)
-        self.yaw_offset = float(p("lidar_yaw_offset_rad", 0.0, "lidar mounting yaw in base_link", -3.1416, 3.1416))
-        self.scan_frame = p("frames.scan", "", "required frame_id of /scan; empty: any")
+        self.mount = ros_io.declare_lidar_mount(self)
         max_age = {"scan": float(p("scan_timeout_s", 0.5, "max age of /scan", 0.01, 60.0)),
                    "odom": float(p("odom_timeout_s", 0.5, "max age of /odom", 0.01, 60.0)),
                    "task": float(p("task_timeout_s", 0.5, "max age of /task/cmd_vel", 0.01, 60.0)),
@@ -238,7 +237,7 @@ class TaskPolicyNode(PolicyNode):
         return spaces.layout(self.cfg, "task")
 
     def compute(self, values: dict) -> np.ndarray:
-        scan01, _sectors = ros_io.scan_msg_to_arrays(values["scan"], self.cfg, self.yaw_offset, self.scan_frame)
+        scan01, _sectors = ros_io.scan_msg_to_arrays(values["scan"], self.cfg, self.mount)
         pose = ros_io.odom_to_pose(values["odom"])
         goal = self.goal_xy(values)
         self.at_goal = self.stop_at_goal and np.hypot(*(goal - pose[:2])) <= self.cfg.world.goal_tolerance_m
@@ -293,7 +292,7 @@ class SupervisorNode(PolicyNode):
         return spaces.layout(self.cfg, "supervisor", with_goal=with_goal)
 
     def compute(self, values: dict) -> np.ndarray:
-        scan01, sectors = ros_io.scan_msg_to_arrays(values["scan"], self.cfg, self.yaw_offset, self.scan_frame)
+        scan01, sectors = ros_io.scan_msg_to_arrays(values["scan"], self.cfg, self.mount)
         a_rl = ros_io.twist_to_vel(values["task"])
         if not np.all(np.isfinite(a_rl)):
             raise ValueError(f"/task/cmd_vel {a_rl.tolist()}: expected finite values")

@@ -47,8 +47,10 @@ class ShieldNode(Node):
         d = ros_io.describe
         p = lambda n, v, text, *r: self._declare(n, v, d(n, text, *r))
         self.stamped = bool(p("cmd_vel_stamped", False, "publish /cmd_vel as TwistStamped"))
-        self.yaw_offset = float(p("lidar_yaw_offset_rad", 0.0, "lidar mounting yaw in base_link", -3.1416, 3.1416))
-        self.scan_frame = p("frames.scan", "", "required frame_id of /scan; empty: any")
+        try:
+            self.mount = ros_io.declare_lidar_mount(self)
+        except Exception as exc:  # out of range or wrong type from --ros-args / overrides
+            raise ValueError(str(exc)) from exc
         self.base_frame = p("frames.base", "base_link", "frame of /cmd_vel, /shield/plan and /shield/obstacles")
         self.publish_viz = bool(p("publish_plan", True, "publish /shield/plan and /shield/obstacles"))
         topic = lambda name, default: p(f"topics.{name}", default, f"topic of {default}")
@@ -99,7 +101,7 @@ class ShieldNode(Node):
     def _on_scan(self, msg: LaserScan) -> None:
         t0 = time.perf_counter()
         try:
-            _scan01, sectors = ros_io.scan_msg_to_arrays(msg, self.cfg, self.yaw_offset, self.scan_frame)
+            _scan01, sectors = ros_io.scan_msg_to_arrays(msg, self.cfg, self.mount)
             problem = "" if np.all(np.isfinite(sectors)) else "non-finite sector points"
         except Exception as exc:  # noqa: BLE001 — a malformed scan is a bad source, never a crash
             sectors, problem = None, f"malformed: {exc}"
