@@ -4,8 +4,10 @@
         -p steps:=200000 -p out:=runs/env1/ours/0 [-p resume:=true] [-p record_every:=50]
 
 Training runs in-process, faster than real time (not through topics), a chunk of steps per timer
-callback; progress goes to /diagnostics and every k-th episode plus every episode that ends in a
-collision is recorded as MCAP under <out>/recordings. The node shuts down when training ends.
+callback; progress goes to /diagnostics, the episodes' events (reset, goal_reached, collision,
+stuck, time_limit; JSON with step and sim_time_s) to /episode/events, and every k-th episode plus
+every episode that ends in a collision is recorded as MCAP under <out>/recordings. The node shuts
+down when training ends.
 """
 from __future__ import annotations
 
@@ -14,12 +16,36 @@ import sys
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
+from std_msgs.msg import String
 
 from .. import ros_io
 from ..core.config import ENVIRONMENTS
 from ..core.pipeline import METHODS
 from ..core.train import make_trainer
 from ..train_record import TrainingRecorder
+
+
+class EventSink:
+    """EpisodeSink that publishes the episodes' events, then hands on to the recorder (if any)."""
+
+    def __init__(self, publisher, then=None):
+        self.pub, self.then = publisher, then
+
+    def begin_episode(self, episode: int, step: int) -> None:
+        self.pub.publish(ros_io.event_msg("reset", episode=int(episode), step=int(step)))
+        if self.then is not None:
+            self.then.begin_episode(episode, step)
+
+    def tick(self, record: dict) -> None:
+        for e in record.get("events", []):
+            self.pub.publish(ros_io.event_msg(e, step=int(record["step"]),
+                                              sim_time_s=int(record.get("events_t_ns", record["t_ns"])) * 1e-9))
+        if self.then is not None:
+            self.then.tick(record)
+
+    def end_episode(self, episode: int, step: int, events: list[str]) -> None:
+        if self.then is not None:
+            self.then.end_episode(episode, step, events)
 
 
 class TrainerNode(Node):
@@ -39,10 +65,12 @@ class TrainerNode(Node):
         resume = bool(p("resume", False, "continue from <out>/checkpoint.pt"))
         record_every = int(p("record_every", 50, "record every k-th episode (0: none; collisions always when > 0)", 0, 10**9))
         self.chunk = int(p("steps_per_callback", 50, "env steps per timer callback", 1, 100_000))
-        self.sink = TrainingRecorder(f"{out}/recordings", every_k=record_every) if record_every > 0 else None
-        self.trainer = make_trainer(method, env, seed, steps, out, sink=self.sink)
-        if self.sink is not None:
-            self.sink.set_run_metadata(self.trainer.run_info())
+        events = p("topics.events", "/episode/events", "topic of the episodes' events")
+        self.recorder = TrainingRecorder(f"{out}/recordings", every_k=record_every) if record_every > 0 else None
+        self.pub_events = self.create_publisher(String, events, ros_io.EVENTS_QOS)
+        self.trainer = make_trainer(method, env, seed, steps, out, sink=EventSink(self.pub_events, self.recorder))
+        if self.recorder is not None:
+            self.recorder.set_run_metadata(self.trainer.run_info())
         self.trainer.start(resume)
         self.last_row: dict = {}
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
