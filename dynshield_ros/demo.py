@@ -76,6 +76,22 @@ def node_params(args, name: str) -> dict:
     return p
 
 
+def run_metadata(args, config_files: list[str]) -> dict:
+    """What the demo run is (recorded in demo.mcap and summary.json): its arguments, the code, and
+    the config the nodes resolve (defaults, their config files, the section parameters given above)."""
+    files = [f for f in config_files if os.path.exists(f)]
+    overrides: dict = {}
+    for name in graph_nodes(args):
+        for key, value in node_params(args, name).items():
+            section, _, field_name = key.partition(".")
+            if section in core_config.SECTIONS and field_name:
+                overrides.setdefault(section, {})[field_name] = value
+    cfg = core_config.load_config(*files, overrides=overrides)
+    return {"source": "dynshield demo", "env": args.env, "seed": args.seed, "mode": args.mode,
+            "policy": args.policy, "weight_smoothing": args.weight_smoothing,
+            "code_version": core_config.code_version(), "config": cfg.to_dict()}
+
+
 def graph_nodes(args) -> list[str]:
     names = ["rosbot_sim_node", "task_policy_node", "shield_node"]
     if args.supervisor:

@@ -40,10 +40,10 @@ class Monitor(Node):
     tick), wherever the observer happens to be when it decides to stop, so that a lockstep run
     reports the same numbers every time."""
 
-    def __init__(self, recording_path: str, dt_s: float, need_weights: bool = True, **kwargs):
+    def __init__(self, recording_path: str, dt_s: float, metadata: dict, need_weights: bool = True, **kwargs):
         super().__init__("demo_monitor", **kwargs)
         self.rec = EpisodeRecorder()
-        self.rec.begin_episode(recording_path, {"source": "dynshield demo"})
+        self.rec.begin_episode(recording_path, metadata)
         self.clock_ns = 0
         self.dt_ns = int(round(dt_s * 1e9))
         self.cutoff_ns: int | None = None
@@ -310,8 +310,11 @@ def _run_graph(args, start_processes, stop_processes, stop: _StopSignals) -> dic
     ctx = rclpy.Context()
     rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
     # the step length the simulator node uses: defaults and the same config files
-    dt_s = core_config.load_config(*[f for f in ros_io.default_config_files() if os.path.exists(f)]).robot.dt_s
-    mon = Monitor(os.path.join(args.out, "demo.mcap"), dt_s, need_weights=args.supervisor, context=ctx)
+    from .demo import run_metadata  # noqa: PLC0415
+
+    meta = run_metadata(args, ros_io.default_config_files())
+    dt_s = meta["config"]["robot"]["dt_s"]
+    mon = Monitor(os.path.join(args.out, "demo.mcap"), dt_s, meta, need_weights=args.supervisor, context=ctx)
     procs, nodes = [], []
     if args.in_process:
         nodes = _in_process_nodes(args, ctx)
@@ -369,10 +372,11 @@ def _run_graph(args, start_processes, stop_processes, stop: _StopSignals) -> dic
     t = mon.tally()
     d = mon.shield_diag
     return {"env": args.env, "mode": args.mode, "seed": args.seed, "policy": args.policy,
-            "weight_smoothing": args.weight_smoothing, "in_process": bool(args.in_process), "stopped_by": reason,
+            "weight_smoothing": args.weight_smoothing, "code_version": meta["code_version"],
+            "in_process": bool(args.in_process), "stopped_by": reason,
             "steps": mon.steps, **t, "goals_to_collisions": t["goals"] / max(t["collisions"], 1),
             "shield_solve_ms_median": _diag_value(d, "solve", "median"),
             "shield_solve_ms_p99": _diag_value(d, "solve", "p99"),
             "shield_fallbacks": _diag_value(d, "fallback"), "shield_diagnostics": d,
             "wall_s": wall, "steps_per_wall_s": mon.steps / max(wall, 1e-9),
-            "recording": recording, "figure": figure}
+            "recording": recording, "figure": figure, "config": meta["config"]}

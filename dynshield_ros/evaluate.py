@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     r = evaluate(cfg, task, sup, mode, args.episodes, args.seed, sup_sees_goal=sup_goal,
                  deterministic=not args.stochastic)
-    from .core.train import code_version  # noqa: PLC0415
+    from .core.config import code_version  # noqa: PLC0415
 
     r.update(policy=args.policy, method=method, env=env, overrides=args.set, supervisor="policy" if sup else
              ("default weights" if mode == "dynamic" else "none"), trained_steps=task.metadata.get("steps"),

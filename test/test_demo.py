@@ -85,6 +85,10 @@ def test_demo_runs_the_graph_and_writes_outputs(tmp_path):
     assert (out / "demo.png").stat().st_size > 10_000
     info = read_info(out / "demo.mcap")
     assert info.complete
+    # the run is recorded in full: what the nodes resolved (the shield's widened lockstep budget too)
+    assert info.run["seed"] == summary["seed"] and info.run["code_version"] == summary["code_version"]
+    assert info.run["config"] == summary["config"] and summary["config"]["world"]["env"] == "env1"
+    assert summary["config"]["shield"]["time_budget_s"] == 1.0
     for topic in ("/scan", "/odom", "/task/cmd_vel", "/shield/weights", "/cmd_vel"):
         assert info.topics[topic].count >= 40, topic  # a deep-queued recorder loses none
     # lockstep: a second run is the same run, tick for tick, and so is its tally, also with all

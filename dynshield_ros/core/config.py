@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import subprocess
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -287,3 +288,19 @@ def default_config(env: str | None = None) -> Config:
     if env is not None:
         cfg = from_dict({"world": {"env": env}}, cfg)
     return cfg
+
+
+def code_version() -> str:
+    """`git describe` of the source tree (with -dirty), or the package version. Asked once per
+    process (a trainer asks when it is made): later edits of the tree are not the code it runs."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        out = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], cwd=here,
+                             capture_output=True, text=True, timeout=5)
+        if out.returncode == 0 and out.stdout.strip():
+            return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    from .. import __version__  # noqa: PLC0415
+
+    return __version__

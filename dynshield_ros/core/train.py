@@ -15,7 +15,6 @@ import functools
 import json
 import os
 import platform
-import subprocess
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -26,7 +25,7 @@ import torch
 
 from . import config as core_config
 from . import spaces
-from .config import Config
+from .config import Config, code_version
 from .pipeline import (METHOD_SPEC, check_method, control_tick, make_shield, observe, supervisor_reward,
                        task_reward, task_step)
 from .replay import ReplayBuffer
@@ -104,22 +103,6 @@ def train_config_from(cfg: Config, **overrides: Any) -> TrainConfig:
 
 
 @functools.lru_cache(maxsize=1)
-def code_version() -> str:
-    """`git describe` of the source tree (with -dirty), or the package version. Asked once per
-    process, when its first trainer is made: later edits of the tree are not the code it runs."""
-    here = os.path.dirname(os.path.abspath(__file__))
-    try:
-        out = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], cwd=here,
-                             capture_output=True, text=True, timeout=5)
-        if out.returncode == 0 and out.stdout.strip():
-            return out.stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        pass
-    from .. import __version__  # noqa: PLC0415
-
-    return __version__
-
-
 class EpisodeSink(Protocol):
     """Receives every tick (for MCAP recording). Core passes arrays; the sink makes messages."""
 
