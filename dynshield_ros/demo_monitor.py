@@ -21,7 +21,6 @@ from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Float32MultiArray, String
 
 from . import ros_io
-from .core import config as core_config
 from .recording import EpisodeRecorder
 
 

@@ -79,6 +79,7 @@ class RecordingPlayer:
             raise ValueError(f"start_offset={start_offset_s}: expected >= 0 seconds")
         self.node, self.path, self.rate, self.loop, self.clock = node, path, float(rate), bool(loop), bool(clock)
         self.problem: str | None = None
+        self.progress: PlayStats | None = None
 
         def problem(text: str) -> None:
             self.problem = text
@@ -136,7 +137,7 @@ class RecordingPlayer:
     def play(self, stop: threading.Event | None = None) -> PlayStats:
         """Publish everything (again and again with loop) until done or `stop` is set."""
         stop = stop or threading.Event()
-        stats = PlayStats()
+        stats = self.progress = PlayStats()  # live: a node reports it while playing
         t_start = time.monotonic()
         while self.messages and not stop.is_set():
             base_wall, last_clock = time.monotonic(), None

@@ -174,6 +174,10 @@ def test_replay_node_plays_and_shuts_down(tmp_path, ros_context):
         listener = rclpy.create_node("listener", context=listener_ctx)
         got = []
         listener.create_subscription(Twist, "/cmd_vel", lambda m: got.append(m.linear.x), 100)
+        from diagnostic_msgs.msg import DiagnosticArray
+        diags = []
+        listener.create_subscription(DiagnosticArray, "/diagnostics",
+                                     lambda m: diags.extend(st for st in m.status if st.name == "replay"), 10)
         listener_exec = SingleThreadedExecutor(context=listener_ctx)
         listener_exec.add_node(listener)
         stop, th = spin_in_background(listener_exec)
@@ -199,6 +203,9 @@ def test_replay_node_plays_and_shuts_down(tmp_path, ros_context):
     assert not ros_context.ok()
     assert node.stats is not None and node.stats.per_topic == {"/cmd_vel": n, "/scan": n}
     assert got == [float(i) for i in range(n)]
+    assert diags and diags[0].level == ros_io.OK  # its progress, once a second
+    values = {kv.key: kv.value for kv in diags[-1].values}
+    assert values["path"] == str(path) and int(values["messages"]) == 2 * n
 
 
 def test_replay_node_refuses_a_missing_path(ros_context):

@@ -4,12 +4,15 @@
         [-p topics:="['/scan', '/cmd_vel']"] [-p start_offset:=3.5] [-p clock:=false] [-p delay:=0.5]
 
 Publishes /clock with the recorded sim time unless clock is false. Shuts down when playback ends
-(never with loop). A damaged file is logged and what could be read of it is played.
+(never with loop). A damaged file is logged and what could be read of it is played (WARN on
+/diagnostics, which reports the progress once a second of wall time).
 """
 from __future__ import annotations
 
 import threading
 
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -41,6 +44,9 @@ class ReplayNode(Node):
         self.get_logger().info(f"playing {len(self.player.messages)} messages of {path} on "
                                f"{sorted(self.player.publishers)} at rate {rate:g}")
         self.stats = None
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        # steady: the node's own clock follows the /clock it publishes
+        self.create_timer(1.0, self._publish_diagnostics, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="replay", daemon=True)
         self._thread.start()
@@ -53,6 +59,16 @@ class ReplayNode(Node):
             self.player.wait_for_acks()
             self.get_logger().info(f"done: {self.stats.published} messages in {self.stats.wall_s:.2f} s")
             self.context.try_shutdown()  # ends spin in main()
+
+    def _publish_diagnostics(self) -> None:
+        p = self.player
+        live = p.progress
+        values = {"path": p.path, "messages": len(p.messages), "published": live.published if live else 0,
+                  "loops": live.loops if live else 0, "rate": p.rate, "skipped_topics": ",".join(p.skipped)}
+        level, text = (ros_io.WARN, f"damaged recording, playing what was read: {p.problem}") if p.problem else (
+            ros_io.OK, "waiting to play" if live is None else "playing")
+        self.pub_diag.publish(ros_io.diagnostic_array(
+            self.get_clock().now().to_msg(), [ros_io.diagnostic(self.get_name(), level, text, values)]))
 
     def close(self) -> None:
         self._stop.set()
