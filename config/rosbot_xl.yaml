@@ -21,9 +21,9 @@
     lidar_yaw_offset_rad: 3.14159
     # the lidar's position (x, y) in base_link [m]: the laser joint's origin in your URDF. Each
     # return is re-centred on base_link (the shield keeps radius_m from the robot's centre, and the
-    # policies were trained with the lidar there). Measure it on your robot.
+    # policies were trained with the lidar there). Measure it on your robot; write floats (0.0, not 0).
     lidar_offset_xy_m: [0.0, 0.0]
-    # the frame that yaw is for: a /scan stamped in another frame stops the robot (empty: any).
+    # the frame that yaw and position are for: a /scan stamped in another frame stops the robot (empty: any).
     # Set it to your lidar driver's frame_id once checked (preflight prints what it receives).
     frames:
       scan: ""

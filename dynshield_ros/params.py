@@ -5,8 +5,8 @@
     dynshield params --check docs/parameters.md # exit 1 when the file is not what the nodes declare
 
 Each node is constructed with its defaults (the shipped policies, config/sim.yaml and
-config/shield.yaml) in a private ROS context and asked for what it declared: name, type, default,
-range, description. Without ros2cli this is what `ros2 param describe` would tell. The config
+config/shield.yaml) in a private ROS context without discovery (nothing reaches a running robot)
+and asked for what it declared, without spinning: name, type, default, range, description. Without ros2cli this is what `ros2 param describe` would tell. The config
 sections (`robot.*`, `lidar.*`, `world.*`, `shield.*`, `train.*`) are shared by all nodes and
 listed once. trainer_node and replay_node take few parameters; their `--help` lists them.
 """
@@ -18,7 +18,7 @@ import sys
 
 from .core import config as core_config
 
-# executable → (module, class) of the nodes whose defaults construct without side effects
+# executable → (module, class) of the nodes whose defaults construct without touching files
 NODES = {
     "shield_node": ("dynshield_ros.nodes.shield_node", "ShieldNode"),
     "task_policy_node": ("dynshield_ros.nodes.policy_nodes", "TaskPolicyNode"),
@@ -106,8 +106,17 @@ def reference(context=None) -> str:
 
     own = context is None
     if own:
+        # no discovery: the nodes' publishers must not match anything on the user's domain
+        saved = os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE")
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "OFF"
         context = Context()
-        rclpy.init(context=context, args=[])
+        try:
+            rclpy.init(context=context, args=[])
+        finally:
+            if saved is None:
+                del os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"]
+            else:
+                os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = saved
     try:
         nodes = _collect(context)
     finally:

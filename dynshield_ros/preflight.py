@@ -17,6 +17,7 @@ import yaml
 from .cli import json_line
 from .core import config as core_config
 from .core import spaces
+from .core.safety import stamp_age_problem
 from .core.scan import beam_angles
 from .core.sync import ScanDecimator, tick_min_interval_ns
 
@@ -90,7 +91,7 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float,
 
     clock = node.get_clock()
     node.create_subscription(LaserScan, scan_t, lambda m: got["scan"].append(
-        (time.monotonic(), m, (clock.now().nanoseconds - ros_io.stamp_to_ns(m.header.stamp)) * 1e-9)), ros_io.SENSOR_QOS)
+        (time.monotonic(), m, ros_io.stamp_age_s(clock, ros_io.stamp_to_ns(m.header.stamp))[0])), ros_io.SENSOR_QOS)
     node.create_subscription(Odometry, odom_t, lambda m: got["odom"].append((time.monotonic(), m)), ros_io.ODOM_QOS)
     end = time.monotonic() + timeout_s
     while time.monotonic() < end and (len(got["scan"]) < 12 or len(got["odom"]) < 5):
@@ -107,10 +108,11 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float,
                                   tick_at_dt)
             need = 0.9 / cfg.robot.dt_s
             ages = [a for _, _, a in got["scan"]]
-            max_age = float(params.get("scan_stamp_max_age_s", 0.0))
-            age_ok = not max_age or max(abs(a) for a in ages) <= max_age
-            age_text = f"stamps {np.median(ages):+.3f} s behind this clock (max {max(ages, key=abs):+.3f}" + (
-                f", allowed ±{max_age:g}: the shield would stop)" if not age_ok else ")")
+            worst = max(ages, key=abs)
+            refused = stamp_age_problem(worst, float(params.get("scan_stamp_max_age_s", 0.0)))
+            age_ok = not refused
+            age_text = f"stamps {np.median(ages):+.3f} s behind this clock (worst {worst:+.3f}" + (
+                f"; the shield would stop: {refused})" if refused else ")")
             ok = len(got["scan"]) > 1 and rate >= need and not why and age_ok
             results.append((f"scan {scan_t}", ok, f"frame {m.header.frame_id!r}, {len(m.ranges)} raw beams, {math.degrees(m.angle_increment):.2f}° step, "
                             f"{rate:.1f} Hz, loop {loop:.1f} Hz (need ≥ {need:.1f}{why}), {age_text}, " + (

@@ -55,6 +55,12 @@ def ns_to_stamp(ns: int) -> Time:
     return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
+def stamp_age_s(clock, stamp_ns: int) -> tuple[float, bool]:
+    """(the clock's now minus the stamp [s], whether the clock is unset: sim time before any /clock)."""
+    now = clock.now().nanoseconds
+    return (now - int(stamp_ns)) * 1e-9, now == 0
+
+
 def same_frame(a: str, b: str) -> bool:
     """Frame ids name the same frame: "/odom" is odom (a leading slash is ROS 1 style)."""
     return a.lstrip("/") == b.lstrip("/")
@@ -75,27 +81,33 @@ class LidarMount:
 # parameter → (default, description, range)
 MOUNT_PARAMS = {
     "lidar_yaw_offset_rad": (0.0, "lidar mounting yaw in base_link", -3.1416, 3.1416),
-    "lidar_offset_xy_m": ([0.0, 0.0], "lidar position (x, y) in base_link [m] (the laser joint's origin in the "
-                          "URDF); returns are re-centred on base_link"),
+    "lidar_offset_xy_m": ([0.0, 0.0], "lidar position [x, y] in base_link [m], each within ±2 m (the laser joint's "
+                          "origin in the URDF); returns are re-centred on base_link"),
     "frames.scan": ("", "required frame_id of /scan (the frame the mounting values describe); empty: any"),
 }
 
 
+def _is_float(v: Any) -> bool:
+    """A ROS double: a parameter declared 0.0 refuses 0 (an integer) at start-up."""
+    return isinstance(v, float) and math.isfinite(v)
+
+
 def lidar_mount(values: dict) -> LidarMount:
-    """A LidarMount from parameter values (missing ones: the defaults); ValueError names a bad one."""
+    """A LidarMount from parameter values (missing ones: the defaults), checked as strictly as the
+    nodes declare them; ValueError names a bad one."""
     v = {n: values.get(n, d[0]) for n, d in MOUNT_PARAMS.items()}
-    xy = v["lidar_offset_xy_m"]
-    try:
-        xy = tuple(float(c) for c in xy)
-    except (TypeError, ValueError):
-        xy = ()
-    if len(xy) != 2 or not all(math.isfinite(c) and abs(c) <= 2.0 for c in xy):
-        raise ValueError(f"parameter lidar_offset_xy_m={v['lidar_offset_xy_m']!r}: expected [x, y] in metres, "
-                         "each within ±2 m")
-    yaw = float(v["lidar_yaw_offset_rad"])
-    if not (math.isfinite(yaw) and abs(yaw) <= 3.1416):
-        raise ValueError(f"parameter lidar_yaw_offset_rad={yaw!r}: expected radians within ±3.1416")
-    return LidarMount(yaw, xy, str(v["frames.scan"]))
+    xy, yaw, frame = v["lidar_offset_xy_m"], v["lidar_yaw_offset_rad"], v["frames.scan"]
+    if not isinstance(xy, (str, bytes, dict)) and hasattr(xy, "__len__"):
+        xy = list(xy)  # a list, or array.array('d') from a parameters file
+    if not (isinstance(xy, list) and len(xy) == 2 and all(_is_float(c) and abs(c) <= 2.0 for c in xy)):
+        raise ValueError(f"parameter lidar_offset_xy_m={xy!r}: expected [x, y] in metres as floats, each within "
+                         "±2 m (write 0.0, not 0)")
+    if not (_is_float(yaw) and abs(yaw) <= 3.1416):
+        raise ValueError(f"parameter lidar_yaw_offset_rad={yaw!r}: expected radians as a float within ±3.1416 "
+                         "(write 0.0, not 0)")
+    if not isinstance(frame, str):
+        raise ValueError(f"parameter frames.scan={frame!r}: expected a frame id (a string; empty: any)")
+    return LidarMount(float(yaw), (float(xy[0]), float(xy[1])), frame)
 
 
 def declare_lidar_mount(node) -> LidarMount:
@@ -349,7 +361,11 @@ def run_node(node_factory, doc: str, args: list[str] | None = None, executor=Non
         print("\nParameters are set with --ros-args -p name:=value or --params-file FILE; all of them, with\n"
               "defaults and ranges: `dynshield params` (docs/parameters.md).")
         return 0
-    rclpy.init(args=argv)
+    try:
+        rclpy.init(args=argv)
+    except Exception as exc:  # noqa: BLE001 — e.g. a parameters file rcl cannot parse ([0.1, 0]: mixed types)
+        print(f"error: the ROS arguments or parameters file could not be read: {exc}", file=sys.stderr)
+        return 2
     node = None
     try:
         node = node_factory()

@@ -222,7 +222,8 @@ def test_preflight_topic_checks_against_live_topics(ros_context, yaw, beam):
 
     from dynshield_ros import ros_io
 
-    params = dict(preflight.load_profile(PROFILE, "shield"), lidar_yaw_offset_rad=yaw)
+    # the stamps count timer periods, which fall behind the clock on a loaded machine: a wide age limit
+    params = dict(preflight.load_profile(PROFILE, "shield"), lidar_yaw_offset_rad=yaw, scan_stamp_max_age_s=5.0)
     cfg = preflight.profile_config(params)
     robot = Node("robot", context=ros_context)
     ranges = np.full(100, 4.0)
@@ -257,9 +258,9 @@ def test_preflight_topic_checks_against_live_topics(ros_context, yaw, beam):
         assert all(ok for ok, _ in results.values()), results
         assert "loop 5.0 Hz" in results["scan"][1] and "nearest 0.50 m at +0°" in results["scan"][1]
         assert "behind this clock" in results["scan"][1]
-        t["ns"] -= 10_000_000_000  # scans stamped 10 s ago: the shield (scan_stamp_max_age_s) would stop
+        t["ns"] -= 20_000_000_000  # scans stamped 20 s ago: the shield (scan_stamp_max_age_s) would stop
         results = checks()
-        assert not results["scan"][0] and "allowed ±0.5: the shield would stop" in results["scan"][1]
+        assert not results["scan"][0] and "the shield would stop: stamp" in results["scan"][1]
         robot.destroy_subscription(controller)
         robot.create_subscription(Twist, params["topics.cmd_vel"], lambda m: None, 1)
         results = checks()

@@ -203,9 +203,9 @@ def test_replay_node_plays_and_shuts_down(tmp_path, ros_context):
     assert not ros_context.ok()
     assert node.stats is not None and node.stats.per_topic == {"/cmd_vel": n, "/scan": n}
     assert got == [float(i) for i in range(n)]
-    assert diags and diags[0].level == ros_io.OK  # its progress, once a second
+    assert diags and diags[-1].level == ros_io.OK and diags[-1].message == "done"  # the final count
     values = {kv.key: kv.value for kv in diags[-1].values}
-    assert values["path"] == str(path) and int(values["messages"]) == 2 * n
+    assert values["path"] == str(path) and int(values["messages"]) == int(values["published"]) == 2 * n
 
 
 def test_replay_node_refuses_a_missing_path(ros_context):

@@ -352,9 +352,14 @@ def test_a_scan_stamped_far_from_the_clock_stops_when_the_check_is_on():
         return out
     on = run(scan_stamp_max_age_s=0.5)
     assert [c.decision for c in on] == ["passthrough", "passthrough", "passthrough", "stop", "stop", "passthrough"]
-    assert on[3].reasons == ["scan_invalid"] and "+0.650 s behind the node's clock" in on[3].detail
-    assert "-0.600 s" in on[4].detail  # a stamp ahead of the clock: unsynchronised clocks
+    assert on[3].reasons == ["scan_invalid"] and "stamp 0.650 s behind the node's clock" in on[3].detail
+    assert "0.600 s ahead of the node's clock" in on[4].detail  # unsynchronised clocks
     assert [c.decision for c in run()] == ["passthrough"] * 6
+    lay = layer("passthrough", scan_stamp_max_age_s=0.5)  # sim time before any /clock: no check possible
+    lay.put_odom(0.0)
+    lay.put_scan(0.0, safety.ScanInput(np.array(OBST), "", 1_000_000_000, -1.0, clock_unset=True))
+    cmd = lay.put_task(0.002, np.array([0.4, 0.2]))
+    assert cmd.decision == "stop" and "clock is unset" in cmd.detail
     with pytest.raises(ValueError, match="scan_stamp_max_age_s"):
         safety.validate_params(safety.SafetyParams(scan_stamp_max_age_s=-1.0))
 

@@ -85,6 +85,18 @@ def test_an_offset_lidar_reports_points_from_the_base_link_origin(k, r, tx, ty, 
     assert np.array_equal(centred, adapt_scan(ranges, -math.pi, inc, 0.1, 10.0, CFG, yaw, (0.0, 0.0)))
 
 
+def test_an_offset_lidar_keeps_no_return_rays_free_and_a_touching_return_at_zero():
+    ranges = np.full(720, 3.0)
+    ranges[0], ranges[100], ranges[200], ranges[300] = np.nan, 0.05, -np.inf, np.inf  # 0.05 < range_min
+    inc = 2 * math.pi / 720
+    out = adapt_scan(ranges, -math.pi, inc, 0.1, 10.0, CFG, offset_xy_m=(0.2, 0.1))
+    assert out.min() == 0.0  # −inf: too close to measure, still touching after the offset
+    # NaN, below range_min and +inf are no return: none of them becomes a near point; every other
+    # bin holds a 3 m return seen from base_link, 3 m ± the offset's length
+    rest = np.sort(out)[1:] * RMAX
+    assert rest.min() >= 3.0 - math.hypot(0.2, 0.1) - 1e-9 and rest.max() <= 3.0 + math.hypot(0.2, 0.1) + 1e-9
+
+
 def test_an_offset_is_checked_like_the_other_mounting_values():
     with pytest.raises(ValueError, match="offset_y_m=nan"):
         adapt_scan([1.0] * 10, -0.1, 0.02, 0.1, 5.0, CFG, offset_xy_m=(0.0, math.nan))

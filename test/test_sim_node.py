@@ -37,6 +37,7 @@ def sim(ros_context):
         made.append((node, probe, ex))
         # wait until the probe is matched so no command is lost
         assert spin_until(ex, lambda: pub.get_subscription_count() > 0 and node.pub_scan.get_subscription_count() > 0)
+        assert spin_until(ex, lambda: col["scan"].msgs)  # the first observation: a lockstep step answers it
         return node, ex, col, pub
 
     made = []

@@ -14,12 +14,12 @@ from dynshield_ros.nodes.trainer_node import TrainerNode
 TERMINAL = {"collision", "stuck", "time_limit"}  # goal_reached moves the goal on
 
 
-def test_the_trainer_node_publishes_the_episodes_events(ros_context, tmp_path):
-    topic = f"/t{os.getpid()}/episode/events"
+def _train(ros_context, topic, tmp_path, **params):
+    """Run a trainer node to its end; its events, in order, and the node."""
     probe = Node("probe", context=ros_context)
     got = Collector(probe, String, topic, ros_io.EVENTS_QOS)
     params = {"method": "sac", "env": "env1", "seed": 3, "steps": 700, "out": str(tmp_path / "run"),
-              "record_every": 0, "steps_per_callback": 50, "topics.events": topic}
+              "record_every": 0, "steps_per_callback": 50, "topics.events": topic, **params}
     node = TrainerNode(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
     ex = SingleThreadedExecutor(context=ros_context)
     ex.add_node(node)
@@ -37,7 +37,12 @@ def test_the_trainer_node_publishes_the_episodes_events(ros_context, tmp_path):
         ex.shutdown()
         node.destroy_node()
         probe.destroy_node()
-    events = [json.loads(m.data) for m in got.msgs]
+    return [json.loads(m.data) for m in got.msgs], n_episodes
+
+
+def test_the_trainer_node_publishes_the_episodes_events(ros_context, tmp_path):
+    topic = f"/t{os.getpid()}/episode/events"
+    events, n_episodes = _train(ros_context, topic, tmp_path)
     kinds = [e["event"] for e in events]
     assert kinds[0] == "reset" and events[0]["step"] == 0
     assert n_episodes >= 1  # 700 steps: at least one episode ended (at the latest by its time limit)
@@ -47,4 +52,14 @@ def test_the_trainer_node_publishes_the_episodes_events(ros_context, tmp_path):
     for i, k in enumerate(kinds[1:], 1):
         if k == "reset":
             assert kinds[i - 1] in TERMINAL, kinds[max(0, i - 3):i + 1]
-    assert all(isinstance(e["sim_time_s"], float) for e in events if e["event"] != "reset")
+    assert all(isinstance(e["sim_time_s"], float) for e in events)
+    assert [e["sim_time_s"] for e in events if e["event"] == "reset"][1] > 0  # the world's time goes on
+
+
+def test_a_resumed_trainer_node_announces_no_reset_in_mid_episode(ros_context, tmp_path):
+    topic = f"/t{os.getpid()}/resumed/episode/events"
+    first, _ = _train(ros_context, topic, tmp_path, steps=10)  # stops within its first episode
+    assert [e["event"] for e in first] == ["reset"], first
+    resumed, _ = _train(ros_context, topic, tmp_path, steps=700, resume=True)
+    kinds = [e["event"] for e in resumed]
+    assert kinds and kinds[0] in TERMINAL  # the interrupted episode goes on to its end, then the next one

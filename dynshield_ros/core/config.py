@@ -6,6 +6,7 @@ rejects unknown keys or wrongly typed values with an error naming the key and wh
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import subprocess
@@ -290,6 +291,7 @@ def default_config(env: str | None = None) -> Config:
     return cfg
 
 
+@functools.lru_cache(maxsize=1)
 def code_version() -> str:
     """`git describe` of the source tree (with -dirty), or the package version. Asked once per
     process (a trainer asks when it is made): later edits of the tree are not the code it runs."""

@@ -170,6 +170,22 @@ class ScanInput:
     """header.stamp of the scan (stamps the published command, plan and markers)."""
     stamp_age_s: float | None = None
     """The node's clock minus header.stamp when the scan came (None: not known)."""
+    clock_unset: bool = False
+    """The node's clock read zero (use_sim_time without /clock yet): the age means nothing."""
+
+
+def stamp_age_problem(age_s: float | None, max_age_s: float, clock_unset: bool = False) -> str:
+    """Why a scan of this stamp age is refused under `scan_stamp_max_age_s` = max_age_s ("": it is
+    not; 0 or an unknown age: no check)."""
+    if not max_age_s or age_s is None:
+        return ""
+    if clock_unset:
+        return "the node's clock is unset (use_sim_time without /clock?): the scan's stamp cannot be checked"
+    if abs(age_s) <= max_age_s:
+        return ""
+    where = f"{age_s:.3f} s behind" if age_s > 0 else f"{-age_s:.3f} s ahead of" if age_s < 0 else "not comparable to"
+    return (f"stamp {where} the node's clock (expected within ±{max_age_s:g} s, scan_stamp_max_age_s): "
+            "a frozen driver, a replay or unsynchronised clocks")
 
 
 # ----------------------------------------------------------------------------- fallback policy
@@ -403,11 +419,9 @@ class SafetyLayer:
     # ----- inputs -------------------------------------------------------------------------------
     def put_scan(self, now: float, scan: ScanInput) -> Command | None:
         hw = self.scan_high_water  # (newest stamp used, when it came)
-        max_age, age = self.p.scan_stamp_max_age_s, scan.stamp_age_s
-        if scan.sectors is not None and max_age > 0 and age is not None and not abs(age) <= max_age:
-            scan = ScanInput(None, f"stamp {age:+.3f} s behind the node's clock (expected within ±{max_age:g} s, "
-                                   "scan_stamp_max_age_s): a frozen driver, a replay or unsynchronised clocks",
-                             scan.stamp_ns, age)
+        why = stamp_age_problem(scan.stamp_age_s, self.p.scan_stamp_max_age_s, scan.clock_unset)
+        if scan.sectors is not None and why:
+            scan = ScanInput(None, why, scan.stamp_ns, scan.stamp_age_s, scan.clock_unset)
         if scan.sectors is not None and scan.stamp_ns is not None:
             if hw is not None and scan.stamp_ns < hw[0] and now - hw[1] <= self.p.scan_timeout_s:
                 # older than a scan of the last scan_timeout_s: a second publisher on /scan, or a replay

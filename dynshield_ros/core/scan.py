@@ -1,7 +1,8 @@
 """The one scan adapter (DESIGN §4): any LaserScan geometry → N beams over 360° in base_link.
 
 Beam i of the output looks at angle −π + i·2π/N in `base_link` and holds the minimum of the raw
-beams whose angle (after the lidar's mounting yaw) falls in its bin [θ_i − Δ/2, θ_i + Δ/2).
+returns whose bearing from the base_link origin (after the lidar's mounting yaw and, for a return,
+its mounting position) falls in its bin [θ_i − Δ/2, θ_i + Δ/2).
 Raw values: NaN or below the message's range_min → no return (range_max); −inf → 0 (REP 117:
 too close to measure); +inf → range_max. The result is clipped to [0, range_max_m] and divided by
 range_max_m (the configured lidar range, not the message's). Bins that no raw beam covers (a

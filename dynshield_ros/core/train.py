@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import functools
 import json
 import os
 import platform
@@ -102,7 +101,6 @@ def train_config_from(cfg: Config, **overrides: Any) -> TrainConfig:
     return TrainConfig(**values)
 
 
-@functools.lru_cache(maxsize=1)
 class EpisodeSink(Protocol):
     """Receives every tick (for MCAP recording). Core passes arrays; the sink makes messages."""
 

@@ -13,6 +13,7 @@ import threading
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -54,9 +55,12 @@ class ReplayNode(Node):
     def _run(self) -> None:
         if self._stop.wait(self.delay_s):
             return
+        self._publish_diagnostics()
         self.stats = self.player.play(self._stop)
         if not self._stop.is_set():
+            self._publish_diagnostics()  # the final count (a playback shorter than a second has no other)
             self.player.wait_for_acks()
+            self.pub_diag.wait_for_all_acked(Duration(seconds=1.0))
             self.get_logger().info(f"done: {self.stats.published} messages in {self.stats.wall_s:.2f} s")
             self.context.try_shutdown()  # ends spin in main()
 
@@ -65,8 +69,9 @@ class ReplayNode(Node):
         live = p.progress
         values = {"path": p.path, "messages": len(p.messages), "published": live.published if live else 0,
                   "loops": live.loops if live else 0, "rate": p.rate, "skipped_topics": ",".join(p.skipped)}
-        level, text = (ros_io.WARN, f"damaged recording, playing what was read: {p.problem}") if p.problem else (
-            ros_io.OK, "waiting to play" if live is None else "playing")
+        state = "waiting to play" if live is None else "done" if self.stats is not None else "playing"
+        level, text = (ros_io.WARN, f"{state}; damaged recording, playing what was read: {p.problem}") \
+            if p.problem else (ros_io.OK, state)
         self.pub_diag.publish(ros_io.diagnostic_array(
             self.get_clock().now().to_msg(), [ros_io.diagnostic(self.get_name(), level, text, values)]))
 

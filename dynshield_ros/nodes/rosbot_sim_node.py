@@ -78,9 +78,7 @@ class RosbotSimNode(Node):
         self._first = self.world.reset(None if self.seed < 0 else self.seed)
         self.episodes = 1
         self._started_at = None
-        self._start_timer = self.create_timer(0.05, self._maybe_start)
-        if self.min_scan_subscribers == 0:
-            self._maybe_start()
+        self._start_timer = self.create_timer(0.05, self._maybe_start)  # constructing publishes nothing
         if self.mode == "realtime":
             self.create_timer(self.cfg.robot.dt_s, self._on_realtime_tick)
         else:

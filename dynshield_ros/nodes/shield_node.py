@@ -47,10 +47,7 @@ class ShieldNode(Node):
         d = ros_io.describe
         p = lambda n, v, text, *r: self._declare(n, v, d(n, text, *r))
         self.stamped = bool(p("cmd_vel_stamped", False, "publish /cmd_vel as TwistStamped"))
-        try:
-            self.mount = ros_io.declare_lidar_mount(self)
-        except Exception as exc:  # out of range or wrong type from --ros-args / overrides
-            raise ValueError(str(exc)) from exc
+        self.mount = ros_io.declare_lidar_mount(self)
         self.base_frame = p("frames.base", "base_link", "frame of /cmd_vel, /shield/plan and /shield/obstacles")
         self.publish_viz = bool(p("publish_plan", True, "publish /shield/plan and /shield/obstacles"))
         topic = lambda name, default: p(f"topics.{name}", default, f"topic of {default}")
@@ -108,8 +105,8 @@ class ShieldNode(Node):
         if problem:
             sectors = None
         stamp_ns = ros_io.stamp_to_ns(msg.header.stamp)
-        age_s = (self.get_clock().now().nanoseconds - stamp_ns) * 1e-9
-        scan = safety.ScanInput(sectors, problem, stamp_ns, age_s)
+        age_s, unset = ros_io.stamp_age_s(self.get_clock(), stamp_ns)
+        scan = safety.ScanInput(sectors, problem, stamp_ns, age_s, unset)
         self._publish(self.layer.put_scan(time.monotonic(), scan), t0)
 
     def _on_odom(self, msg: Odometry) -> None:

@@ -1,13 +1,15 @@
 """trainer_node: the training loop of `dynshield train` inside a ROS node.
 
     ros2 run dynshield_ros trainer_node --ros-args -p method:=ours -p env:=env1 -p seed:=0 \\
-        -p steps:=200000 -p out:=runs/env1/ours/0 [-p resume:=true] [-p record_every:=50]
+        -p steps:=200000 -p out:=runs/env1/ours/0 [-p resume:=true] [-p record_every:=50] \\
+        [-p steps_per_callback:=50] [-p topics.events:=/episode/events]
 
 Training runs in-process, faster than real time (not through topics), a chunk of steps per timer
 callback; progress goes to /diagnostics, the episodes' events (reset, goal_reached, collision,
 stuck, time_limit; JSON with step and sim_time_s) to /episode/events, and every k-th episode plus
 every episode that ends in a collision is recorded as MCAP under <out>/recordings. The node shuts
-down when training ends.
+down when training ends. The events reset a running shield's warm start and supervisor's smoother:
+train on another ROS_DOMAIN_ID than a robot's, or move topics.events.
 """
 from __future__ import annotations
 
@@ -26,13 +28,17 @@ from ..train_record import TrainingRecorder
 
 
 class EventSink:
-    """EpisodeSink that publishes the episodes' events, then hands on to the recorder (if any)."""
+    """EpisodeSink that publishes the episodes' events, then hands on to the recorder (if any).
+    Until `live` (set once the trainer has started), an episode begun is a resumed one: no reset."""
 
-    def __init__(self, publisher, then=None):
-        self.pub, self.then = publisher, then
+    def __init__(self, publisher, sim_time_s, then=None):
+        self.pub, self.sim_time_s, self.then = publisher, sim_time_s, then
+        self.live = False
 
     def begin_episode(self, episode: int, step: int) -> None:
-        self.pub.publish(ros_io.event_msg("reset", episode=int(episode), step=int(step)))
+        if self.live:
+            self.pub.publish(ros_io.event_msg("reset", episode=int(episode), step=int(step),
+                                              sim_time_s=float(self.sim_time_s())))
         if self.then is not None:
             self.then.begin_episode(episode, step)
 
@@ -68,10 +74,12 @@ class TrainerNode(Node):
         events = p("topics.events", "/episode/events", "topic of the episodes' events")
         self.recorder = TrainingRecorder(f"{out}/recordings", every_k=record_every) if record_every > 0 else None
         self.pub_events = self.create_publisher(String, events, ros_io.EVENTS_QOS)
-        self.trainer = make_trainer(method, env, seed, steps, out, sink=EventSink(self.pub_events, self.recorder))
+        self.events = EventSink(self.pub_events, lambda: self.trainer.world.sim_time_s, self.recorder)
+        self.trainer = make_trainer(method, env, seed, steps, out, sink=self.events)
         if self.recorder is not None:
             self.recorder.set_run_metadata(self.trainer.run_info())
         self.trainer.start(resume)
+        self.events.live = True
         self.last_row: dict = {}
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(0.0, self._train_chunk)
