@@ -101,7 +101,9 @@ def test_cli_prints_one_json_object_last_and_refuses_a_folder_without_policy(tmp
     assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", "--shield", "none"]) == 0
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert r["method"] == "ours" and r["env"] == "env1" and r["shield"] == "passthrough"
-    assert r["supervisor"] == "none" and r["trained_steps"] == 100000 and r["episodes"] == 1
+    with open(os.path.join(OURS, "metrics.csv"), encoding="utf-8") as f:
+        last_step = int(f.read().strip().splitlines()[-1].split(",")[0])
+    assert r["supervisor"] == "none" and r["trained_steps"] == last_step and r["episodes"] == 1
     assert r["r0_jump_rate"] is None  # NaN in strict JSON
     # the dynamic shield with the fixed default weights in place of the supervisor
     assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", "--supervisor", "default"]) == 0
