@@ -203,6 +203,8 @@ def test_one_command_per_tick_equal_to_the_core_shield_with_plan_and_markers(rig
                 "age_scan_s", "age_odom_s", "age_task_s", "age_weights_s", "mode", "fallback_weights_missing"):
         assert key in values, key
     assert values["mode"] == "dynamic" and float(values["solve_ms_median"]) > 0
+    # which solver runs (the compiled one wherever a C compiler is found)
+    assert values["backend_primary"] in ("compiled-c", "sx-vm") and values["backend_tuned"] in ("compiled-c", "ipopt")
 
 
 def test_the_obstacles_are_where_the_lidar_mount_puts_them_in_base_link(rig):

@@ -73,8 +73,16 @@ class ShieldNode(Node):
         steady = Clock(clock_type=ClockType.STEADY_TIME)  # sim time may stand still; the watchdog must not
         self.create_timer(1.0 / self.params.watchdog_rate_hz, self._on_watchdog, clock=steady)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
+        # which solver runs: the compiled C one, or without a C compiler the ≈ 200× slower fallback
+        self.backends = {k: getattr(v, "backend", "none") for k, v in (("primary", primary), ("tuned", tuned))
+                         if v is not None}
         self.get_logger().info(f"shield mode {mode}, weights fallback {self.params.weights_fallback}, "
-                               f"solver fallback {self.params.solver_fallback}")
+                               f"solver fallback {self.params.solver_fallback}, solver backends {self.backends}")
+        slow = {k: b for k, b in self.backends.items() if b in ("sx-vm", "ipopt")}
+        if slow:
+            self.get_logger().warn(f"solver backends {slow}: no working C compiler (gcc or $CC), so the shield "
+                                   "solves without it, far slower than shield.time_budget_s allows; install "
+                                   "build-essential (the compiled solver is cached in ~/.cache/dynshield_ros)")
 
     # ----- parameters ---------------------------------------------------------------------------
     def _declare(self, name, default, descriptor):
@@ -178,6 +186,7 @@ class ShieldNode(Node):
 
     def _publish_diagnostics(self) -> None:
         level, message, values = self.layer.diagnostics(time.monotonic())
+        values.update({f"backend_{k}": b for k, b in self.backends.items()})
         st = ros_io.diagnostic(self.get_fully_qualified_name().lstrip("/"), level, message, values)
         self.pub_diag.publish(ros_io.diagnostic_array(self.get_clock().now().to_msg(), [st]))
 
