@@ -1,7 +1,8 @@
 """`dynshield preflight --profile config/rosbot_xl.yaml --policy policies/env1/ours`
 
 Checks, before the robot moves, that the profile is valid, the policy files load with a layout
-that matches it, and the robot's topics are there with the right types and fresh, sane data:
+that matches it, the shield's solvers are the compiled ones (a C compiler is there), and the
+robot's topics are there with the right types and fresh, sane data:
 the lidar scan adapts to the trained geometry, odometry is finite, something subscribes to
 /cmd_vel. Prints one line per check and exits non-zero if any fails. Publishes nothing.
 """
@@ -69,6 +70,24 @@ def check_policies(policy_dir: str, cfg: core_config.Config) -> list[tuple[str, 
         except Exception as exc:  # the reason is the message
             out.append((f"policy {agent}", False, str(exc)))
     return out
+
+
+def check_solver(params: dict, cfg: core_config.Config) -> list[tuple[str, bool, str]]:
+    """The shield's solvers as the node will build them: compiled (gcc or $CC), or the far slower
+    fallback without a C compiler, which would miss shield.time_budget_s on the robot."""
+    from .core.pipeline import make_shield  # noqa: PLC0415
+
+    mode = str(params.get("mode", "dynamic"))
+    modes = [mode] + (["tuned"] if mode == "dynamic" else [])
+    try:
+        backends = {m: make_shield(m, cfg).backend for m in modes if m != "passthrough"}
+    except Exception as exc:  # noqa: BLE001 — what stops the node stops the check
+        return [("shield solver", False, f"could not be built: {exc}")]
+    slow = [m for m, b in backends.items() if b != "compiled-c"]
+    text = ", ".join(f"{m}: {b}" for m, b in backends.items()) or "passthrough (no solver)"
+    if slow:
+        text += " — no working C compiler: install build-essential (or set $CC)"
+    return [("shield solver", not slow, text)]
 
 
 def check_topics(params: dict, cfg: core_config.Config, timeout_s: float,
@@ -184,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     if cfg is not None:
         policy = args.policy or os.path.join(core_config.share_dir(), "policies", cfg.world.env, "ours")
         results += check_policies(policy, cfg)
+        results += check_solver(params, cfg)
         if not args.no_topics:
             decimate = bool(load_profile(args.profile, "task_policy").get("tick_at_dt", True))
             results += check_topics(params, cfg, args.timeout, decimate)

@@ -78,7 +78,21 @@ def test_preflight_checks_the_node_sections_of_a_profile(tmp_path, capsys):
     assert preflight.main(["--profile", str(bad), "--policy", POLICY, "--no-topics"]) == 1
     out = capsys.readouterr().out
     assert "section supervisor" in out and "shield.weight_smoothing=1.5: expected in [0, 0.99]" in out
-    assert preflight.main(["--profile", PROFILE, "--policy", POLICY, "--no-topics"]) == 0
+    rc = preflight.main(["--profile", PROFILE, "--policy", POLICY, "--no-topics"])
+    out = capsys.readouterr().out
+    # passes where a C compiler is found (the compiled solvers), fails on the solver check alone otherwise
+    compiled = "[PASS] shield solver: dynamic: compiled-c, tuned: compiled-c" in out
+    assert rc == (0 if compiled else 1) and out.count("[FAIL]") == (0 if compiled else 1)
+
+
+def test_preflight_fails_without_the_compiled_solver(monkeypatch):
+    """No C compiler: the shield would solve ≈ 200× slower than with it; preflight says so."""
+    from dynshield_ros.core import shield
+
+    monkeypatch.setattr(shield, "compile_library", lambda *a, **k: None)
+    params = preflight.load_profile(PROFILE, "shield")
+    (name, ok, text), = preflight.check_solver(params, preflight.profile_config(params))
+    assert not ok and "build-essential" in text and "compiled-c" not in text
 
 
 def test_the_profile_loop_starts_without_a_cmd_vel_and_then_uses_it(ros_context):
