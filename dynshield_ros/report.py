@@ -33,6 +33,10 @@ def _per_1000(rate) -> str:
     return f"{1000 * rate:.1f}" if rate is not None and np.isfinite(rate) else ""
 
 
+def _percent(share) -> str:
+    return f"{100 * share:.0f}%" if share is not None and np.isfinite(share) else ""
+
+
 def claims(data: dict) -> list[tuple[str, str, bool | None, str]]:
     """(env, claim, holds?, the numbers) for the paper's claims that the data can test."""
     out = []
@@ -164,10 +168,13 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
                   "mean over episodes; turn reversals: steps per 1,000 whose applied ω reverses a strong turn of the step "
                   "before, and the same of the task agent's own ω (a_RL); R0 jumps: steps per 1,000 at which the "
                   "supervisor's r_v or r_ω changes by more than a factor of 10; interventions: steps per 1,000 at which the "
-                  "applied (v, ω) differs from the task agent's by more than 10% of the range of v or of ω.", "",
+                  "applied (v, ω) differs from the task agent's by more than 10% of the range of v or of ω; "
+                  "supervisor at bounds: % of the learned supervisor's action components within 0.01 of ±1 "
+                  "(the ends of its squashed range; blank where no evaluation measured it).", "",
                   "| policy | trained steps | shield | settings | actions | episodes | goals/ep | collisions/ep | success | stuck "
-                  "| fallbacks | mean speed | turn reversals | task turn reversals | R0 jumps | interventions |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| fallbacks | mean speed | turn reversals | task turn reversals | R0 jumps | interventions "
+                  "| supervisor at bounds |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for path in evals:
             with open(path, encoding="utf-8") as f:
                 e = json.loads(f.read().strip().splitlines()[-1])
@@ -179,7 +186,8 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
                          f"{e['episodes']} | {goals} | {e['collisions_per_episode']:.2f} | {e['success_rate']:.2f} | "
                          f"{e['stuck_rate']:.2f} | {e['shield_fallbacks']} | {e['mean_speed_mps']:.2f} | "
                          + " | ".join(_per_1000(e.get(k)) for k in ("turn_reversal_rate", "task_turn_reversal_rate",
-                                                                    "r0_jump_rate", "intervention_rate")) + " |")
+                                                                    "r0_jump_rate", "intervention_rate"))
+                         + f" | {_percent(e.get('supervisor_bound_rate'))} |")
         parts.append("")
     var = variants(runs, os.path.join(results, "variants"))
     if var:

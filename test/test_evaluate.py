@@ -9,7 +9,7 @@ import pytest
 from dynshield_ros import evaluate as evaluate_cli
 from dynshield_ros.core import config as core_config
 from dynshield_ros.core import spaces
-from dynshield_ros.core.evaluate import evaluate, interventions, r0_jumps, turn_reversals
+from dynshield_ros.core.evaluate import at_bounds, evaluate, interventions, r0_jumps, turn_reversals
 from dynshield_ros.core.pipeline import WeightSmoother
 from dynshield_ros.core.sac import load_policy
 
@@ -57,6 +57,13 @@ def test_interventions_count_steps_where_the_applied_action_left_the_proposed_on
     assert interventions(applied, a_rl, cfg) == 2  # v off by 0.06, ω off by 0.25; not 0.04 / 0.15
 
 
+def test_at_bounds_is_the_share_of_action_components_at_the_ends_of_their_range():
+    a = np.array([[1.0, -0.995, 0.3], [-1.0, 0.98, 0.0]])
+    assert at_bounds(a) == pytest.approx(3 / 6)
+    assert at_bounds(a, tol=0.05) == pytest.approx(4 / 6)
+    assert math.isnan(at_bounds(np.zeros((0, 6))))
+
+
 def _cfg(max_steps=60):
     return core_config.from_dict({"world": {"env": "env1", "max_steps": max_steps}}, core_config.default_config())
 
@@ -71,16 +78,17 @@ def test_evaluation_is_deterministic_and_reports_every_metric():
     assert a == b
     assert a["actions"] == "mean" and a["episodes"] == 2 and 2 <= a["steps"] <= 120
     for k in ("goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "fallback_rate",
-              "turn_reversal_rate", "task_turn_reversal_rate", "r0_jump_rate", "intervention_rate"):
+              "turn_reversal_rate", "task_turn_reversal_rate", "r0_jump_rate", "intervention_rate",
+              "supervisor_bound_rate"):
         assert 0.0 <= a[k] <= (1.0 if k != "goals_per_episode" else 60), k
     assert 0.0 <= a["mean_speed_mps"] <= cfg.robot.v_max_mps
     # no shield, and the dynamic shield with its default weights, for the same task policy
     none = evaluate(cfg, task, None, "passthrough", episodes=2)
     assert math.isnan(none["shield_solve_ms_median"]) and none["shield_fallbacks"] == 0
-    assert math.isnan(none["r0_jump_rate"])  # no supervisor weights to judge
+    assert math.isnan(none["r0_jump_rate"]) and math.isnan(none["supervisor_bound_rate"])  # no supervisor to judge
     assert none["intervention_rate"] == 0.0  # a_RL is already inside the bounds
     fixed = evaluate(cfg, task, None, "dynamic", episodes=1)
-    assert fixed["shield_solve_ms_median"] > 0
+    assert fixed["shield_solve_ms_median"] > 0 and math.isnan(fixed["supervisor_bound_rate"])
     sampled = evaluate(cfg, task, sup, "dynamic", episodes=1, deterministic=False)
     assert sampled["actions"] == "sampled"
     # smoothed supervisor weights change the closed loop: fewer R0 jumps

@@ -51,6 +51,13 @@ def interventions(applied: np.ndarray, a_rl: np.ndarray, cfg: Config, fraction: 
     return int(np.sum(np.any(d > fraction * span, axis=1)))
 
 
+def at_bounds(actions: np.ndarray, tol: float = 0.01) -> float:
+    """Share of the components of scaled actions (in [-1, 1]) within `tol` of ±1: a policy whose
+    squashed Gaussian sits at the ends of its range (bang-bang), NaN for no actions."""
+    a = np.asarray(actions, dtype=np.float64)
+    return float(np.mean(np.abs(a) >= 1.0 - tol)) if a.size else math.nan
+
+
 def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dynamic", episodes: int = 100,
              seed: int = 0, sup_sees_goal: bool = False, deterministic: bool = True) -> dict:
     """Run `episodes` episodes; returns per-episode means and rates.
@@ -58,7 +65,8 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
     success rate: episodes that reached ≥ 1 goal and did not collide; stuck rate: episodes ended
     as stuck; turn reversal rate: turn_reversals per step of the applied ω, task turn reversal
     rate: the same of the task agent's ω (a_RL), R0 jump rate: r0_jumps per step of the
-    supervisor's weights (NaN without weights), intervention rate: interventions per step. With shield_mode 'dynamic' and no
+    supervisor's weights (NaN without weights), intervention rate: interventions per step,
+    supervisor bound rate: at_bounds of the learned supervisor's actions (NaN without one). With shield_mode 'dynamic' and no
     supervisor policy the shield uses the default weights; with a supervisor, shield.weight_smoothing
     filters its weights (WeightSmoother). `deterministic` takes the policies' mean actions, else
     it samples them.
@@ -73,7 +81,7 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
         fixed = weights_to_supervisor_action(np.asarray(cfg.shield.default_weights, dtype=np.float64), cfg)
     smoother = WeightSmoother(cfg.shield.weight_smoothing) if sup is not None else None
     goals, cols, stuck, success, fallbacks, steps, speeds, solve = [], [], [], [], 0, 0, [], []
-    omegas, r0s, ends, applied, proposed = [], [], [], [], []
+    omegas, r0s, ends, applied, proposed, sup_actions = [], [], [], [], [], []
     try:
         for ep in range(episodes):
             res = world.reset(EVAL_SEED_BASE + seed * 10_000 + ep)
@@ -99,6 +107,8 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
                 proposed.append(tick.a_rl_vel)
                 if tick.weights is not None:
                     r0s.append(tick.weights[:2])
+                if sup is not None:
+                    sup_actions.append(tick.sup_action)
                 ends.append(res.terminated or res.truncated)
                 g += "goal_reached" in res.events
                 if res.terminated or res.truncated:
@@ -122,6 +132,7 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
                                                       np.array(ends)) / max(steps, 1),
             "r0_jump_rate": r0_jumps(np.array(r0s), np.array(ends)) / max(steps, 1) if r0s else math.nan,
             "intervention_rate": interventions(np.array(applied), proposed, cfg) / max(steps, 1),
+            "supervisor_bound_rate": at_bounds(np.array(sup_actions)),
             "steps": steps, "goals_to_collisions": float(np.sum(goals) / max(np.sum(cols), 1)),
             "shield_solve_ms_median": float(np.median(solve) * 1e3) if shield is not None else math.nan}
 
