@@ -32,7 +32,9 @@ command received): a node that never drove the robot has nothing to stop.
 Pairing. The task command and the weights carry no stamp; they are computed from a scan, so they
 belong to the newest scan. Topics race, so one may reach this node a little before that scan does;
 one that arrived more than `pair_window_s` before the newest scan is a leftover of an earlier tick
-(a scan was lost) and is not paired with it (counted as `unpaired`).
+(a scan was lost) and is not paired with it (counted as `unpaired`). With a lidar faster than the
+loop, a task command and weights that overtook their scan while an earlier, skipped scan waits
+unused hold the tick up to `pair_window_s` for their own (core.sync; counted as `held_for_scan`).
 
 Episode boundaries (simulation). The simulator publishes no scan for the state that ends an
 episode (nothing acts on it, as in the in-process loop); the next scan is the reset observation.
@@ -395,7 +397,7 @@ class SafetyLayer:
                         "task": Source("task", params.velocity_timeout_s),
                         "weights": Source("weights", params.weights_timeout_s)}
         per_tick = ["scan", "task"] + (["weights"] if self.mode == "dynamic" else [])
-        self.sync = TickSync(per_tick)
+        self.sync = TickSync(per_tick, lead="scan", answers=per_tick[1:], pair_window_s=params.pair_window_s)
         self.default_weights = np.asarray(cfg.shield.default_weights, dtype=np.float64)
         self.period_s = 1.0 / params.watchdog_rate_hz
         # state
@@ -404,9 +406,10 @@ class SafetyLayer:
         self.stopped_at: float | None = None   # when the ramp reached zero
         self.last_action = self.policy.stop()
         self.last_watchdog: float | None = None
+        self.holding = False  # a tick waits for the scan its task command overtook
         # what the diagnostics report
         self.counts: dict[str, int] = {"ticks": 0, "commands": 0, "watchdog_commands": 0, "fallbacks": 0,
-                                       "unpaired": 0, "resets": 0, "watchdog_late": 0}
+                                       "unpaired": 0, "held_for_scan": 0, "resets": 0, "watchdog_late": 0}
         self.reason_counts = {r: 0 for r in REASONS}
         self.solve_stats, self.latency_stats = RollingStats(), RollingStats()
         self.overhead_stats, self.scan_to_cmd_stats = RollingStats(), RollingStats()
@@ -471,8 +474,12 @@ class SafetyLayer:
 
     def _maybe_tick(self, now: float) -> Command | None:
         self._unpair_leftovers()
-        if not self.sync.ready():
+        if not self.sync.ready(now):
+            if self.sync.hold_until(now) is not None and not self.holding:
+                self.holding = True  # released by a newer scan or by the watchdog
+                self.counts["held_for_scan"] += 1
             return None
+        self.holding = False
         return self._tick(now, self.sync.take(), with_weights=True)
 
     def _tick(self, now: float, values: dict, with_weights: bool) -> Command:
@@ -519,8 +526,13 @@ class SafetyLayer:
             self.counts["watchdog_late"] += 1
             return None
         sl = self.sync.slots
-        if self.mode == "dynamic" and sl["scan"].fresh and sl["task"].fresh and not sl["weights"].fresh \
-                and now - max(sl["scan"].t, sl["task"].t) >= self.p.weights_wait_s:
+        if self.holding and self.sync.hold_until(now) is None:  # the hold is over: tick with what is in
+            self.holding = False
+            cmd = self._maybe_tick(now)
+            if cmd is not None:
+                return cmd
+        if self.mode == "dynamic" and not self.holding and sl["scan"].fresh and sl["task"].fresh \
+                and not sl["weights"].fresh and now - max(sl["scan"].t, sl["task"].t) >= self.p.weights_wait_s:
             return self._tick(now, self.sync.take(), with_weights=False)
         faults = [f for f in (self.sources["scan"].fault(now), self.sources["odom"].fault(now)) if f]
         task = self.sources["task"].fault(now)
