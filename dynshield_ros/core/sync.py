@@ -18,7 +18,7 @@ Pairing with a faster lidar. Downstream nodes see every scan, the task node only
 the task command and the weights carry no stamp. A *lead* input (the scan) and its *answers* (the
 inputs computed from it: the task command, the weights) may race, so an answer can overtake its
 scan while an earlier scan, one the task node skipped, still waits unused. So while the waiting
-scan arrived more than `pair_window_s` before an answer and a newer scan is due within the window
+scan arrived more than `pair_window_s` before the first answer and a newer scan is due within the window
 (the lead's last arrival interval), the tick holds for that scan, at most until `pair_window_s`
 after the answer; then it pairs with what it has (`hold_until()` says until when).
 """
@@ -69,7 +69,7 @@ class TickSync:
         answered = [self.slots[n].t for n in self.answers if self.slots[n].fresh]
         if not lead.fresh or not answered:
             return None
-        t_ans, w = max(answered), self.pair_window_s
+        t_ans, w = min(answered), self.pair_window_s  # the first answer: later ones may just be slow
         if t_ans - lead.t <= w or lead.t + self.lead_interval_s > t_ans + w:
             return None  # the answers' own scan, or none newer is due within the window
         return t_ans + w if now_s < t_ans + w else None
