@@ -450,6 +450,7 @@ def test_with_a_faster_lidar_commands_that_overtook_their_scan_wait_for_it():
     assert lay.counts["held_for_scan"] == 2
     # a slow supervisor: weights more than pair_window_s after the scan, the task command within it
     lay.put_odom(0.5)
+    lay.put_scan(0.4, scan(400_000_000))
     lay.put_scan(0.5, scan(500_000_000))
     lay.put_task(0.505, np.array([0.3, 0.0]))
     cmd = lay.put_weights(0.58, np.array(GOOD_W))
