@@ -44,11 +44,11 @@ def graph(ros_context):
     probe.destroy_node()
 
 
-def _world_msgs(seed=0):
+def _world_msgs(seed=0, stamp_ns=200_000_000):
     w = World(CFG)
     res = w.reset(seed)
     res = w.step(0.2, 0.1)
-    stamp = ros_io.ns_to_stamp(200_000_000)
+    stamp = ros_io.ns_to_stamp(stamp_ns)
     msgs = (ros_io.make_scan_msg(res.ranges, stamp, "laser", CFG), ros_io.make_odom_msg(res.pose, res.velocity, stamp),
             ros_io.make_goal_msg(res.goal, stamp))
     w.close()
@@ -157,8 +157,8 @@ def test_supervisor_node_pairs_a_task_command_that_overtook_its_scan_with_that_s
                                                 scan_timeout_s=2.0)
     assert spin_until(ex, lambda: len(out.msgs) == 1)
     ps, po, pt = tick.pubs
-    _, (skipped, odom, _) = _world_msgs(1)
-    res_c, (scan_c, _, _) = _world_msgs(2)
+    _, (skipped, odom, _) = _world_msgs(1, 300_000_000)  # the first tick's scan is stamped 0.2 s
+    res_c, (scan_c, _, _) = _world_msgs(2, 400_000_000)
     policy = load_policy(f"{policies}/supervisor.pt")
 
     def expected(res, cmd):
@@ -182,7 +182,7 @@ def test_supervisor_node_pairs_a_task_command_that_overtook_its_scan_with_that_s
     assert spin_until(ex, lambda: len(out.msgs) == 2)
     np.testing.assert_allclose(out.msgs[1].data, expected(res_c, (0.1, 0.4)), rtol=1e-5)
     n = 2
-    res_d, (scan_d, _, _) = _world_msgs(3)
+    res_d, (scan_d, _, _) = _world_msgs(3, 500_000_000)
     scan_then_overtaking_command(scan_d, (0.2, 0.0))  # its scan never comes
     assert spin_until(ex, lambda: len(out.msgs) == 3)
     assert node.stats["held_for_scan"] == 2

@@ -431,30 +431,31 @@ def test_with_a_faster_lidar_commands_that_overtook_their_scan_wait_for_it():
     """10 Hz lidar, 5 Hz loop: the scan at 0.1 s was skipped upstream; task command and weights
     computed from the 0.2 s scan arrive before it. They are paired with it, not with the 0.1 s one."""
     lay = layer("dynamic")
+    ms = 1_000_000
     tick(lay, 0.0, a=(0.1, 0.0), stamp_ns=0)
     lay.put_odom(0.1)
-    assert lay.put_scan(0.1, scan(100_000_000)) is None  # skipped by the task node
+    assert lay.put_scan(0.1, scan(100 * ms)) is None  # skipped by the task node
     assert lay.put_task(0.203, np.array([0.3, 0.0])) is None
     assert lay.put_weights(0.205, np.array(GOOD_W)) is None  # held for its scan
-    cmd = lay.put_scan(0.207, scan(200_000_000))
-    assert cmd is not None and cmd.scan_stamp_ns == 200_000_000 and lay.counts["held_for_scan"] == 1
+    cmd = lay.put_scan(0.207, scan(200 * ms))
+    assert cmd is not None and cmd.scan_stamp_ns == 200 * ms and lay.counts["held_for_scan"] == 1
     assert lay.counts["unpaired"] == 0
-    # the scan never comes: the watchdog ends the hold after pair_window_s and ticks with the one in
+    # the scan never comes: the watchdog ends the hold after pair_window_s and ticks with the one in;
+    # the supervisor held as well, so the weights wait counts from the end of the hold
     lay.put_odom(0.3)
-    lay.put_scan(0.3, scan(300_000_000))
+    lay.put_scan(0.3, scan(300 * ms))
     lay.put_task(0.403, np.array([0.3, 0.0]))
-    lay.put_weights(0.405, np.array(GOOD_W))
-    assert lay.watchdog(0.42) is None
-    cmd = lay.watchdog(0.455)
-    assert cmd is not None and cmd.scan_stamp_ns == 300_000_000 and cmd.reasons == []
+    assert lay.watchdog(0.42) is None and lay.watchdog(0.455) is None
+    cmd = lay.put_weights(0.46, np.array(GOOD_W))
+    assert cmd is not None and cmd.scan_stamp_ns == 300 * ms and cmd.reasons == []
     assert lay.counts["held_for_scan"] == 2
-    # a slow supervisor: weights more than pair_window_s after the scan, the task command within it
-    lay.put_odom(0.5)
-    lay.put_scan(0.4, scan(400_000_000))
-    lay.put_scan(0.5, scan(500_000_000))
-    lay.put_task(0.505, np.array([0.3, 0.0]))
-    cmd = lay.put_weights(0.58, np.array(GOOD_W))
-    assert cmd is not None and cmd.scan_stamp_ns == 500_000_000 and lay.counts["held_for_scan"] == 2
+    # a slow task node (60 ms after its scan, before the next): its scan is not a skipped one, no hold
+    lay.put_odom(0.4)
+    lay.put_scan(0.4, scan(400 * ms))  # skipped upstream
+    lay.put_scan(0.5, scan(500 * ms))
+    assert lay.put_task(0.56, np.array([0.3, 0.0])) is None
+    cmd = lay.put_weights(0.562, np.array(GOOD_W))
+    assert cmd is not None and cmd.scan_stamp_ns == 500 * ms and lay.counts["held_for_scan"] == 2
 
 
 # ----------------------------------------------------------------------------- with the real shields

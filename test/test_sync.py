@@ -48,29 +48,36 @@ def test_scan_decimator_keeps_the_period_and_uses_repeats_and_restarts():
 def test_an_answer_that_overtook_its_scan_waits_for_it_while_a_skipped_scan_is_unused():
     """10 Hz lidar, 5 Hz loop: the task node skipped the scan at 0.1 s; its command from the 0.2 s
     scan reaches this node before that scan does."""
-    s = TickSync(["scan", "task"], lead="scan", answers=["task"], pair_window_s=0.05)
-    s.put("scan", "s0", 0.0)
+    s = TickSync(["scan", "task"], lead="scan", answers=["task"], pair_window_s=0.05, lead_min_interval_s=0.18)
+    s.put("scan", "s0", 0.0, 0.0)
     s.put("task", "a0", 0.004)
     assert s.ready(0.004) and s.take(0.004) == {"scan": "s0", "task": "a0"}
-    s.put("scan", "s1", 0.1)  # skipped upstream
+    s.put("scan", "s1", 0.1, 0.1)  # skipped upstream
     s.put("task", "a2", 0.203)  # overtook s2
     assert not s.ready(0.203) and s.hold_until(0.203) == pytest.approx(0.253)
-    s.put("scan", "s2", 0.205)
+    s.put("scan", "s2", 0.205, 0.2)
     assert s.ready(0.205) and s.take(0.205) == {"scan": "s2", "task": "a2"}
     # the scan never comes: after the window the tick pairs with what it has
-    s.put("scan", "s3", 0.3)
+    s.put("scan", "s3", 0.3, 0.3)
     s.put("task", "a4", 0.403)
     assert not s.ready(0.43) and s.ready(0.454) and s.take(0.454)["scan"] == "s3"
 
 
 def test_no_hold_for_the_answers_own_scan_or_when_no_newer_scan_is_due():
-    s = TickSync(["scan", "task"], lead="scan", answers=["task"], pair_window_s=0.05)
-    s.put("scan", "s0", 0.0)
-    s.put("task", "a0", 0.04)  # within the window of its scan
-    assert s.ready(0.04) and s.take(0.04)
-    s.put("scan", "s1", 0.2)  # a 5 Hz lidar: the next scan is due 0.2 s after this one
-    s.put("task", "a1", 0.28)  # a slow task node answering s1
-    assert s.hold_until(0.28) is None and s.ready(0.28)
+    s = TickSync(["scan", "task"], lead="scan", answers=["task"], pair_window_s=0.05, lead_min_interval_s=0.18)
+    s.put("scan", "s0", 0.0, 0.0)
+    s.put("task", "a0", 0.004)
+    assert s.take(0.004)
+    s.put("scan", "s1", 0.1, 0.1)  # skipped upstream
+    s.put("scan", "s2", 0.2, 0.2)
+    s.put("task", "a2", 0.26)  # a slow task node answering s2 before s3 comes
+    assert s.hold_until(0.26) is None and s.ready(0.26) and s.take(0.26)["scan"] == "s2"
+    s.put("scan", "s3", 0.3, 0.3)  # the task node ticks on every scan (tick_at_dt off)
+    s.put("task", "a3", 0.305)
+    assert s.hold_until(0.305) is None and s.take(0.305)["scan"] == "s3"
+    s.put("scan", "s3", 0.5, 0.3)  # the same stamp again (a repeated observation) is no skipped scan
+    s.put("task", "a3'", 0.6)
+    assert s.ready(0.6)
     # without a lead nothing is held, and the lead and answers must be per-tick inputs
     t = TickSync(["scan", "task"])
     t.put("scan", "s0", 0.0), t.put("scan", "s1", 0.1), t.put("task", "a", 0.2)

@@ -54,7 +54,7 @@ import numpy as np
 
 from .config import Config
 from .pipeline import PassthroughResult, shield_step
-from .sync import TickSync
+from .sync import TickSync, tick_min_interval_ns
 
 OK, WARN, ERROR = 0, 1, 2
 """Levels, numerically those of diagnostic_msgs/DiagnosticStatus."""
@@ -101,7 +101,7 @@ class SafetyParams:
     decel_omega_radps2: float = 3.2
     """Deceleration limit of ω when the task command times out."""
     pair_window_s: float = 0.05
-    """A task command or weights may arrive up to this long before the scan they answer."""
+    """A task command or weights may arrive up to this long before the scan they answer; a tick whose task command overtook its scan (while a scan the task node skipped waits) waits up to this long for that scan."""
     scan_stamp_max_age_s: float = 0.0
     """A scan stamped more than this before (or after) the node's clock is malformed: a frozen lidar driver repeating its last scan, a replay, unsynchronised clocks. 0: off (the simulator's stamps are sim time)."""
     stop_publish_duration_s: float = 2.0
@@ -397,7 +397,8 @@ class SafetyLayer:
                         "task": Source("task", params.velocity_timeout_s),
                         "weights": Source("weights", params.weights_timeout_s)}
         per_tick = ["scan", "task"] + (["weights"] if self.mode == "dynamic" else [])
-        self.sync = TickSync(per_tick, lead="scan", answers=per_tick[1:], pair_window_s=params.pair_window_s)
+        self.sync = TickSync(per_tick, lead="scan", answers=per_tick[1:], pair_window_s=params.pair_window_s,
+                             lead_min_interval_s=tick_min_interval_ns(cfg.robot.dt_s) * 1e-9)
         self.default_weights = np.asarray(cfg.shield.default_weights, dtype=np.float64)
         self.period_s = 1.0 / params.watchdog_rate_hz
         # state
@@ -407,6 +408,7 @@ class SafetyLayer:
         self.last_action = self.policy.stop()
         self.last_watchdog: float | None = None
         self.holding = False  # a tick waits for the scan its task command overtook
+        self.held_until = -math.inf  # the weights wait counts from the end of the last hold
         # what the diagnostics report
         self.counts: dict[str, int] = {"ticks": 0, "commands": 0, "watchdog_commands": 0, "fallbacks": 0,
                                        "unpaired": 0, "held_for_scan": 0, "resets": 0, "watchdog_late": 0}
@@ -433,7 +435,7 @@ class SafetyLayer:
             else:  # newer, or the newest one's source has gone quiet (a restarted clock)
                 self.scan_high_water = (scan.stamp_ns, now)
         self.sources["scan"].put(now, (scan.problem or "malformed scan") if scan.sectors is None else "")
-        self.sync.put("scan", scan, now)
+        self.sync.put("scan", scan, now, None if scan.stamp_ns is None else scan.stamp_ns * 1e-9)
         return self._maybe_tick(now)
 
     def put_odom(self, now: float, problem: str = "") -> None:
@@ -475,8 +477,9 @@ class SafetyLayer:
     def _maybe_tick(self, now: float) -> Command | None:
         self._unpair_leftovers()
         if not self.sync.ready(now):
-            if self.sync.hold_until(now) is not None and not self.holding:
-                self.holding = True  # released by a newer scan or by the watchdog
+            until = self.sync.hold_until(now)
+            if until is not None and not self.holding:
+                self.holding, self.held_until = True, until  # released by a newer scan or by the watchdog
                 self.counts["held_for_scan"] += 1
             return None
         self.holding = False
@@ -532,7 +535,8 @@ class SafetyLayer:
             if cmd is not None:
                 return cmd
         if self.mode == "dynamic" and not self.holding and sl["scan"].fresh and sl["task"].fresh \
-                and not sl["weights"].fresh and now - max(sl["scan"].t, sl["task"].t) >= self.p.weights_wait_s:
+                and not sl["weights"].fresh \
+                and now - max(sl["scan"].t, sl["task"].t, self.held_until) >= self.p.weights_wait_s:
             return self._tick(now, self.sync.take(), with_weights=False)
         faults = [f for f in (self.sources["scan"].fault(now), self.sources["odom"].fault(now)) if f]
         task = self.sources["task"].fault(now)

@@ -17,8 +17,9 @@ scan stamped less than 0.9·dt after the last scan it used (`tick_at_dt`, on by 
 with the same stamp, which the lockstep simulator repeats, is used). The supervisor and the shield
 tick on its output, so they follow. A 10 Hz lidar gives a 5 Hz loop; a lidar whose period does
 not divide dt gives a slower one (`dynshield preflight` reports it). A task command that reaches
-the supervisor before its scan, while a scan the task node skipped waits unused, is held up to
-`pair_window_s` for its own scan (core.sync; counted as `held_for_scan`).
+the supervisor before its scan, while a scan the task node skipped waits unused (stamped less
+than 0.9·dt after the scan of the last tick), is held up to `pair_window_s` for its own scan
+(core.sync; counted as `held_for_scan`).
 
 supervisor_node passes the policy's action through core.pipeline.WeightSmoother
 (`shield.weight_smoothing`, 0: off, as trained), reset by a `reset` on /episode/events, after a
@@ -118,7 +119,8 @@ class PolicyNode(Node):
         window = float(p("pair_window_s", 0.05, "how long the tick waits for the scan a task command overtook "
                          "(core.sync: a lidar faster than the loop)", 0.0, 1.0)) if answers else 0.0
         self.sync = TickSync(per_tick, latest, max_age, defaults, lead="scan" if answers else None,
-                             answers=answers, pair_window_s=window)
+                             answers=answers, pair_window_s=window,
+                             lead_min_interval_s=tick_min_interval_ns(self.cfg.robot.dt_s) * 1e-9)
         self._hold_timer = None
         self.max_gap_s = max(max_age.values())  # longer without output: the state kept across ticks is dropped
         self._last_out_t = -float("inf")
@@ -159,7 +161,7 @@ class PolicyNode(Node):
         if name == "scan" and self.decimator.skip(ros_io.stamp_to_ns(msg.header.stamp)):
             self.stats["scans_skipped"] += 1
             return
-        self.sync.put(name, msg, now)
+        self.sync.put(name, msg, now, ros_io.stamp_to_ns(msg.header.stamp) * 1e-9 if name == "scan" else None)
         self._try_tick(now)
 
     def _release_hold(self) -> None:
