@@ -44,11 +44,11 @@ def graph(ros_context):
     probe.destroy_node()
 
 
-def _world_msgs(seed=0, stamp_ns=200_000_000):
+def _world_msgs(seed=0):
     w = World(CFG)
     res = w.reset(seed)
     res = w.step(0.2, 0.1)
-    stamp = ros_io.ns_to_stamp(stamp_ns)
+    stamp = ros_io.ns_to_stamp(200_000_000)
     msgs = (ros_io.make_scan_msg(res.ranges, stamp, "laser", CFG), ros_io.make_odom_msg(res.pose, res.velocity, stamp),
             ros_io.make_goal_msg(res.goal, stamp))
     w.close()
@@ -130,7 +130,6 @@ def _supervisor_tick(graph, policies, task_cmd, **params):
         ps.publish(scan)
 
     tick(task_cmd)
-    tick.pubs = ps, po, pt
     return node, out, res, ex, tick
 
 
@@ -145,48 +144,6 @@ def test_supervisor_node_weights_match_core(graph, policies):
     np.testing.assert_allclose(w, want, rtol=1e-5)
     s = CFG.shield
     assert np.all((w[:2] >= s.r0_min * 0.999) & (w[:2] <= s.r0_max * 1.001)) and np.all((w[2:] >= 0) & (w[2:] <= s.w_max))
-
-
-def test_supervisor_node_pairs_a_task_command_that_overtook_its_scan_with_that_scan(graph, policies):
-    """A lidar faster than the loop: the scan in between is unused (the task node skipped it); the
-    task command from the next scan arrives first and is held for it, or after pair_window_s pairs
-    with the one in."""
-    import time
-
-    node, out, _res, ex, tick = _supervisor_tick(graph, policies, (0.3, -0.2), pair_window_s=0.3,
-                                                scan_timeout_s=2.0)
-    assert spin_until(ex, lambda: len(out.msgs) == 1)
-    ps, po, pt = tick.pubs
-    _, (skipped, odom, _) = _world_msgs(1, 300_000_000)  # the first tick's scan is stamped 0.2 s
-    res_c, (scan_c, _, _) = _world_msgs(2, 400_000_000)
-    policy = load_policy(f"{policies}/supervisor.pt")
-
-    def expected(res, cmd):
-        scan01, sectors = observe(res.ranges, CFG)
-        return supervisor_step(policy, scan01, np.array(cmd), res.velocity, sectors, CFG)[2]
-
-    def scan_then_overtaking_command(scan_msg, cmd):
-        time.sleep(0.1)
-        po.publish(odom)
-        ps.publish(scan_msg)
-        assert spin_until(ex, lambda: node.sync.slots["scan"].fresh)
-        time.sleep(0.4)
-        pt.publish(ros_io.make_twist(*cmd))
-        assert spin_until(ex, lambda: node.sync.slots["task"].fresh or len(out.msgs) > n)
-
-    n = 1
-    scan_then_overtaking_command(skipped, (0.1, 0.4))
-    assert len(out.msgs) == 1 and node.stats["held_for_scan"] == 1  # not paired with the skipped scan
-    po.publish(odom)
-    ps.publish(scan_c)
-    assert spin_until(ex, lambda: len(out.msgs) == 2)
-    np.testing.assert_allclose(out.msgs[1].data, expected(res_c, (0.1, 0.4)), rtol=1e-5)
-    n = 2
-    res_d, (scan_d, _, _) = _world_msgs(3, 500_000_000)
-    scan_then_overtaking_command(scan_d, (0.2, 0.0))  # its scan never comes
-    assert spin_until(ex, lambda: len(out.msgs) == 3)
-    assert node.stats["held_for_scan"] == 2
-    np.testing.assert_allclose(out.msgs[2].data, expected(res_d, (0.2, 0.0)), rtol=1e-5)
 
 
 def test_supervisor_node_smooths_its_weights_like_the_core_and_a_reset_starts_over(graph, policies):

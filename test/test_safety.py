@@ -427,35 +427,43 @@ def test_a_task_command_that_overtook_its_scan_is_paired_with_it():
     assert cmd is not None and cmd.action[0] == pytest.approx(0.3) and lay.counts["unpaired"] == 0
 
 
-def test_with_a_faster_lidar_commands_that_overtook_their_scan_wait_for_it():
-    """10 Hz lidar, 5 Hz loop: the scan at 0.1 s was skipped upstream; task command and weights
-    computed from the 0.2 s scan arrive before it. They are paired with it, not with the 0.1 s one."""
+def test_a_lidar_faster_than_the_weights_wait_does_not_keep_a_dead_supervisor_from_the_fallback():
+    """20 Hz lidar, supervisor down: scans keep coming every 50 ms (= weights_wait_s); the wait
+    counts from when scan and task command were first in, and newer scans do not drop the command."""
     lay = layer("dynamic")
-    ms = 1_000_000
-    tick(lay, 0.0, a=(0.1, 0.0), stamp_ns=0)
-    lay.put_odom(0.1)
-    assert lay.put_scan(0.1, scan(100 * ms)) is None  # skipped by the task node
-    assert lay.put_task(0.203, np.array([0.3, 0.0])) is None
-    assert lay.put_weights(0.205, np.array(GOOD_W)) is None  # held for its scan
-    cmd = lay.put_scan(0.207, scan(200 * ms))
-    assert cmd is not None and cmd.scan_stamp_ns == 200 * ms and lay.counts["held_for_scan"] == 1
-    assert lay.counts["unpaired"] == 0
-    # the scan never comes: the watchdog ends the hold after pair_window_s and ticks with the one in;
-    # the supervisor held as well, so the weights wait counts from the end of the hold
-    lay.put_odom(0.3)
-    lay.put_scan(0.3, scan(300 * ms))
-    lay.put_task(0.403, np.array([0.3, 0.0]))
-    assert lay.watchdog(0.42) is None and lay.watchdog(0.455) is None
-    cmd = lay.put_weights(0.46, np.array(GOOD_W))
-    assert cmd is not None and cmd.scan_stamp_ns == 300 * ms and cmd.reasons == []
-    assert lay.counts["held_for_scan"] == 2
-    # a slow task node (60 ms after its scan, before the next): its scan is not a skipped one, no hold
-    lay.put_odom(0.4)
-    lay.put_scan(0.4, scan(400 * ms))  # skipped upstream
-    lay.put_scan(0.5, scan(500 * ms))
-    assert lay.put_task(0.56, np.array([0.3, 0.0])) is None
-    cmd = lay.put_weights(0.562, np.array(GOOD_W))
-    assert cmd is not None and cmd.scan_stamp_ns == 500 * ms and lay.counts["held_for_scan"] == 2
+    lay.put_odom(0.0)
+    lay.put_scan(0.0, scan(0))
+    assert lay.put_task(0.005, np.array([0.3, 0.0])) is None
+    cmds = []
+    for k in range(1, 8):  # watchdog every 20 ms, a scan every 50 ms
+        t = 0.02 * k
+        if abs(t / 0.05 - round(t / 0.05)) < 1e-9:
+            lay.put_odom(t)
+            cmds.append(lay.put_scan(t, scan(int(t * 1e9))))
+        cmds.append(lay.watchdog(t))
+    cmds = [c for c in cmds if c is not None]
+    assert len(cmds) == 1 and cmds[0].reasons == ["weights_missing"] and lay.counts["unpaired"] == 0
+    np.testing.assert_allclose(cmds[0].action, [0.15, 0.0])  # the task command, behind the default weights
+    assert lay.diagnostics(0.15)[0] == safety.WARN  # the weights fallback
+    assert lay.diagnostics(0.16)[0] == safety.OK
+
+
+def test_fresh_inputs_that_never_make_a_tick_are_reported():
+    lay = layer("dynamic", weights_wait_s=10.0)  # a tick that waits for weights that never come
+    tick(lay, 0.0, w=GOOD_W)
+    for k in range(1, 6):
+        t = 0.1 * k
+        lay.put_odom(t)
+        lay.put_scan(t, scan(int(t * 1e9)))
+        lay.put_task(t + 0.002, np.array([0.3, 0.0]))
+        lay.watchdog(t + 0.01)
+    level, msg, _ = lay.diagnostics(0.5)
+    assert level == safety.WARN and "no control tick for 0.50 s" in msg
+    lay = layer("dynamic")  # the task node stopped: no new command, no such warning
+    tick(lay, 0.0)
+    lay.put_odom(0.42)
+    lay.put_scan(0.42, scan(420_000_000))
+    assert "no control tick" not in lay.diagnostics(0.45)[1]
 
 
 # ----------------------------------------------------------------------------- with the real shields

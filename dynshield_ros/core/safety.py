@@ -23,7 +23,9 @@ collision_monitor, in three named pieces that the layer only combines:
 Timing. A control tick runs when the tick's per-tick inputs have arrived (core.sync.TickSync):
 scan and task command, plus the supervisor's weights in `dynamic` mode. So in lockstep exactly one
 command goes out per scan message. If scan and task are in but the weights are not within
-`weights_wait_s`, the watchdog runs the tick with the weights fallback. The watchdog
+`weights_wait_s` (counted from when both were first in, whatever newer scans a faster lidar brings
+meanwhile), the watchdog runs the tick with the weights fallback. A new scan and task command that
+make no tick for 2·robot.dt_s are reported on the diagnostics (WARN, `no_tick`). The watchdog
 (`watchdog()`, called at `watchdog_rate_hz`) publishes only while something is wrong — never
 while the loop is healthy — and only for a bounded time (`stop_publish_duration_s`, as Nav2's
 stop_pub_timeout), and only once the loop has been active (a command published or a task
@@ -32,9 +34,10 @@ command received): a node that never drove the robot has nothing to stop.
 Pairing. The task command and the weights carry no stamp; they are computed from a scan, so they
 belong to the newest scan. Topics race, so one may reach this node a little before that scan does;
 one that arrived more than `pair_window_s` before the newest scan is a leftover of an earlier tick
-(a scan was lost) and is not paired with it (counted as `unpaired`). With a lidar faster than the
-loop, a task command and weights that overtook their scan while an earlier, skipped scan waits
-unused hold the tick up to `pair_window_s` for their own (core.sync; counted as `held_for_scan`).
+(a scan was lost) and is not paired with it (counted as `unpaired`), unless it waits for its
+weights. Known limitation: with a lidar faster than the loop, a task command that overtakes its
+own scan while a scan the task node skipped waits here is paired with that skipped scan, one lidar
+period older; timing alone cannot tell it from a slow task node, only a stamped command could.
 
 Episode boundaries (simulation). The simulator publishes no scan for the state that ends an
 episode (nothing acts on it, as in the in-process loop); the next scan is the reset observation.
@@ -54,7 +57,7 @@ import numpy as np
 
 from .config import Config
 from .pipeline import PassthroughResult, shield_step
-from .sync import TickSync, tick_min_interval_ns
+from .sync import TickSync
 
 OK, WARN, ERROR = 0, 1, 2
 """Levels, numerically those of diagnostic_msgs/DiagnosticStatus."""
@@ -101,7 +104,7 @@ class SafetyParams:
     decel_omega_radps2: float = 3.2
     """Deceleration limit of ω when the task command times out."""
     pair_window_s: float = 0.05
-    """A task command or weights may arrive up to this long before the scan they answer; a tick whose task command overtook its scan (while a scan the task node skipped waits) waits up to this long for that scan."""
+    """A task command or weights may arrive up to this long before the scan they answer."""
     scan_stamp_max_age_s: float = 0.0
     """A scan stamped more than this before (or after) the node's clock is malformed: a frozen lidar driver repeating its last scan, a replay, unsynchronised clocks. 0: off (the simulator's stamps are sim time)."""
     stop_publish_duration_s: float = 2.0
@@ -397,8 +400,7 @@ class SafetyLayer:
                         "task": Source("task", params.velocity_timeout_s),
                         "weights": Source("weights", params.weights_timeout_s)}
         per_tick = ["scan", "task"] + (["weights"] if self.mode == "dynamic" else [])
-        self.sync = TickSync(per_tick, lead="scan", answers=per_tick[1:], pair_window_s=params.pair_window_s,
-                             lead_min_interval_s=tick_min_interval_ns(cfg.robot.dt_s) * 1e-9)
+        self.sync = TickSync(per_tick)
         self.default_weights = np.asarray(cfg.shield.default_weights, dtype=np.float64)
         self.period_s = 1.0 / params.watchdog_rate_hz
         # state
@@ -407,11 +409,11 @@ class SafetyLayer:
         self.stopped_at: float | None = None   # when the ramp reached zero
         self.last_action = self.policy.stop()
         self.last_watchdog: float | None = None
-        self.holding = False  # a tick waits for the scan its task command overtook
-        self.held_until = -math.inf  # the weights wait counts from the end of the last hold
+        self.weights_wait_since: float | None = None  # scan and task command in, the weights not yet
+        self.last_tick_t: float | None = None
         # what the diagnostics report
         self.counts: dict[str, int] = {"ticks": 0, "commands": 0, "watchdog_commands": 0, "fallbacks": 0,
-                                       "unpaired": 0, "held_for_scan": 0, "resets": 0, "watchdog_late": 0}
+                                       "unpaired": 0, "resets": 0, "watchdog_late": 0}
         self.reason_counts = {r: 0 for r in REASONS}
         self.solve_stats, self.latency_stats = RollingStats(), RollingStats()
         self.overhead_stats, self.scan_to_cmd_stats = RollingStats(), RollingStats()
@@ -435,7 +437,7 @@ class SafetyLayer:
             else:  # newer, or the newest one's source has gone quiet (a restarted clock)
                 self.scan_high_water = (scan.stamp_ns, now)
         self.sources["scan"].put(now, (scan.problem or "malformed scan") if scan.sectors is None else "")
-        self.sync.put("scan", scan, now, None if scan.stamp_ns is None else scan.stamp_ns * 1e-9)
+        self.sync.put("scan", scan, now)
         return self._maybe_tick(now)
 
     def put_odom(self, now: float, problem: str = "") -> None:
@@ -470,23 +472,24 @@ class SafetyLayer:
         if not sl["scan"].fresh:
             return
         for n in self.sync.per_tick[1:]:
+            if n == "task" and self.weights_wait_since is not None:
+                continue  # this tick's command, waiting for its weights: a faster lidar's scans go on
             if sl[n].fresh and sl[n].t < sl["scan"].t - self.p.pair_window_s:
                 sl[n].fresh = False
                 self.counts["unpaired"] += 1
 
     def _maybe_tick(self, now: float) -> Command | None:
         self._unpair_leftovers()
-        if not self.sync.ready(now):
-            until = self.sync.hold_until(now)
-            if until is not None and not self.holding:
-                self.holding, self.held_until = True, until  # released by a newer scan or by the watchdog
-                self.counts["held_for_scan"] += 1
+        if not self.sync.ready():
+            sl = self.sync.slots
+            if self.mode == "dynamic" and self.weights_wait_since is None and sl["scan"].fresh and sl["task"].fresh:
+                self.weights_wait_since = now
             return None
-        self.holding = False
         return self._tick(now, self.sync.take(), with_weights=True)
 
     def _tick(self, now: float, values: dict, with_weights: bool) -> Command:
         self.counts["ticks"] += 1
+        self.weights_wait_since, self.last_tick_t = None, now
         scan: ScanInput = values["scan"]
         received = self.sync.slots["scan"].t
         # the tick's scan is the newest (put_scan updates both); it may have waited for the task command
@@ -529,14 +532,10 @@ class SafetyLayer:
             self.counts["watchdog_late"] += 1
             return None
         sl = self.sync.slots
-        if self.holding and self.sync.hold_until(now) is None:  # the hold is over: tick with what is in
-            self.holding = False
-            cmd = self._maybe_tick(now)
-            if cmd is not None:
-                return cmd
-        if self.mode == "dynamic" and not self.holding and sl["scan"].fresh and sl["task"].fresh \
-                and not sl["weights"].fresh \
-                and now - max(sl["scan"].t, sl["task"].t, self.held_until) >= self.p.weights_wait_s:
+        if self.mode == "dynamic" and sl["scan"].fresh and sl["task"].fresh and not sl["weights"].fresh \
+                and self.weights_wait_since is not None and now - self.weights_wait_since >= self.p.weights_wait_s:
+            # counted from when scan and task command were first both in: a lidar faster than the
+            # wait would otherwise restart it with every scan and the shield would never command
             return self._tick(now, self.sync.take(), with_weights=False)
         faults = [f for f in (self.sources["scan"].fault(now), self.sources["odom"].fault(now)) if f]
         task = self.sources["task"].fault(now)
@@ -616,6 +615,12 @@ class SafetyLayer:
             notes.setdefault(code, text)
         if task:
             notes.setdefault("task_timeout", f"{task[1]} → not commanding the robot")
+        silent = None if self.last_tick_t is None else now - self.last_tick_t
+        pending = self.sync.slots["scan"].fresh and self.sync.slots["task"].fresh
+        if pending and not state and not task and silent is not None and silent > 2.0 * self.cfg.robot.dt_s:
+            level = max(level, WARN)  # new inputs, yet no tick: they do not pair (a bug to report)
+            notes.setdefault("no_tick", f"no control tick for {silent:.2f} s although a new scan and task "
+                                        "command are in → not commanding the robot")
         msg = "; ".join(notes.values()) if notes else f"ok: {self.mode} shield"
         solve, lat = self.solve_stats.summary(1e3), self.latency_stats.summary(1e3)
         over, s2c = self.overhead_stats.summary(1e3), self.scan_to_cmd_stats.summary(1e3)

@@ -13,17 +13,6 @@ as the default and does not hold the tick back (e.g. the last /cmd_vel as a_prev
 timeout means the robot is not being driven, a_prev = 0); within its max age a per-tick one is
 waited for as usual. Without it, a node whose per-tick input is the loop's own output could never
 start the loop.
-
-Pairing with a faster lidar. Downstream nodes see every scan, the task node one per tick (the
-first stamped at least 0.9·dt after the one it used before: `ScanDecimator`), and the task command
-and the weights carry no stamp. A *lead* input (the scan) and its *answers* (the inputs computed
-from it: the task command, the weights) may race, so an answer can overtake its scan while a scan
-the task node skipped waits unused. A waiting scan is such a skipped one when it is stamped less
-than `lead_min_interval_s` after the scan of the last tick (as the task node decides it). While
-that holds, an answer is in and a newer scan is due within `pair_window_s` of the first answer
-(the lead's last arrival interval), the tick holds for that scan, at most until `pair_window_s`
-after the first answer; then it pairs with what it has (`hold_until()` says until when). A slow
-task node, whose answer comes after its own scan, is never held: its scan is not a skipped one.
 """
 from __future__ import annotations
 
@@ -41,9 +30,7 @@ class _Slot:
 
 class TickSync:
     def __init__(self, per_tick: list[str], latest: list[str] | None = None,
-                 max_age_s: dict[str, float] | None = None, defaults: dict[str, Any] | None = None,
-                 lead: str | None = None, answers: list[str] | None = None, pair_window_s: float = 0.0,
-                 lead_min_interval_s: float = 0.0):
+                 max_age_s: dict[str, float] | None = None, defaults: dict[str, Any] | None = None):
         self.per_tick = list(per_tick)
         self.latest = list(latest or [])
         self.max_age_s = dict(max_age_s or {})
@@ -52,41 +39,10 @@ class TickSync:
         unknown = sorted(set(self.defaults) - set(self.slots))
         if unknown:
             raise ValueError(f"defaults for {unknown}: expected names of inputs {sorted(self.slots)}")
-        self.lead, self.answers = lead, list(answers or [])
-        paired = ([lead] if lead else []) + self.answers
-        if not set(paired) <= set(self.per_tick):
-            raise ValueError(f"lead {lead!r} and answers {self.answers}: expected per-tick inputs {self.per_tick}")
-        self.pair_window_s, self.lead_min_interval_s = float(pair_window_s), float(lead_min_interval_s)
-        self.lead_interval_s = math.inf  # between the lead's last two arrivals
-        self.lead_stamp_s: float | None = None  # of the lead in its slot
-        self.tick_stamp_s: float | None = None  # of the lead of the last tick
 
-    def put(self, name: str, value: Any, now_s: float, stamp_s: float | None = None) -> None:
-        """`stamp_s`: the lead's own stamp (header time), which tells a scan the task node skipped."""
+    def put(self, name: str, value: Any, now_s: float) -> None:
         s = self.slots[name]
-        if name == self.lead:
-            if s.value is not None:
-                self.lead_interval_s = now_s - s.t
-            self.lead_stamp_s = stamp_s
         s.value, s.t, s.fresh = value, now_s, True
-
-    def _lead_skipped_upstream(self) -> bool:
-        if self.lead_stamp_s is None or self.tick_stamp_s is None:
-            return False
-        return 0.0 < self.lead_stamp_s - self.tick_stamp_s < self.lead_min_interval_s
-
-    def hold_until(self, now_s: float) -> float | None:
-        """When the tick stops waiting for a newer lead (module doc), or None while it need not wait."""
-        if not self.lead or not self.pair_window_s:
-            return None
-        lead = self.slots[self.lead]
-        answered = [self.slots[n].t for n in self.answers if self.slots[n].fresh]
-        if not lead.fresh or not answered:
-            return None
-        t_ans, w = min(answered), self.pair_window_s  # the first answer: later ones may just be slow
-        if not self._lead_skipped_upstream() or lead.t + self.lead_interval_s > t_ans + w:
-            return None  # the answers' own scan, or none newer is due within the window
-        return t_ans + w if now_s < t_ans + w else None
 
     def _too_old(self, name: str, now_s: float | None) -> bool:
         s = self.slots[name]
@@ -98,19 +54,16 @@ class TickSync:
 
     def ready(self, now_s: float | None = None) -> bool:
         """All per-tick inputs delivered since the last take, and every latest input exists
-        (inputs reading as their default count as delivered), and no hold for a newer lead at `now_s`."""
+        (inputs reading as their default count as delivered)."""
         dflt = self.defaulted(now_s)
         return all(self.slots[n].fresh or n in dflt for n in self.per_tick) and \
-            all(self.slots[n].value is not None or n in dflt for n in self.latest) and \
-            (now_s is None or self.hold_until(now_s) is None)
+            all(self.slots[n].value is not None or n in dflt for n in self.latest)
 
     def take(self, now_s: float | None = None) -> dict[str, Any]:
         """The values of this tick; per-tick inputs must arrive anew before the next."""
         dflt = self.defaulted(now_s)
         for n in self.per_tick:
             self.slots[n].fresh = False
-        if self.lead:
-            self.tick_stamp_s = self.lead_stamp_s
         return {n: self.defaults[n] if n in dflt else s.value for n, s in self.slots.items()}
 
     def age(self, name: str, now_s: float) -> float:

@@ -16,10 +16,7 @@ The loop runs at the trained rate 1/robot.dt_s with a faster lidar: task_policy_
 scan stamped less than 0.9·dt after the last scan it used (`tick_at_dt`, on by default; a scan
 with the same stamp, which the lockstep simulator repeats, is used). The supervisor and the shield
 tick on its output, so they follow. A 10 Hz lidar gives a 5 Hz loop; a lidar whose period does
-not divide dt gives a slower one (`dynshield preflight` reports it). A task command that reaches
-the supervisor before its scan, while a scan the task node skipped waits unused (stamped less
-than 0.9·dt after the scan of the last tick), is held up to `pair_window_s` for its own scan
-(core.sync; counted as `held_for_scan`).
+not divide dt gives a slower one (`dynshield preflight` reports it).
 
 supervisor_node passes the policy's action through core.pipeline.WeightSmoother
 (`shield.weight_smoothing`, 0: off, as trained), reset by a `reset` on /episode/events, after a
@@ -72,8 +69,6 @@ class PolicyNode(Node):
     AGENT = ""
     TICKS_ON_SCAN = False
     """The node's tick follows the scan alone (it heads the loop): it keeps the loop at 1/dt."""
-    ANSWERS: tuple = ()
-    """Per-tick inputs computed upstream from the same scan (they may overtake it: core.sync)."""
     OUTPUT: tuple = ()
     """(message type, topic parameter, default topic) of what the node publishes."""
 
@@ -115,13 +110,7 @@ class PolicyNode(Node):
         per_tick, latest = self.input_spec()
         # a_prev from /cmd_vel: none within its timeout reads as zero (the robot is not being driven)
         defaults = {"cmd": ros_io.twist_type(self.stamped)()} if "cmd" in per_tick + latest else {}
-        answers = [n for n in self.ANSWERS if n in per_tick]
-        window = float(p("pair_window_s", 0.05, "how long the tick waits for the scan a task command overtook "
-                         "(core.sync: a lidar faster than the loop)", 0.0, 1.0)) if answers else 0.0
-        self.sync = TickSync(per_tick, latest, max_age, defaults, lead="scan" if answers else None,
-                             answers=answers, pair_window_s=window,
-                             lead_min_interval_s=tick_min_interval_ns(self.cfg.robot.dt_s) * 1e-9)
-        self._hold_timer = None
+        self.sync = TickSync(per_tick, latest, max_age, defaults)
         self.max_gap_s = max(max_age.values())  # longer without output: the state kept across ticks is dropped
         self._last_out_t = -float("inf")
         for name in per_tick + latest:
@@ -129,8 +118,7 @@ class PolicyNode(Node):
             topic = p(f"topics.{param}", default, f"topic of the {name} input")
             self.create_subscription(msg_type or ros_io.twist_type(self.stamped), topic,
                                      lambda m, n=name: self._put(n, m), qos)
-        self.stats = {"published": 0, "stale": 0, "bad_input": 0, "prev_action_zero": 0, "scans_skipped": 0,
-                      "held_for_scan": 0}
+        self.stats = {"published": 0, "stale": 0, "bad_input": 0, "prev_action_zero": 0, "scans_skipped": 0}
         self.infer_ms: list[float] = []
         self.last_problem = ""
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -161,22 +149,8 @@ class PolicyNode(Node):
         if name == "scan" and self.decimator.skip(ros_io.stamp_to_ns(msg.header.stamp)):
             self.stats["scans_skipped"] += 1
             return
-        self.sync.put(name, msg, now, ros_io.stamp_to_ns(msg.header.stamp) * 1e-9 if name == "scan" else None)
-        self._try_tick(now)
-
-    def _release_hold(self) -> None:
-        self._hold_timer.cancel()
-        self.destroy_timer(self._hold_timer)
-        self._hold_timer = None
-        self._try_tick(time.monotonic())
-
-    def _try_tick(self, now: float) -> None:
+        self.sync.put(name, msg, now)
         if not self.sync.ready(now):
-            until = self.sync.hold_until(now)
-            if until is not None and self._hold_timer is None:  # a task command overtook its scan
-                self.stats["held_for_scan"] += 1
-                self._hold_timer = self.create_timer(max(until - now, 1e-3), self._release_hold,
-                                                     clock=Clock(clock_type=ClockType.STEADY_TIME))
             return
         defaulted = self.sync.defaulted(now)
         values = self.sync.take(now)
@@ -280,7 +254,6 @@ class TaskPolicyNode(PolicyNode):
 
 class SupervisorNode(PolicyNode):
     AGENT = "supervisor"
-    ANSWERS = ("task",)
     OUTPUT = (Float32MultiArray, "weights", "/shield/weights")
 
     def __init__(self, **kwargs):
