@@ -37,8 +37,19 @@ def _percent(share) -> str:
     return f"{100 * share:.0f}%" if share is not None and np.isfinite(share) else ""
 
 
-def claims(data: dict) -> list[tuple[str, str, bool | None, str]]:
-    """(env, claim, holds?, the numbers) for the paper's claims that the data can test."""
+def _spread(have: dict, key: str, a: str, b: str) -> str:
+    """Whether the means of a and b are further apart than their seeds' spread (sum of the sample
+    standard deviations), or why that cannot be said."""
+    if min(len(have[a]), len(have[b])) < 2:
+        return "one seed"
+    va, vb = (np.array([float(r[key]) for r in have[m]]) for m in (a, b))
+    apart = abs(va.mean() - vb.mean()) > va.std(ddof=1) + vb.std(ddof=1)
+    return "beyond the seeds' spread" if apart else "within the seeds' spread"
+
+
+def claims(data: dict) -> list[tuple[str, str, bool | None, str, str]]:
+    """(env, claim, holds?, the numbers, seeds) for the paper's claims that the data can test; seeds:
+    whether the deciding difference is beyond the seeds' spread (`_spread`)."""
     out = []
     for env in sorted({e for e, _ in data}):
         have = {m: data[(env, m)] for m in METHODS if (env, m) in data}
@@ -47,27 +58,37 @@ def claims(data: dict) -> list[tuple[str, str, bool | None, str]]:
         ratio = {m: _stat(r, "goals_to_collisions") for m, r in have.items()}
         cols = {m: _stat(r, "collisions") for m, r in have.items()}
         goals = {m: _stat(r, "goals") for m, r in have.items()}
+
+        def runner_up(values: dict, first: str) -> str:  # the method the claim is decided against
+            return max((m for m in values if m != first), key=values.get)
+
         others = [m for m in have if m not in ("ours", "ours_goal")]
         if others:
             best = max(ratio, key=ratio.get)
+            rival = runner_up(ratio, "ours") if best == "ours" else best
             out.append((env, "ours has the highest goals-to-collisions ratio", best == "ours",
-                        ", ".join(f"{m} {ratio[m]:.2f}" for m in have)))
+                        ", ".join(f"{m} {ratio[m]:.2f}" for m in have), _spread(have, "goals_to_collisions", "ours", rival)))
         for m in ("sac", "sac_lag", "sac_pid"):
             if m in have:
                 out.append((env, f"ours collides less than {m}", cols["ours"] < cols[m],
-                            f"ours {cols['ours']:.1f} vs {m} {cols[m]:.1f}"))
+                            f"ours {cols['ours']:.1f} vs {m} {cols[m]:.1f}", _spread(have, "collisions", "ours", m)))
         if "mpc_tuned" in have:
             out.append((env, "ours reaches more goals than mpc_tuned", goals["ours"] > goals["mpc_tuned"],
-                        f"ours {goals['ours']:.1f} vs mpc_tuned {goals['mpc_tuned']:.1f}"))
+                        f"ours {goals['ours']:.1f} vs mpc_tuned {goals['mpc_tuned']:.1f}",
+                        _spread(have, "goals", "ours", "mpc_tuned")))
             per_10k = cols["mpc_tuned"] / max(_stat(have["mpc_tuned"], "step") / 1e4, 1e-9)
             out.append((env, "mpc_tuned has near-zero collisions (at most 1 per 10,000 steps)", per_10k <= 1.0,
-                        f"mpc_tuned {cols['mpc_tuned']:.1f} in {_stat(have['mpc_tuned'], 'step'):,.0f} steps"))
-        if "sac" in have:
-            out.append((env, "sac reaches the most goals", max(goals, key=goals.get) == "sac",
-                        ", ".join(f"{m} {goals[m]:.1f}" for m in have)))
+                        f"mpc_tuned {cols['mpc_tuned']:.1f} in {_stat(have['mpc_tuned'], 'step'):,.0f} steps",
+                        "one seed" if len(have["mpc_tuned"]) < 2 else "mean over seeds"))
+        if "sac" in have and len(have) > 1:
+            best = max(goals, key=goals.get)
+            rival = runner_up(goals, "sac") if best == "sac" else best
+            out.append((env, "sac reaches the most goals", best == "sac",
+                        ", ".join(f"{m} {goals[m]:.1f}" for m in have), _spread(have, "goals", "sac", rival)))
         if "ours_goal" in have:
             out.append((env, "the goal-informed supervisor (ablation) collides more", cols["ours_goal"] > cols["ours"],
-                        f"ours_goal {cols['ours_goal']:.1f} vs ours {cols['ours']:.1f}"))
+                        f"ours_goal {cols['ours_goal']:.1f} vs ours {cols['ours']:.1f}",
+                        _spread(have, "collisions", "ours_goal", "ours")))
     return out
 
 
@@ -199,8 +220,12 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
                   "| changed |", "|---|---|---|---|---|---|---|---|---|---|---|", *var, ""]
     cl = claims(data)
     if cl:
-        parts += ["## The paper's claims, checked against these runs", "", "| env | claim | here | numbers |", "|---|---|---|---|"]
-        parts += [f"| {e} | {c} | {'agrees' if ok else 'differs'} | {n} |" for e, c, ok, n in cl]
+        parts += ["## The paper's claims, checked against these runs", "",
+                  "Means over the seeds so far; seeds: whether the difference that decides the claim is larger "
+                  "than the two methods' seed-to-seed spread (the sum of their standard deviations), which "
+                  "needs at least two seeds of each.", "",
+                  "| env | claim | here | numbers | seeds |", "|---|---|---|---|---|"]
+        parts += [f"| {e} | {c} | {'agrees' if ok else 'differs'} | {n} | {sp} |" for e, c, ok, n, sp in cl]
         parts.append("")
     parts += ["## Runs and their wall time", "", "| run | steps | wall time |", "|---|---|---|", *_run_time(runs), ""]
     return "\n".join(parts)

@@ -52,3 +52,17 @@ def test_a_variant_run_is_shown_beside_its_comparison_run_at_the_common_step(tmp
     assert "| env2 | ours | 0 | ours_two_starts | 2000 | 200 | 4 | 1 | 20 | 50.00 | shield.n_starts 10 → 2 |" in rows
     assert "| env2 | ours | 0 | ours_orphan | 1000 | 100 | 3 | 1 | 10 | 33.33 | shield.n_starts 10 → 2 |" in rows
     assert report.variants(str(tmp_path / "none"), str(tmp_path / "variants")) == []
+
+
+def test_claims_say_whether_the_deciding_difference_is_beyond_the_seeds_spread():
+    def rows(goals, collisions):
+        return [{"step": 100000, "goals": g, "collisions": c, "goals_to_collisions": g / c}
+                for g, c in zip(goals, collisions)]
+
+    data = {("env1", "ours"): rows([1000, 1010], [50, 52]), ("env1", "sac"): rows([920, 1120], [80, 82]),
+            ("env1", "sac_lag"): rows([800], [90])}
+    got = {c: (ok, sp) for e, c, ok, n, sp in report.claims(data)}
+    assert got["ours collides less than sac"] == (True, "beyond the seeds' spread")  # 51 vs 81, std ≈ 1.4 each
+    assert got["sac reaches the most goals"] == (True, "within the seeds' spread")  # 1020 vs 1005, std 141
+    assert got["ours collides less than sac_lag"] == (True, "one seed")
+    assert got["ours has the highest goals-to-collisions ratio"][0] is True
