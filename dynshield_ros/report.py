@@ -47,6 +47,20 @@ def _spread(have: dict, key: str, a: str, b: str) -> str:
     return "beyond the seeds' spread" if apart else "within the seeds' spread"
 
 
+def _spread_of_best(have: dict, key: str, values: dict, subject: str) -> str:
+    """`_spread` for "subject has the highest value": where it is the highest, beyond only if beyond
+    every other method; where it is not, beyond if any method above it is beyond."""
+    if max(values, key=values.get) == subject:
+        rivals, need_all = [m for m in values if m != subject], True
+    else:
+        rivals, need_all = [m for m in values if values[m] >= values[subject] and m != subject], False
+    got = [_spread(have, key, subject, m) for m in rivals]
+    beyond = [g == "beyond the seeds' spread" for g in got]
+    if beyond and (all(beyond) if need_all else any(beyond)):
+        return "beyond the seeds' spread"
+    return "within the seeds' spread" if "within the seeds' spread" in got else "one seed"
+
+
 def claims(data: dict) -> list[tuple[str, str, bool | None, str, str]]:
     """(env, claim, holds?, the numbers, seeds) for the paper's claims that the data can test; seeds:
     whether the deciding difference is beyond the seeds' spread (`_spread`)."""
@@ -58,16 +72,11 @@ def claims(data: dict) -> list[tuple[str, str, bool | None, str, str]]:
         ratio = {m: _stat(r, "goals_to_collisions") for m, r in have.items()}
         cols = {m: _stat(r, "collisions") for m, r in have.items()}
         goals = {m: _stat(r, "goals") for m, r in have.items()}
-
-        def runner_up(values: dict, first: str) -> str:  # the method the claim is decided against
-            return max((m for m in values if m != first), key=values.get)
-
         others = [m for m in have if m not in ("ours", "ours_goal")]
         if others:
-            best = max(ratio, key=ratio.get)
-            rival = runner_up(ratio, "ours") if best == "ours" else best
-            out.append((env, "ours has the highest goals-to-collisions ratio", best == "ours",
-                        ", ".join(f"{m} {ratio[m]:.2f}" for m in have), _spread(have, "goals_to_collisions", "ours", rival)))
+            out.append((env, "ours has the highest goals-to-collisions ratio", max(ratio, key=ratio.get) == "ours",
+                        ", ".join(f"{m} {ratio[m]:.2f}" for m in have),
+                        _spread_of_best(have, "goals_to_collisions", ratio, "ours")))
         for m in ("sac", "sac_lag", "sac_pid"):
             if m in have:
                 out.append((env, f"ours collides less than {m}", cols["ours"] < cols[m],
@@ -79,12 +88,10 @@ def claims(data: dict) -> list[tuple[str, str, bool | None, str, str]]:
             per_10k = cols["mpc_tuned"] / max(_stat(have["mpc_tuned"], "step") / 1e4, 1e-9)
             out.append((env, "mpc_tuned has near-zero collisions (at most 1 per 10,000 steps)", per_10k <= 1.0,
                         f"mpc_tuned {cols['mpc_tuned']:.1f} in {_stat(have['mpc_tuned'], 'step'):,.0f} steps",
-                        "one seed" if len(have["mpc_tuned"]) < 2 else "mean over seeds"))
-        if "sac" in have and len(have) > 1:
-            best = max(goals, key=goals.get)
-            rival = runner_up(goals, "sac") if best == "sac" else best
-            out.append((env, "sac reaches the most goals", best == "sac",
-                        ", ".join(f"{m} {goals[m]:.1f}" for m in have), _spread(have, "goals", "sac", rival)))
+                        "one seed" if len(have["mpc_tuned"]) < 2 else "mean over its seeds"))
+        if "sac" in have:
+            out.append((env, "sac reaches the most goals", max(goals, key=goals.get) == "sac",
+                        ", ".join(f"{m} {goals[m]:.1f}" for m in have), _spread_of_best(have, "goals", goals, "sac")))
         if "ours_goal" in have:
             out.append((env, "the goal-informed supervisor (ablation) collides more", cols["ours_goal"] > cols["ours"],
                         f"ours_goal {cols['ours_goal']:.1f} vs ours {cols['ours']:.1f}",

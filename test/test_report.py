@@ -65,4 +65,12 @@ def test_claims_say_whether_the_deciding_difference_is_beyond_the_seeds_spread()
     assert got["ours collides less than sac"] == (True, "beyond the seeds' spread")  # 51 vs 81, std ≈ 1.4 each
     assert got["sac reaches the most goals"] == (True, "within the seeds' spread")  # 1020 vs 1005, std 141
     assert got["ours collides less than sac_lag"] == (True, "one seed")
-    assert got["ours has the highest goals-to-collisions ratio"][0] is True
+    assert got["ours has the highest goals-to-collisions ratio"] == (True, "one seed")  # sac_lag: one seed
+    # the highest: beyond only if beyond every other method; not the highest: if any above is beyond
+    data[("env1", "sac_lag")] = rows([700, 1700], [90, 80])  # ratio 7.8, 21.3: overlaps ours' 20.0, 19.4
+    got = {c: (ok, sp) for e, c, ok, n, sp in report.claims(data)}
+    assert got["ours has the highest goals-to-collisions ratio"] == (True, "within the seeds' spread")
+    data[("env1", "sac_lag")] = rows([2100, 2200], [50, 51])  # ratio ≈ 42.6, far above
+    got = {c: (ok, sp) for e, c, ok, n, sp in report.claims(data)}
+    assert got["ours has the highest goals-to-collisions ratio"] == (False, "beyond the seeds' spread")
+    assert got["sac reaches the most goals"] == (False, "beyond the seeds' spread")

@@ -428,42 +428,40 @@ def test_a_task_command_that_overtook_its_scan_is_paired_with_it():
 
 
 def test_a_lidar_faster_than_the_weights_wait_does_not_keep_a_dead_supervisor_from_the_fallback():
-    """20 Hz lidar, supervisor down: scans keep coming every 50 ms (= weights_wait_s); the wait
-    counts from when scan and task command were first in, and newer scans do not drop the command."""
+    """20 Hz lidar, supervisor down: a scan every 50 ms (= weights_wait_s), the watchdog every 20 ms
+    off their phase. The wait counts from when scan and task command were first in, and newer scans
+    do not drop the command (before, each scan restarted the wait and the command was then dropped)."""
     lay = layer("dynamic")
     lay.put_odom(0.0)
     lay.put_scan(0.0, scan(0))
     assert lay.put_task(0.005, np.array([0.3, 0.0])) is None
     cmds = []
-    for k in range(1, 8):  # watchdog every 20 ms, a scan every 50 ms
-        t = 0.02 * k
-        if abs(t / 0.05 - round(t / 0.05)) < 1e-9:
+    for ms in range(1, 151):
+        t = ms / 1000
+        if ms % 50 == 0:
             lay.put_odom(t)
-            cmds.append(lay.put_scan(t, scan(int(t * 1e9))))
-        cmds.append(lay.watchdog(t))
-    cmds = [c for c in cmds if c is not None]
-    assert len(cmds) == 1 and cmds[0].reasons == ["weights_missing"] and lay.counts["unpaired"] == 0
-    np.testing.assert_allclose(cmds[0].action, [0.15, 0.0])  # the task command, behind the default weights
-    assert lay.diagnostics(0.15)[0] == safety.WARN  # the weights fallback
-    assert lay.diagnostics(0.16)[0] == safety.OK
+            cmds.append((ms, lay.put_scan(t, scan(ms * 1_000_000))))
+        if ms % 20 == 10:
+            cmds.append((ms, lay.watchdog(t)))
+    cmds = [(ms, c) for ms, c in cmds if c is not None]
+    assert [ms for ms, _ in cmds] == [70] and cmds[0][1].reasons == ["weights_missing"]
+    np.testing.assert_allclose(cmds[0][1].action, [0.15, 0.0])  # the task command, behind the default weights
+    assert lay.counts["unpaired"] == 0
 
 
-def test_fresh_inputs_that_never_make_a_tick_are_reported():
-    lay = layer("dynamic", weights_wait_s=10.0)  # a tick that waits for weights that never come
-    tick(lay, 0.0, w=GOOD_W)
-    for k in range(1, 6):
-        t = 0.1 * k
-        lay.put_odom(t)
-        lay.put_scan(t, scan(int(t * 1e9)))
-        lay.put_task(t + 0.002, np.array([0.3, 0.0]))
-        lay.watchdog(t + 0.01)
-    level, msg, _ = lay.diagnostics(0.5)
-    assert level == safety.WARN and "no control tick for 0.50 s" in msg
-    lay = layer("dynamic")  # the task node stopped: no new command, no such warning
-    tick(lay, 0.0)
-    lay.put_odom(0.42)
-    lay.put_scan(0.42, scan(420_000_000))
-    assert "no control tick" not in lay.diagnostics(0.45)[1]
+def test_weights_later_than_the_wait_are_not_used_by_the_next_tick():
+    """Lockstep: the supervisor answers one tick too late; its weights come after the fallback tick
+    and before the next scan. The next tick uses its own weights, not those."""
+    sh = FakeShield()
+    lay = layer("dynamic", primary=sh)
+    lay.put_odom(0.0)
+    lay.put_scan(0.0, scan(0))
+    lay.put_task(0.002, np.array([0.3, 0.0]))
+    assert lay.watchdog(0.06).reasons == ["weights_missing"]
+    late, own = [1, 1, 0.9, 0.9, 0.9, 0.9], [1, 1, 0.1, 0.1, 0.1, 0.1]
+    assert lay.put_weights(0.08, np.array(late)) is None and lay.counts["unpaired"] == 1
+    (cmd,) = tick(lay, 0.2, w=own, stamp_ns=200_000_000)
+    assert cmd.reasons == [] and np.allclose(sh.calls[-1][1], own)
 
 
 # ----------------------------------------------------------------------------- with the real shields

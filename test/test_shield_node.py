@@ -461,9 +461,14 @@ def test_measure_node_latency_reports_in_node_time():
     assert out["overhead_ms_median"] < out["in_node_ms_median"]
 
 
-@pytest.mark.parametrize("data", ['{"event": "reset", "sim_time_s": 1' + "0" * 400 + "}", "[" * 100_000,
-                                  "not json", "[1, 2]", '{"event": {"a": 1}}'])
+@pytest.mark.parametrize("data", ["[" * 100_000, "not json", "[1, 2]", '{"event": {"a": 1}}'])
 def test_events_that_are_not_episode_events_are_ignored(fuzz_node, data):
     resets = fuzz_node.layer.counts["resets"]
     fuzz_node._on_event(String(data=data))  # would raise out of the callback and end the node
     assert fuzz_node.layer.counts["resets"] == resets
+
+
+def test_a_reset_with_a_time_that_is_no_float_still_resets(fuzz_node):
+    resets = fuzz_node.layer.counts["resets"]
+    fuzz_node._on_event(String(data='{"event": "reset", "sim_time_s": 1' + "0" * 400 + "}"))  # float() overflows
+    assert fuzz_node.layer.counts["resets"] == resets + 1

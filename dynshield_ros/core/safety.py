@@ -24,8 +24,8 @@ Timing. A control tick runs when the tick's per-tick inputs have arrived (core.s
 scan and task command, plus the supervisor's weights in `dynamic` mode. So in lockstep exactly one
 command goes out per scan message. If scan and task are in but the weights are not within
 `weights_wait_s` (counted from when both were first in, whatever newer scans a faster lidar brings
-meanwhile), the watchdog runs the tick with the weights fallback. A new scan and task command that
-make no tick for 2·robot.dt_s are reported on the diagnostics (WARN, `no_tick`). The watchdog
+meanwhile), the watchdog runs the tick with the weights fallback; weights that come after it and
+before the next scan answer that tick and are dropped (counted as `unpaired`). The watchdog
 (`watchdog()`, called at `watchdog_rate_hz`) publishes only while something is wrong — never
 while the loop is healthy — and only for a bounded time (`stop_publish_duration_s`, as Nav2's
 stop_pub_timeout), and only once the loop has been active (a command published or a task
@@ -410,7 +410,7 @@ class SafetyLayer:
         self.last_action = self.policy.stop()
         self.last_watchdog: float | None = None
         self.weights_wait_since: float | None = None  # scan and task command in, the weights not yet
-        self.last_tick_t: float | None = None
+        self.weights_owed = False  # a tick ran without its weights; no new scan since
         # what the diagnostics report
         self.counts: dict[str, int] = {"ticks": 0, "commands": 0, "watchdog_commands": 0, "fallbacks": 0,
                                        "unpaired": 0, "resets": 0, "watchdog_late": 0}
@@ -438,6 +438,7 @@ class SafetyLayer:
                 self.scan_high_water = (scan.stamp_ns, now)
         self.sources["scan"].put(now, (scan.problem or "malformed scan") if scan.sectors is None else "")
         self.sync.put("scan", scan, now)
+        self.weights_owed = False  # weights from now on answer this scan
         return self._maybe_tick(now)
 
     def put_odom(self, now: float, problem: str = "") -> None:
@@ -452,6 +453,10 @@ class SafetyLayer:
     def put_weights(self, now: float, values: Any) -> Command | None:
         self.sources["weights"].put(now)
         if self.mode != "dynamic":
+            return None
+        if self.weights_owed and not self.sync.slots["scan"].fresh:
+            self.weights_owed = False  # the late answer of the tick that went on without it
+            self.counts["unpaired"] += 1
             return None
         self.sync.put("weights", values, now)
         return self._maybe_tick(now)
@@ -489,7 +494,8 @@ class SafetyLayer:
 
     def _tick(self, now: float, values: dict, with_weights: bool) -> Command:
         self.counts["ticks"] += 1
-        self.weights_wait_since, self.last_tick_t = None, now
+        self.weights_wait_since = None
+        self.weights_owed = self.mode == "dynamic" and not with_weights
         scan: ScanInput = values["scan"]
         received = self.sync.slots["scan"].t
         # the tick's scan is the newest (put_scan updates both); it may have waited for the task command
@@ -615,12 +621,6 @@ class SafetyLayer:
             notes.setdefault(code, text)
         if task:
             notes.setdefault("task_timeout", f"{task[1]} → not commanding the robot")
-        silent = None if self.last_tick_t is None else now - self.last_tick_t
-        pending = self.sync.slots["scan"].fresh and self.sync.slots["task"].fresh
-        if pending and not state and not task and silent is not None and silent > 2.0 * self.cfg.robot.dt_s:
-            level = max(level, WARN)  # new inputs, yet no tick: they do not pair (a bug to report)
-            notes.setdefault("no_tick", f"no control tick for {silent:.2f} s although a new scan and task "
-                                        "command are in → not commanding the robot")
         msg = "; ".join(notes.values()) if notes else f"ok: {self.mode} shield"
         solve, lat = self.solve_stats.summary(1e3), self.latency_stats.summary(1e3)
         over, s2c = self.overhead_stats.summary(1e3), self.scan_to_cmd_stats.summary(1e3)

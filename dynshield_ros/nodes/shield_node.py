@@ -137,8 +137,8 @@ class ShieldNode(Node):
         kind, sim_time = str(ev.get("event", "")), ev.get("sim_time_s")
         try:
             sim_time = float(sim_time) if sim_time is not None else None
-        except (ValueError, TypeError, OverflowError):  # not a time (e.g. a number too large for a float)
-            return
+        except (ValueError, TypeError, OverflowError):  # not a time (e.g. a number too large for a float):
+            sim_time = None  # the event still counts (a reset still drops the warm start)
         self.layer.event(time.monotonic(), kind, sim_time)
 
     def _on_watchdog(self) -> None:
