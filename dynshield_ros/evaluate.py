@@ -6,7 +6,8 @@ the dynamic shield, `--supervisor default` replaces the supervisor by the fixed 
 (shield.default_weights), to see what the learned weights change.
 The robot, lidar, world and shield settings are the ones the policy was trained with (its
 config.json), then --env and --set SECTION.KEY=VALUE (e.g. --set shield.n_starts=2).
-Prints a table and, last, one JSON object.
+Prints a table and, last, one JSON object; `--out FILE` also writes them to FILE (via a temporary
+file and a rename: an interrupted evaluation leaves the old FILE, never half of one).
 """
 from __future__ import annotations
 
@@ -45,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a robot/lidar/world/shield setting, e.g. shield.n_starts=2")
+    p.add_argument("--out", default=None, metavar="FILE", help="also write the table and JSON line to FILE")
     args = p.parse_args(argv)
     from .core.evaluate import evaluate, method_shield  # noqa: PLC0415
     from .core.sac import check_policy_layout, load_policy  # noqa: PLC0415
@@ -83,9 +85,13 @@ def main(argv: list[str] | None = None) -> int:
     r.update(policy=args.policy, method=method, env=env, overrides=args.set, supervisor="policy" if sup else
              ("default weights" if mode == "dynamic" else "none"), trained_steps=task.metadata.get("steps"),
              seed=args.seed, code_version=code_version(), config=cfg.to_dict())
-    for k in ("goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "shield_fallbacks",
-              "mean_speed_mps", "turn_reversal_rate", "task_turn_reversal_rate", "r0_jump_rate",
-              "intervention_rate"):
-        print(f"{k:>24}: {r[k]:.4g}")
-    print(json_line(r))
+    lines = [f"{k:>24}: {r[k]:.4g}" for k in (
+        "goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "shield_fallbacks",
+        "mean_speed_mps", "turn_reversal_rate", "task_turn_reversal_rate", "r0_jump_rate", "intervention_rate")]
+    text = "\n".join([*lines, json_line(r)]) + "\n"
+    print(text, end="")
+    if args.out:
+        from .core.train import atomic_write_text  # noqa: PLC0415
+
+        atomic_write_text(args.out, text)
     return 0

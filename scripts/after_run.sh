@@ -16,11 +16,9 @@ if [ "$seed" = 0 ]; then
   mkdir -p "$dst"
   cp "$run/task.pt" "$run/metrics.csv" "$run/config.json" "$dst/"
   [ -f "$run/supervisor.pt" ] && cp "$run/supervisor.pt" "$dst/"
-  dynshield evaluate --policy "$dst" --episodes 100 > "results/eval/${env}_${method}_own.json.tmp"
-  mv "results/eval/${env}_${method}_own.json.tmp" "results/eval/${env}_${method}_own.json"
+  dynshield evaluate --policy "$dst" --episodes 100 --out "results/eval/${env}_${method}_own.json"
   case $method in ours|mpc_tuned)
-    dynshield evaluate --policy "$dst" --episodes 100 --shield none > "results/eval/${env}_${method}_noshield.json.tmp"
-    mv "results/eval/${env}_${method}_noshield.json.tmp" "results/eval/${env}_${method}_noshield.json" ;;
+    dynshield evaluate --policy "$dst" --episodes 100 --shield none --out "results/eval/${env}_${method}_noshield.json" ;;
   esac
 fi
 dynshield plot results/runs --out results/figure.png --ablation results/ablation.png

@@ -21,8 +21,6 @@ for kind in own noshield; do
   fi
 done
 cp "$run/task.pt" "$run/supervisor.pt" "$run/metrics.csv" "$run/config.json" "$dst/"
-dynshield evaluate --policy "$dst" --episodes 100 > "results/eval/${env}_ours_own.json.tmp"
-mv "results/eval/${env}_ours_own.json.tmp" "results/eval/${env}_ours_own.json"
-dynshield evaluate --policy "$dst" --episodes 100 --shield none > "results/eval/${env}_ours_noshield.json.tmp"
-mv "results/eval/${env}_ours_noshield.json.tmp" "results/eval/${env}_ours_noshield.json"
+dynshield evaluate --policy "$dst" --episodes 100 --out "results/eval/${env}_ours_own.json"
+dynshield evaluate --policy "$dst" --episodes 100 --shield none --out "results/eval/${env}_ours_noshield.json"
 dynshield report

@@ -106,8 +106,11 @@ def test_zero_episodes_is_a_clear_error():
 def test_cli_prints_one_json_object_last_and_refuses_a_folder_without_policy(tmp_path, capsys):
     assert evaluate_cli.main(["--policy", str(tmp_path), "--episodes", "1"]) == 2
     assert "task.pt" in capsys.readouterr().err
-    assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", "--shield", "none"]) == 0
-    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    out = tmp_path / "eval.json"
+    assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", "--shield", "none", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert out.read_text(encoding="utf-8") == printed and [p.name for p in tmp_path.iterdir()] == ["eval.json"]
+    r = json.loads(printed.strip().splitlines()[-1])
     assert r["method"] == "ours" and r["env"] == "env1" and r["shield"] == "passthrough"
     with open(os.path.join(OURS, "metrics.csv"), encoding="utf-8") as f:
         last_step = int(f.read().strip().splitlines()[-1].split(",")[0])
