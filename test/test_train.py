@@ -135,3 +135,23 @@ def test_atomic_writes_get_plain_file_permissions_and_leave_no_temp_file(tmp_pat
         atomic_write(str(tmp_path / "checkpoint.pt"), torn)  # fails mid-write
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt", "config.json"]
     assert torch.load(tmp_path / "checkpoint.pt", weights_only=True) == {"step": 1}
+
+
+def test_code_version_is_dirty_for_code_edits_not_for_results_or_policies(tmp_path):
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    git("init", "-q")
+    for rel in ("pkg/core/a.py", "results/runs/m.csv", "policies/env1/ours/config.json"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text("0\n")
+    git("add", "-A")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "c")
+    where = str(tmp_path / "pkg" / "core")  # asked from the package's folder, as the trainer does
+    clean = core_config.code_version.__wrapped__(where)
+    assert len(clean) == 12 and not clean.endswith("-dirty")
+    (tmp_path / "results/runs/m.csv").write_text("1\n")  # a run exported, a policy shipped
+    (tmp_path / "policies/env1/ours/config.json").write_text("1\n")
+    assert core_config.code_version.__wrapped__(where) == clean
+    (tmp_path / "pkg/core/a.py").write_text("1\n")
+    assert core_config.code_version.__wrapped__(where) == clean + "-dirty"

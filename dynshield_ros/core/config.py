@@ -291,16 +291,26 @@ def default_config(env: str | None = None) -> Config:
     return cfg
 
 
+# what a run's outputs change, not the code it runs: edits there do not make the version -dirty
+DATA_DIRS = ("results", "policies", "docs")
+
+
 @functools.lru_cache(maxsize=1)
-def code_version() -> str:
-    """`git describe` of the source tree (with -dirty), or the package version. Asked once per
-    process (a trainer asks when it is made): later edits of the tree are not the code it runs."""
-    here = os.path.dirname(os.path.abspath(__file__))
+def code_version(path: str | None = None) -> str:
+    """`git describe` of the source tree, with -dirty when a tracked file outside DATA_DIRS differs
+    from the commit, or the package version outside a checkout. Asked once per process (a trainer
+    asks when it is made): later edits of the tree are not the code it runs."""
+    here = path or os.path.dirname(os.path.abspath(__file__))
     try:
-        out = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], cwd=here,
-                             capture_output=True, text=True, timeout=5)
+        def git(*args: str) -> subprocess.CompletedProcess:
+            return subprocess.run(["git", *args], cwd=here, capture_output=True, text=True, timeout=5)
+
+        out = git("describe", "--always", "--abbrev=12")
         if out.returncode == 0 and out.stdout.strip():
-            return out.stdout.strip()
+            status = git("status", "--porcelain", "--untracked-files=no", "--", ":(top)",
+                         *[f":(top,exclude){d}" for d in DATA_DIRS])
+            dirty = status.returncode != 0 or bool(status.stdout.strip())
+            return out.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         pass
     from .. import __version__  # noqa: PLC0415
