@@ -1,7 +1,7 @@
 """`dynshield report --runs results/runs --out docs/results.md`: the results page, generated.
 
 Everything numeric in the page comes from the runs' metrics.csv and config.json files (and
-evaluation JSON files under <results>/eval/*.json, as written by `dynshield evaluate > FILE`), so
+evaluation JSON files under <results>/eval/*.json, as written by `dynshield evaluate --out FILE`), so
 the page regenerates from what is committed under results/. The comparison with the paper's claims
 is computed from the same numbers: each claim is checked and reported as agreeing or differing.
 """
