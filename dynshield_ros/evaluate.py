@@ -75,6 +75,10 @@ def main(argv: list[str] | None = None) -> int:
         if cfg.shield.weight_smoothing and sup is None:
             raise ValueError(f"shield.weight_smoothing={cfg.shield.weight_smoothing}: smooths a supervisor's weights; "
                              f"this evaluation has none (shield {mode!r}, supervisor {args.supervisor!r})")
+        if args.out:  # checked before the episodes run, not after
+            folder = os.path.dirname(os.path.abspath(args.out))
+            if os.path.isdir(args.out) or (os.path.isdir(folder) and not os.access(folder, os.W_OK)):
+                raise ValueError(f"--out {args.out}: cannot write a file there; expected a file path in a writable folder")
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -106,6 +106,8 @@ def test_zero_episodes_is_a_clear_error():
 def test_cli_prints_one_json_object_last_and_refuses_a_folder_without_policy(tmp_path, capsys):
     assert evaluate_cli.main(["--policy", str(tmp_path), "--episodes", "1"]) == 2
     assert "task.pt" in capsys.readouterr().err
+    assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", "--out", str(tmp_path)]) == 2
+    assert f"--out {tmp_path}: cannot write a file there" in capsys.readouterr().err
     out = tmp_path / "eval.json"
     assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", "--shield", "none", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
