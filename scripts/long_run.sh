@@ -3,7 +3,7 @@
 # ${STEPS:-300000} steps in runs/long (resumable: run it again after an interruption) with
 # ${THREADS:-2} torch threads (the whole 2-core machine: about twice the speed of one thread, so a
 # 300k run fits in one sitting), then ships it to policies/<env>/ours and evaluates it (100
-# episodes, with and without its shield). The evaluations of the policy it replaces are kept as
+# episodes, with and without its shield, and scripts/eval_variants.sh). The evaluations of the policy it replaces are kept as
 # results/eval/<env>_ours<steps/1000>k_*.json (their trained_steps tell the rows apart).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -23,4 +23,4 @@ done
 cp "$run/task.pt" "$run/supervisor.pt" "$run/metrics.csv" "$run/config.json" "$dst/"
 dynshield evaluate --policy "$dst" --episodes 100 --out "results/eval/${env}_ours_own.json"
 dynshield evaluate --policy "$dst" --episodes 100 --shield none --out "results/eval/${env}_ours_noshield.json"
-dynshield report
+bash scripts/eval_variants.sh "$env"  # its evaluation variants, then the page
