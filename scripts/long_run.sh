@@ -3,8 +3,9 @@
 # ${STEPS:-300000} steps in runs/long (resumable: run it again after an interruption) with
 # ${THREADS:-2} torch threads (the whole 2-core machine: about twice the speed of one thread, so a
 # 300k run fits in one sitting), then ships it to policies/<env>/ours and evaluates it (100
-# episodes, with and without its shield, and scripts/eval_variants.sh). The evaluations of the policy it replaces are kept as
-# results/eval/<env>_ours<steps/1000>k_*.json (their trained_steps tell the rows apart).
+# episodes, with and without its shield, then scripts/eval_variants.sh). The evaluations of the
+# policy it replaces are kept as results/eval/<env>_ours<steps/1000>k_*.json (their trained_steps
+# tell the rows apart).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
