@@ -37,6 +37,18 @@ def _percent(share) -> str:
     return f"{100 * share:.0f}%" if share is not None and np.isfinite(share) else ""
 
 
+def policy_label(e: dict) -> str:
+    """An evaluation's policy folder, marked where that folder now holds a policy trained for other steps
+    (a shipped policy replaced by a longer-trained one: its metrics.csv ends at another step)."""
+    from .plot import read_metrics  # noqa: PLC0415
+
+    path = os.path.join(e["policy"], "metrics.csv")
+    if e.get("trained_steps") is None or not os.path.exists(path):
+        return e["policy"]
+    steps = read_metrics(path).get("step", [])
+    return e["policy"] if len(steps) and int(steps[-1]) == int(e["trained_steps"]) else f"{e['policy']} (replaced since)"
+
+
 def _spread(have: dict, key: str, a: str, b: str) -> str:
     """Whether the means of a and b are further apart than their seeds' spread (sum of the sample
     standard deviations), or why that cannot be said."""
@@ -190,7 +202,8 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
     evals = sorted(glob(os.path.join(results, "eval", "*.json")))
     if evals:
         parts += ["## Evaluation of the shipped policies", "",
-                  "`dynshield evaluate` on new episode seeds; actions: the policies' mean (deterministic) or "
+                  "`dynshield evaluate` on new episode seeds; policy: the folder evaluated ('(replaced since)': it now holds "
+                  "a policy trained for other steps, the row is kept for comparison); actions: the policies' mean (deterministic) or "
                   "sampled; shield: 'dynamic (default weights)' is the dynamic shield with the fixed shield.default_weights "
                   "in place of the supervisor; settings: `--set` overrides of the trained config; ± is the standard error of the "
                   "mean over episodes; turn reversals: steps per 1,000 whose applied ω reverses a strong turn of the step "
@@ -209,7 +222,7 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
             sem = e.get("goals_per_episode_sem")
             goals = f"{e['goals_per_episode']:.2f}" + (f" ± {sem:.2f}" if sem is not None and np.isfinite(sem) else "")
             shield = e["shield"] + (" (default weights)" if e.get("supervisor") == "default weights" else "")
-            parts.append(f"| {e['policy']} | {e.get('trained_steps', '')} | {shield} | "
+            parts.append(f"| {policy_label(e)} | {e.get('trained_steps', '')} | {shield} | "
                          f"{' '.join(e.get('overrides') or []) or 'as trained'} | {e.get('actions', 'mean')} | "
                          f"{e['episodes']} | {goals} | {e['collisions_per_episode']:.2f} | {e['success_rate']:.2f} | "
                          f"{e['stuck_rate']:.2f} | {e['shield_fallbacks']} | {e['mean_speed_mps']:.2f} | "

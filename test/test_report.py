@@ -74,3 +74,13 @@ def test_claims_say_whether_the_deciding_difference_is_beyond_the_seeds_spread()
     got = {c: (ok, sp) for e, c, ok, n, sp in report.claims(data)}
     assert got["ours has the highest goals-to-collisions ratio"] == (False, "beyond the seeds' spread")
     assert got["sac reaches the most goals"] == (False, "beyond the seeds' spread")
+
+
+def test_an_evaluation_of_a_since_replaced_policy_is_marked(tmp_path):
+    d = tmp_path / "ours"
+    d.mkdir()
+    (d / "metrics.csv").write_text("step,goals\n1000,1\n300000,9\n")
+    assert report.policy_label({"policy": str(d), "trained_steps": 300000}) == str(d)
+    assert report.policy_label({"policy": str(d), "trained_steps": 100000}) == f"{d} (replaced since)"
+    assert report.policy_label({"policy": str(tmp_path / "gone"), "trained_steps": 100000}) == str(tmp_path / "gone")
+    assert report.policy_label({"policy": str(d)}) == str(d)
