@@ -3,8 +3,8 @@
 # (and supervisor.pt), metrics.csv and config.json to policies/<env>/<method> and evaluates it into
 # results/eval (${EPISODES:-100} episodes with its own shield; ours and mpc_tuned also without one).
 # A shipped policy trained for more steps than RUN is kept (RUN is not shipped); the evaluations
-# of one trained for fewer steps are kept as results/eval/<env>_<method><k>k_*.json (k: their
-# trained_steps / 1000).
+# of one trained for fewer steps (with its own shield, without one, and the variants) are kept as
+# results/eval/<env>_<method><k>k_*.json (k: their trained_steps / 1000).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -18,13 +18,17 @@ if [ -f "$dst/metrics.csv" ]; then
     echo "$dst was trained for $old steps, $run for $new: $dst is kept, $run is not shipped" >&2
     exit 0
   fi
-  if [ "$old" -lt "$new" ]; then
-    for kind in own noshield; do
-      f=results/eval/${env}_${method}_$kind.json
-      [ -f "$f" ] || continue
-      k=$(python -c "import json,sys; print(int(json.loads(open(sys.argv[1]).read().splitlines()[-1])['trained_steps'])//1000)" "$f")
-      mv "$f" "results/eval/${env}_${method}${k}k_$kind.json"
-    done
+  if [ "$old" -lt "$new" ]; then  # keep the replaced policy's evaluations (own, noshield, variants)
+    python - "$dst" "$env" "$method" <<'PY'
+import glob, json, os, sys
+dst, env, method = sys.argv[1:]
+for path in glob.glob(f"results/eval/{env}_{method}_*.json"):
+    with open(path, encoding="utf-8") as f:
+        e = json.loads(f.read().strip().splitlines()[-1])
+    if os.path.normpath(e["policy"]) == os.path.normpath(dst) and e.get("trained_steps"):
+        rest = os.path.basename(path)[len(f"{env}_{method}_"):]
+        os.replace(path, f"results/eval/{env}_{method}{int(e['trained_steps']) // 1000}k_{rest}")
+PY
   fi
 fi
 mkdir -p "$dst"
