@@ -37,16 +37,48 @@ def _percent(share) -> str:
     return f"{100 * share:.0f}%" if share is not None and np.isfinite(share) else ""
 
 
-def policy_label(e: dict) -> str:
-    """An evaluation's policy folder, marked where that folder now holds a policy trained for other steps
-    (a shipped policy replaced by a longer-trained one: its metrics.csv ends at another step)."""
+def read_evaluation(path: str) -> dict:
+    """An evaluation JSON file as `dynshield evaluate --out FILE` wrote it: its last line."""
+    with open(path, encoding="utf-8") as f:
+        return json.loads(f.read().strip().splitlines()[-1])
+
+
+def policy_steps(policy_dir: str) -> int | None:
+    """The step a policy folder's metrics.csv ends at (the policy's trained steps); None without one."""
     from .plot import read_metrics  # noqa: PLC0415
 
-    path = os.path.join(e["policy"], "metrics.csv")
-    if e.get("trained_steps") is None or not os.path.exists(path):
-        return e["policy"]
-    steps = read_metrics(path).get("step", [])
-    return e["policy"] if len(steps) and int(steps[-1]) == int(e["trained_steps"]) else f"{e['policy']} (replaced since)"
+    path = os.path.join(policy_dir, "metrics.csv")
+    steps = read_metrics(path).get("step", []) if os.path.exists(path) else []
+    return int(steps[-1]) if len(steps) else None
+
+
+def replaced(e: dict) -> bool:
+    """Whether an evaluation's policy folder now holds a policy trained for other steps than it evaluated
+    (a shipped policy replaced by a longer-trained one). Unknown (no trained_steps, no folder): False."""
+    now = policy_steps(e["policy"])
+    return e.get("trained_steps") is not None and now is not None and now != int(e["trained_steps"])
+
+
+def policy_label(e: dict) -> str:
+    """An evaluation's policy folder, marked where that folder has been replaced since (`replaced`)."""
+    return f"{e['policy']} (replaced since)" if replaced(e) else e["policy"]
+
+
+def keep_replaced_evaluations(results: str, env: str, method: str, policy_dir: str) -> list[tuple[str, str]]:
+    """Before policy_dir is replaced: rename every <results>/eval/<env>_<method>_*.json that evaluated the
+    policy now in it (own shield, none, variants) to <env>_<method><k>k_*.json, k its trained_steps / 1000,
+    so that the next evaluations do not overwrite them. Returns the (old, new) paths."""
+    moved = []
+    prefix = f"{env}_{method}_"
+    for path in sorted(glob(os.path.join(results, "eval", prefix + "*.json"))):
+        e = read_evaluation(path)
+        if os.path.normpath(e["policy"]) != os.path.normpath(policy_dir) or not e.get("trained_steps"):
+            continue
+        new = os.path.join(results, "eval", f"{env}_{method}{int(e['trained_steps']) // 1000}k_"
+                           + os.path.basename(path)[len(prefix):])
+        os.replace(path, new)
+        moved.append((path, new))
+    return moved
 
 
 def _spread(have: dict, key: str, a: str, b: str) -> str:
@@ -217,8 +249,7 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
                   "| supervisor at bounds |",
                   "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for path in evals:
-            with open(path, encoding="utf-8") as f:
-                e = json.loads(f.read().strip().splitlines()[-1])
+            e = read_evaluation(path)
             sem = e.get("goals_per_episode_sem")
             goals = f"{e['goals_per_episode']:.2f}" + (f" ± {sem:.2f}" if sem is not None and np.isfinite(sem) else "")
             shield = e["shield"] + (" (default weights)" if e.get("supervisor") == "default weights" else "")

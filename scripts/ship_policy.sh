@@ -10,25 +10,17 @@ cd "$(dirname "$0")/.."
 source scripts/env.sh
 run=$1 env=$2 method=$3 dst=policies/$2/$3
 [ -f "$run/task.pt" ] || { echo "$run has no task.pt: is the run finished?" >&2; exit 1; }
-trained() { python -c "import csv,sys; print(int(list(csv.DictReader(open(sys.argv[1])))[-1]['step']))" "$1"; }
-new=$(trained "$run/metrics.csv")
+trained() { python -c "import sys; from dynshield_ros.report import policy_steps; print(policy_steps(sys.argv[1]))" "$1"; }
+new=$(trained "$run")
 if [ -f "$dst/metrics.csv" ]; then
-  old=$(trained "$dst/metrics.csv")
+  old=$(trained "$dst")
   if [ "$old" -gt "$new" ]; then
     echo "$dst was trained for $old steps, $run for $new: $dst is kept, $run is not shipped" >&2
     exit 0
   fi
   if [ "$old" -lt "$new" ]; then  # keep the replaced policy's evaluations (own, noshield, variants)
-    python - "$dst" "$env" "$method" <<'PY'
-import glob, json, os, sys
-dst, env, method = sys.argv[1:]
-for path in glob.glob(f"results/eval/{env}_{method}_*.json"):
-    with open(path, encoding="utf-8") as f:
-        e = json.loads(f.read().strip().splitlines()[-1])
-    if os.path.normpath(e["policy"]) == os.path.normpath(dst) and e.get("trained_steps"):
-        rest = os.path.basename(path)[len(f"{env}_{method}_"):]
-        os.replace(path, f"results/eval/{env}_{method}{int(e['trained_steps']) // 1000}k_{rest}")
-PY
+    python -c "import sys; from dynshield_ros.report import keep_replaced_evaluations as k; k('results', *sys.argv[1:])" \
+      "$env" "$method" "$dst"
   fi
 fi
 mkdir -p "$dst"

@@ -84,3 +84,22 @@ def test_an_evaluation_of_a_since_replaced_policy_is_marked(tmp_path):
     assert report.policy_label({"policy": str(d), "trained_steps": 100000}) == f"{d} (replaced since)"
     assert report.policy_label({"policy": str(tmp_path / "gone"), "trained_steps": 100000}) == str(tmp_path / "gone")
     assert report.policy_label({"policy": str(d)}) == str(d)
+
+
+def test_evaluations_of_a_policy_about_to_be_replaced_are_kept_under_its_length(tmp_path):
+    import json
+
+    ev = tmp_path / "eval"
+    ev.mkdir()
+    pol = str(tmp_path / "policies" / "env2" / "ours")
+    for name, policy, steps in (("env2_ours_own.json", pol, 100000), ("env2_ours_noshield.json", pol + "/", 100000),
+                                ("env2_ours_smooth05.json", pol, 100000), ("env2_ours_other.json", "elsewhere", 100000),
+                                ("env2_ours_nosteps.json", pol, None), ("env2_sac_own.json", pol, 100000)):
+        (ev / name).write_text("progress line\n" + json.dumps({"policy": policy, "trained_steps": steps}) + "\n")
+    moved = report.keep_replaced_evaluations(str(tmp_path), "env2", "ours", pol)
+    assert sorted(os.path.basename(b) for _, b in moved) == [
+        "env2_ours100k_noshield.json", "env2_ours100k_own.json", "env2_ours100k_smooth05.json"]
+    assert sorted(os.listdir(ev)) == ["env2_ours100k_noshield.json", "env2_ours100k_own.json",
+                                      "env2_ours100k_smooth05.json", "env2_ours_nosteps.json",
+                                      "env2_ours_other.json", "env2_sac_own.json"]
+    assert report.read_evaluation(str(ev / "env2_ours100k_own.json")) == {"policy": pol, "trained_steps": 100000}
