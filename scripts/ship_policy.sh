@@ -10,7 +10,10 @@ cd "$(dirname "$0")/.."
 source scripts/env.sh
 run=$1 env=$2 method=$3 dst=policies/$2/$3
 [ -f "$run/task.pt" ] || { echo "$run has no task.pt: is the run finished?" >&2; exit 1; }
-trained() { python -c "import sys; from dynshield_ros.report import policy_steps; print(policy_steps(sys.argv[1]))" "$1"; }
+trained() {  # exits (set -e) where the folder has no metrics.csv with a step
+  python -c "import sys; from dynshield_ros.report import policy_steps; s = policy_steps(sys.argv[1])
+sys.exit(f'{sys.argv[1]} has no metrics.csv with a step') if s is None else print(s)" "$1"
+}
 new=$(trained "$run")
 if [ -f "$dst/metrics.csv" ]; then
   old=$(trained "$dst")
