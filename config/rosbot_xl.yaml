@@ -51,6 +51,10 @@ shield:
     # a scan stamped more than this from the shield's clock stops the robot (a frozen lidar driver
     # repeating its last scan, a replay, unsynchronised clocks); preflight prints the stamps' age
     scan_stamp_max_age_s: 0.5
+    shield:
+      # hard floor beyond the paper: a dynamic plan whose predicted gap to an obstacle falls below
+      # 5 cm is replaced by the tuned shield's plan, or a stop (counted on /diagnostics)
+      min_clearance_m: 0.05
 
 task_policy:
   ros__parameters:

@@ -2,10 +2,13 @@
 shield:
   horizon: 10             # T (2 s at dt 0.2)
   r_diag: [0.01, 0.01]    # R on a_1..a_{T-1}
-  dist_eps_m: 0.05        # dist = max(|p - o| - radius, eps)
+  dist_eps_m: 0.01        # barrier w/gap for gap >= eps, its C2 quadratic continuation below (grows through contact)
   r0_min: 0.01            # supervisor action -> R0 entries, log scale
   r0_max: 100.0
-  w_max: 1.0              # supervisor action -> ω_j in [0, w_max], linear
+  w_min: 0.1              # supervisor action -> ω_j in [w_min, w_max]: w_min > 0, no action switches an obstacle off
+  w_max: 1.0
+  w_scale: linear         # linear | log
+  min_clearance_m: 0.0    # optional hard floor on the dynamic plan's predicted gap (0: off; contact is always refused)
   tuned_r0: [1.0, 1.0]    # tuned (hard-constraint) shield
   tuned_clearance_m: 0.1  # δ: centre distance >= radius + δ
   default_weights: [1.0, 1.0, 0.2, 0.2, 0.2, 0.2]

@@ -7,7 +7,12 @@ train:
   buffer_size: 300000           # per agent
   collision_copies: 3           # supervisor: each collision/stuck sample stored 3 times
   r_goal: 10.0                  # task reward for a reached goal
-  r_collision: 100.0            # supervisor penalty on collision or stuck
+  # Supervisor penalties. Soft-value scale: per step it pays -min_dist*|a_RL - a_MPC|^2 (scaled
+  # actions, ~0.1-1) plus the entropy term -alpha*log(pi) (log pi ~ 5-7 at the target entropy -6);
+  # over the 1/(1-gamma) = 100-step horizon that is ~-100 to -500, so a one-off -100 made ending an
+  # episode attractive. 1000 dominates it; stuck costs half (safety before progress, both >> per step).
+  r_collision: 1000.0           # supervisor penalty on collision (the paper's r_collision; 100 in generation 1)
+  r_stuck: 500.0                # supervisor penalty when stuck (null: r_collision)
   supervisor_goal_reward: 10.0  # ours_goal ablation only: supervisor reward for a reached goal
   cost_collision: 1.0           # constrained baselines: cost of a collision
   metrics_every: 1000
@@ -22,6 +27,7 @@ sac:
     tau: 0.005
   task: {}
   supervisor:                   # annealed learning rates (paper §4)
+    init_alpha: 0.1             # initial entropy temperature (1.0 in generation 1); autotuned after
     lr_schedule: linear
     lr_final_fraction: 0.1
   sac_lag:

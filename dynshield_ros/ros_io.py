@@ -287,6 +287,7 @@ _RANGES = {
     "world.obstacle_height_m": (0.01, 10.0), "world.clearance_m": (0.0, 10.0),
     "world.min_goal_distance_m": (0.0, 100.0), "lidar.height_m": (0.01, 5.0),
     "shield.horizon": (2, 100), "shield.dist_eps_m": (1e-4, 1.0), "shield.w_max": (0.0, 1e4),
+    "shield.w_min": (0.0, 1e4), "shield.min_clearance_m": (0.0, 1.0),
     "shield.time_budget_s": (1e-4, 1.0), "shield.tuned_clearance_m": (0.0, 2.0),
     "shield.weight_smoothing": (0.0, 0.99),
 }

@@ -83,13 +83,22 @@ class ShieldConfig:
     r_diag: tuple = (0.01, 0.01)
     """R = diag(r_v, r_ω): weight on a_1..a_{T-1}."""
     dist_eps_m: float = 0.05
-    """Floor of the obstacle distance dist = max(‖p − o‖ − radius, eps) in the 1/dist term."""
+    """ε of the obstacle barrier: ω/gap for gap ≥ ε, below ε its C² quadratic continuation, which
+    keeps growing through contact (core/shield/formulation.py). gap = ‖p − o‖ − radius [m]."""
     r0_min: float = 0.01
     """Lower end of the supervisor's log-scale map to R0 entries."""
     r0_max: float = 100.0
     """Upper end of the supervisor's log-scale map to R0 entries."""
+    w_min: float = 0.1
+    """Lower end of the supervisor's map to obstacle weights ω_j ∈ [w_min, w_max]: > 0, so that no
+    supervisor action can switch an obstacle off (0 only to reproduce the first shield generation)."""
     w_max: float = 1.0
-    """Upper end of the supervisor's linear map to obstacle weights ω_j ∈ [0, w_max]."""
+    """Upper end of the supervisor's map to obstacle weights ω_j ∈ [w_min, w_max]."""
+    w_scale: str = "linear"
+    """Scale of the supervisor's map to obstacle weights: linear or log (log needs w_min > 0)."""
+    min_clearance_m: float = 0.0
+    """Optional hard floor (beyond the paper): a dynamic plan whose predicted gap falls below it is
+    replaced by the tuned shield's plan, or a stop. 0: off; contact (gap ≤ 0) is always refused."""
     tuned_r0: tuple = (1.0, 1.0)
     """Fixed R0 of the tuned (hard-constraint) shield."""
     tuned_clearance_m: float = 0.1
@@ -209,8 +218,15 @@ def validate(cfg: Config) -> Config:
         (min(s.r_diag) >= 0, f"shield.r_diag={s.r_diag}: expected >= 0"),
         (s.dist_eps_m > 0, f"shield.dist_eps_m={s.dist_eps_m}: expected > 0"),
         (0 < s.r0_min < s.r0_max, f"shield.r0_min={s.r0_min}, r0_max={s.r0_max}: expected 0 < min < max"),
-        (s.w_max >= 0, f"shield.w_max={s.w_max}: expected >= 0"),
+        (0 <= s.w_min <= s.w_max, f"shield.w_min={s.w_min}, w_max={s.w_max}: expected 0 <= w_min <= w_max"),
+        (s.w_scale in ("linear", "log"), f"shield.w_scale={s.w_scale!r}: expected 'linear' or 'log'"),
+        (s.w_scale == "linear" or s.w_min > 0, f"shield.w_scale='log' with w_min={s.w_min}: expected w_min > 0"),
+        (s.min_clearance_m >= 0, f"shield.min_clearance_m={s.min_clearance_m}: expected >= 0"),
         (len(s.default_weights) == 2 + l.n_sectors, f"shield.default_weights has {len(s.default_weights)} values: expected 2 + n_sectors = {2 + l.n_sectors}"),
+        (len(s.default_weights) != 2 + l.n_sectors
+         or all(s.w_min <= w <= s.w_max for w in s.default_weights[2:]),
+         f"shield.default_weights={list(s.default_weights)}: obstacle weights expected in [w_min, w_max] = "
+         f"[{s.w_min}, {s.w_max}]"),
         (s.time_budget_s > 0, f"shield.time_budget_s={s.time_budget_s}: expected > 0"),
         (s.n_starts >= 1, f"shield.n_starts={s.n_starts}: expected >= 1"),
         (s.n_polish >= 0, f"shield.n_polish={s.n_polish}: expected >= 0"),
@@ -237,9 +253,19 @@ def from_dict(data: Mapping[str, Any] | None, base: Config | None = None) -> Con
             if not isinstance(values, Mapping):
                 raise ValueError(f"config {section}: expected a mapping, got {values!r}")
             typed[section] = _overlay(section, getattr(cfg, section), values)
-        else:
-            extra[section] = values
+        else:  # train:, sac:, …: merged key by key, so an experiment file names only what it changes
+            extra[section] = _merge(extra.get(section), values)
     return validate(dataclasses.replace(cfg, **typed, extra=extra))
+
+
+def _merge(base: Any, over: Any) -> Any:
+    """`over` laid on `base`, recursively where both are mappings."""
+    if isinstance(base, Mapping) and isinstance(over, Mapping):
+        out = dict(base)
+        for k, v in over.items():
+            out[k] = _merge(base.get(k), v)
+        return out
+    return over
 
 
 def share_dir() -> str:

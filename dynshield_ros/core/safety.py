@@ -76,6 +76,7 @@ REASONS = {
     "weights_nonfinite": WARN, "weights_negative": WARN, "weights_out_of_range": WARN,
     "solver_exception": WARN, "solver_not_converged": WARN, "solver_failure": WARN,
     "solver_over_budget": WARN, "solver_nonfinite": WARN, "tuned_infeasible": WARN,
+    "plan_contact": WARN, "plan_below_clearance": WARN,
 }
 
 
@@ -211,7 +212,7 @@ def check_weights(values: Any, cfg: Config, age_s: float = 0.0, timeout_s: float
                   rel_tol: float = 1e-5) -> tuple[np.ndarray | None, str]:
     """The supervisor's weights (r_v, r_ω, ω_1..ω_M) if usable, else (None, reason code).
 
-    Usable: 2 + M finite values, R0 in [r0_min, r0_max] and ω_j in [0, w_max] (the ranges of the
+    Usable: 2 + M finite values, R0 in [r0_min, r0_max] and ω_j in [w_min, w_max] (the ranges of the
     supervisor's action map, with a relative tolerance for the float32 of the message), not older
     than `timeout_s`.
     """
@@ -229,7 +230,7 @@ def check_weights(values: Any, cfg: Config, age_s: float = 0.0, timeout_s: float
         return None, "weights_negative"
     r0, om = w[:2], w[2:]
     if np.any(r0 < s.r0_min * (1 - rel_tol)) or np.any(r0 > s.r0_max * (1 + rel_tol)) \
-            or np.any(om > s.w_max * (1 + rel_tol) + 1e-12):
+            or np.any(om > s.w_max * (1 + rel_tol) + 1e-12) or np.any(om < s.w_min * (1 - rel_tol) - 1e-12):
         return None, "weights_out_of_range"
     return w, ""
 
@@ -307,6 +308,10 @@ class GuardedShield:
         if dt > self.budget_s:
             return None, "solver_over_budget", dt
         if res.status == "fallback":
+            if res.reason.startswith("contact"):
+                return None, "plan_contact", dt
+            if res.reason.startswith("clearance"):
+                return None, "plan_below_clearance", dt
             if is_tuned and res.reason.startswith("infeasible"):
                 return res, "tuned_infeasible", dt  # the defined minimum-violation plan
             return None, "solver_failure" if is_tuned else "solver_not_converged", dt

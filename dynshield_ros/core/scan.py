@@ -3,8 +3,10 @@
 Beam i of the output looks at angle −π + i·2π/N in `base_link` and holds the minimum of the raw
 returns whose bearing from the base_link origin (after the lidar's mounting yaw and, for a return,
 its mounting position) falls in its bin [θ_i − Δ/2, θ_i + Δ/2).
-Raw values: NaN or below the message's range_min → no return (range_max); −inf → 0 (REP 117:
-too close to measure); +inf → range_max. The result is clipped to [0, range_max_m] and divided by
+Raw values: NaN or below the message's range_min → no return (range_max); −inf (REP 117: an
+object nearer than range_min) → an obstacle at range_min on that bearing (the message's range_min,
+or lidar.range_min_m where the message gives none), never a point at the robot's centre;
++inf → range_max. The result is clipped to [0, range_max_m] and divided by
 range_max_m (the configured lidar range, not the message's). Bins that no raw beam covers (a
 partial field of view) read as no return. Limits that contradict each other (range_max <=
 range_min) or a range_min beyond range_max_m, which would turn every return into free space,
@@ -59,7 +61,7 @@ def adapt_scan(ranges, angle_min: float, angle_increment: float, range_min: floa
     neg_inf = np.isneginf(vals)
     no_return = np.isnan(vals) | (vals < r_lo)
     vals[no_return] = r_max
-    vals[neg_inf] = 0.0
+    vals[neg_inf] = r_lo if r_lo > 0.0 else min(cfg.lidar.range_min_m, r_max)
     vals = np.clip(vals, 0.0, r_max)  # +inf → r_max
 
     step = 2.0 * math.pi / n_out
@@ -67,7 +69,7 @@ def adapt_scan(ranges, angle_min: float, angle_increment: float, range_min: floa
     if not np.all(np.abs(angles) < 1e6):  # also catches inf/nan from huge fields
         raise ValueError(f"scan angles from angle_min={angle_min!r} and angle_increment={angle_increment!r} over "
                          f"{raw.size} ranges reach {float(np.max(np.abs(angles)))!r} rad: expected within ±1e6 rad")
-    if tx or ty:  # returns seen from the base_link origin; a return at range 0 stays at 0
+    if tx or ty:  # returns seen from the base_link origin
         hit = (vals > 0.0) & (vals < r_max)
         x, y = vals * np.cos(angles) + tx, vals * np.sin(angles) + ty
         vals = np.where(hit, np.minimum(np.hypot(x, y), r_max), vals)

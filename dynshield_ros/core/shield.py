@@ -128,7 +128,7 @@ import numpy as np
 from .config import Config
 
 __all__ = ["ShieldResult", "DynamicShield", "TunedShield", "IpoptReference", "rollout",
-           "obstacle_distance", "dynamic_cost", "tuned_violation"]
+           "obstacle_gaps", "dynamic_cost", "tuned_violation", "barrier", "plan_hazard"]
 
 
 @dataclass
@@ -168,24 +168,31 @@ def rollout(plan_actions: np.ndarray, dt: float) -> np.ndarray:
     return np.array(rows)
 
 
-def obstacle_distance(points_xy: np.ndarray, obstacles: np.ndarray, radius: float, eps: float) -> np.ndarray:
-    """dist_j(x_k) = max(‖p_k − o_j‖ − radius, eps) for points (K, 2) and obstacles (M, 2) → (K, M)."""
+def obstacle_gaps(points_xy: np.ndarray, obstacles: np.ndarray, radius: float) -> np.ndarray:
+    """gap_j(x_k) = ‖p_k − o_j‖ − radius [m] for points (K, 2) and obstacles (M, 2) → (K, M); ≤ 0 is contact."""
     p = np.asarray(points_xy, dtype=np.float64).reshape(-1, 1, 2)
     o = np.asarray(obstacles, dtype=np.float64).reshape(1, -1, 2)
-    return np.maximum(np.linalg.norm(p - o, axis=-1) - radius, eps)
+    return np.linalg.norm(p - o, axis=-1) - radius
+
+
+_COST_FUNCTIONS: dict = {}
 
 
 def dynamic_cost(plan_actions: np.ndarray, a_rl: np.ndarray, obstacles: np.ndarray, weights: np.ndarray,
                  cfg: Config) -> float:
-    """The DynamicShield objective J (module docstring) evaluated in numpy, for checks."""
+    """The DynamicShield objective J (module docstring), evaluated from its one symbolic definition."""
     s, r = cfg.shield, cfg.robot
     a = np.asarray(plan_actions, dtype=np.float64).reshape(-1, 2)
-    w = np.asarray(weights, dtype=np.float64)
-    traj = rollout(a, r.dt_s)
-    j = float(w[0] * (a_rl[0] - a[0, 0]) ** 2 + w[1] * (a_rl[1] - a[0, 1]) ** 2)
-    j += float(np.sum(np.asarray(s.r_diag) * a[1:] ** 2))
-    d = obstacle_distance(traj[1:, :2], obstacles, r.radius_m, s.dist_eps_m)
-    return j + float(np.sum(w[2:] / d))
+    o = np.asarray(obstacles, dtype=np.float64).reshape(-1, 2)
+    T, M = a.shape[0], o.shape[0]
+    key = (T, M, r.dt_s, r.radius_m, s.dist_eps_m, tuple(s.r_diag))
+    fn = _COST_FUNCTIONS.get(key)
+    if fn is None:
+        u, p = ca.SX.sym("u", 2 * T), ca.SX.sym("p", 4 + 3 * M)
+        fn = _COST_FUNCTIONS[key] = ca.Function("dynamic_cost", [u, p], [_sx_dynamic_cost(u, p, *key[:5], key[5])])
+    w = np.asarray(weights, dtype=np.float64).reshape(-1)
+    p = np.concatenate([np.asarray(a_rl, dtype=np.float64).reshape(2), w[:2], o.reshape(-1), w[2:]])
+    return float(fn(a.reshape(-1), p))
 
 
 def tuned_violation(trajectory: np.ndarray, obstacles: np.ndarray, cfg: Config) -> float:
@@ -194,6 +201,37 @@ def tuned_violation(trajectory: np.ndarray, obstacles: np.ndarray, cfg: Config) 
     o = np.asarray(obstacles, dtype=np.float64)[None, :, :]
     need = cfg.robot.radius_m + cfg.shield.tuned_clearance_m
     return float(max(0.0, np.max(need - np.linalg.norm(p - o, axis=-1))))
+
+
+def plan_hazard(plan_actions: np.ndarray, obstacles: np.ndarray, cfg: Config, floor_m: float = 0.0) -> str:
+    """Why a plan must not be applied ("" when it may): the check both shields end with.
+
+    - No obstacle touches the footprint now (every gap > 0): every predicted gap over the horizon
+      must stay above max(floor_m, 0) — or, for an obstacle already nearer than floor_m, not shrink.
+    - An obstacle touches now (gap ≤ 0): the first action must not shrink its gap.
+    A plan that fails is replaced by the stop (v = 0, ω = 0), which keeps every gap as it is.
+    """
+    r = cfg.robot
+    o = np.asarray(obstacles, dtype=np.float64).reshape(-1, 2)
+    gaps0 = np.linalg.norm(o, axis=1) - r.radius_m
+    g = obstacle_gaps(rollout(plan_actions, r.dt_s)[1:, :2], o, r.radius_m)
+    touching = np.flatnonzero(gaps0 <= 0.0)
+    if touching.size:
+        closer = touching[g[0, touching] < gaps0[touching] - 1e-9]
+        if closer.size:
+            j = int(closer[0])
+            return (f"contact: obstacle {j} already touches the footprint (gap {gaps0[j]:.3f} m) and the first "
+                    f"action would shrink the gap to {g[0, j]:.3f} m")
+        return ""
+    floor = np.where(gaps0 > floor_m, max(floor_m, 0.0), gaps0 - 1e-9)
+    bad = g <= floor[None, :] if floor_m <= 0.0 else g < floor[None, :]
+    if not bad.any():
+        return ""
+    k, j = np.unravel_index(int(np.argmin(np.where(bad, g, np.inf))), g.shape)
+    if g[k, j] <= 0.0:
+        return f"contact: the plan meets obstacle {j} at step {k + 1} (predicted gap {g[k, j]:.3f} m)"
+    return (f"clearance: predicted gap {g[k, j]:.3f} m to obstacle {j} at step {k + 1} is below "
+            f"shield.min_clearance_m={floor_m}")
 
 
 def _tuned_elastic_cost(plan_actions: np.ndarray, a_rl: np.ndarray, obstacles: np.ndarray, cfg: Config,
@@ -210,6 +248,32 @@ def _tuned_elastic_cost(plan_actions: np.ndarray, a_rl: np.ndarray, obstacles: n
 
 # ---------------------------------------------------------------- symbolic OCP pieces (CasADi SX)
 
+def barrier(gap, eps: float):
+    """The obstacle barrier b(gap) of the dynamic shield, per unit weight — its one definition.
+
+    b(g) = 1/g                                      for g ≥ ε   (the paper's ω/dist)
+    b(g) = 1/ε − (g − ε)/ε² + (g − ε)²/ε³          for g < ε   (its second-order Taylor continuation)
+
+    C² at ε, strictly decreasing and convex in g everywhere, so it keeps growing through contact
+    (g ≤ 0) and past the obstacle point (g down to −radius): there is no plateau that would make a
+    plan through an obstacle as cheap as one beside it. Works on CasADi SX/MX and on floats.
+    """
+    below = 1.0 / eps - (gap - eps) / eps ** 2 + (gap - eps) ** 2 / eps ** 3
+    if isinstance(gap, (ca.SX, ca.MX, ca.DM)):
+        return ca.if_else(gap >= eps, 1.0 / ca.fmax(gap, eps), below)
+    return np.where(np.asarray(gap) >= eps, 1.0 / np.maximum(gap, eps), below)
+
+
+_NORM_SMOOTHING_M2 = 1e-12
+"""‖p − o‖ = sqrt(d² + 1e-12): finite derivatives where a predicted position meets the point."""
+
+
+def _sx_gap(dx, dy, rad: float):
+    """Gap [m] between the footprint circle and an obstacle point, and the (smoothed) centre distance."""
+    rr = ca.sqrt(dx * dx + dy * dy + _NORM_SMOOTHING_M2)
+    return rr - rad, rr
+
+
 def _sx_dynamic_cost(u: ca.SX, p: ca.SX, T: int, M: int, dt: float, rad: float, eps: float, r_diag) -> ca.SX:
     """J(u, p) written plainly (the reference's formulation, differentiated by CasADi AD).
 
@@ -224,10 +288,17 @@ def _sx_dynamic_cost(u: ca.SX, p: ca.SX, T: int, M: int, dt: float, rad: float, 
             j += r_diag[0] * v ** 2 + r_diag[1] * om ** 2
         x, y, th = x + dt * v * ca.cos(th), y + dt * v * ca.sin(th), th + dt * om
         for m in range(M):
-            d2 = (x - p[4 + 2 * m]) ** 2 + (y - p[5 + 2 * m]) ** 2
-            # sqrt(max(d², (r+ε)²)) − r = max(‖·‖ − r, ε), and its derivative is finite everywhere
-            j += w[m] / (ca.sqrt(ca.fmax(d2, (rad + eps) ** 2)) - rad)
+            gap, _ = _sx_gap(x - p[4 + 2 * m], y - p[5 + 2 * m], rad)
+            j += w[m] * barrier(gap, eps)
     return j
+
+
+def _barrier_derivatives(eps: float) -> ca.Function:
+    """g ↦ (b(g), b'(g), b''(g)), by CasADi AD of `barrier`."""
+    g = ca.SX.sym("g")
+    b = barrier(g, eps)
+    d1 = ca.jacobian(b, g)
+    return ca.Function("barrier_d", [g], [b, d1, ca.jacobian(d1, g)])
 
 
 def _sx_tracking_cost(u: ca.SX, T: int, dt: float, arl, r0, r_diag):
@@ -271,7 +342,7 @@ def _sx_dynamic_derivatives(u: ca.SX, p: ca.SX, T: int, M: int, dt: float, rad: 
     the curvature of the dynamics.
     """
     arl, r0, w = p[0:2], p[2:4], p[4 + 2 * M:4 + 3 * M]
-    c2 = (rad + eps) ** 2
+    bd = _barrier_derivatives(eps)
     f, grad_J, diag_J, (v, om, cs, sn, px, py) = _sx_tracking_cost(u, T, dt, arl, r0, r_diag)
     zeros = lambda: [ca.SX(0)] * (T + 2)  # noqa: E731
     gx, gy = zeros(), zeros()
@@ -280,13 +351,11 @@ def _sx_dynamic_derivatives(u: ca.SX, p: ca.SX, T: int, M: int, dt: float, rad: 
     for k in range(1, T + 1):
         for m in range(M):
             dx, dy = px[k] - p[4 + 2 * m], py[k] - p[5 + 2 * m]
-            d2 = dx * dx + dy * dy
-            rr = ca.sqrt(ca.fmax(d2, c2))
-            e = rr - rad
-            f += w[m] / e
-            outside = d2 > c2  # inside the ε floor the term is constant
-            f1 = -w[m] / (e * e) * outside
-            f2 = 2 * w[m] / (e * e * e) * outside
+            e, rr = _sx_gap(dx, dy, rad)
+            b0, b1, b2 = bd(e)
+            f += w[m] * b0
+            f1 = w[m] * b1   # ∂/∂‖p − o‖ of the term
+            f2 = w[m] * b2   # ∂²/∂‖p − o‖²
             nx, ny = dx / rr, dy / rr
             t = f1 / rr
             gx[k] += f1 * nx
@@ -890,6 +959,8 @@ class DynamicShield:
             self._bind_compiled()
         self._warm: np.ndarray | None = None
         self._guesses = _StartGuesses(self.bounds, self.T, self.K, arcs=_SHIELD_ARCS)
+        self.refused = 0
+        """Optimal plans refused by `plan_hazard` (contact, or below shield.min_clearance_m) since construction."""
 
     def _bind_compiled(self) -> None:
         import ctypes  # noqa: PLC0415
@@ -934,8 +1005,13 @@ class DynamicShield:
             return self._fallback(a, o, w, t0, info, "not converged: no start reached a stationary point")
         u = np.minimum(np.maximum(self._U[best], self.bounds.lb), self.bounds.ub)  # projected already; cheap guard
         plan = u.reshape(self.T, 2)
-        self._warm = np.concatenate([plan[1:], plan[-1:]]).reshape(-1)
         info["best_start"] = int(best)  # ≥ starts: found by the polish
+        hazard = plan_hazard(plan, o, self.cfg, self.cfg.shield.min_clearance_m)
+        if hazard:
+            self.refused += 1
+            info["refused_plan_cost"] = float(self._F[best])
+            return self._fallback(a, o, w, t0, info, f"{hazard}; stopping")
+        self._warm = np.concatenate([plan[1:], plan[-1:]]).reshape(-1)
         return ShieldResult(action=plan[0].copy(), trajectory=rollout(plan, self.cfg.robot.dt_s), plan_actions=plan,
                             cost=float(self._F[best]), status="optimal", reason="", iterations=int(iters[best]),
                             solve_time_s=time.perf_counter() - t0, info=info)
@@ -1209,6 +1285,8 @@ class TunedShield:
                              True: _StartGuesses(self.bounds, self.T, self.K_hard)}
         self.rescues = 0
         """Solves handed to IPOPT by the compiled backend since construction."""
+        self.refused = 0
+        """Minimum-violation plans refused by `plan_hazard` (they would accept contact) since construction."""
 
     # -- compiled barrier method
     def _bind_compiled(self) -> None:
@@ -1276,6 +1354,14 @@ class TunedShield:
         return self._result(plan, traj, float(self._F[best]), viol, o, int(self._iters[best]), t0, info)
 
     def _result(self, plan, traj, cost, viol, o, iters, t0, info) -> ShieldResult:
+        info["violation_m"] = viol
+        hazard = plan_hazard(plan, o, self.cfg) if viol > 1e-6 else ""  # a feasible plan keeps radius + δ
+        if hazard:  # the minimum-violation plan would accept contact: stop instead
+            self.refused += 1
+            self._warm = None
+            plan = np.tile(self.bounds.stop(), (self.T, 1))
+            return ShieldResult(plan[0].copy(), rollout(plan, self.cfg.robot.dt_s), plan, cost, "fallback",
+                                f"{hazard}; stopping", iters, time.perf_counter() - t0, info)
         self._warm = np.concatenate([plan[1:], plan[-1:]]).reshape(-1)
         status, reason = "optimal", ""
         if viol > 1e-6:
@@ -1284,7 +1370,6 @@ class TunedShield:
             status = "fallback"
             reason = (f"infeasible: clearance {self._need:.3f} m cannot be kept (obstacle {j} at {d0[j]:.3f} m); "
                       f"minimum-violation plan, worst violation {viol:.3f} m")
-        info["violation_m"] = viol
         return ShieldResult(plan[0].copy(), traj, plan, cost, status, reason, iters, time.perf_counter() - t0, info)
 
     def _rescue(self, a, o, t0, info, why: str) -> ShieldResult:

@@ -31,16 +31,27 @@ def velocity_to_action(vel: np.ndarray, cfg: Config) -> np.ndarray:
     return np.clip(np.stack([a0, a1], axis=-1), -1.0, 1.0)
 
 
+def _obstacle_weight_ends(cfg: Config) -> tuple[float, float, bool]:
+    s = cfg.shield
+    return s.w_min, s.w_max, s.w_scale == "log"
+
+
 def supervisor_action_to_weights(a: np.ndarray, cfg: Config) -> np.ndarray:
     """Supervisor action in [-1, 1]^(2+M) → (r_v, r_ω, ω_1..ω_M).
 
-    R0 entries on a log scale in [r0_min, r0_max]; obstacle weights linear in [0, w_max].
+    R0 entries on a log scale in [r0_min, r0_max]; obstacle weights in [w_min, w_max] (linear, or
+    log with shield.w_scale), w_min > 0 so that no action switches an obstacle off.
     """
     s = cfg.shield
     a = np.clip(np.asarray(a, dtype=np.float64), -1.0, 1.0)
     lo, hi = math.log(s.r0_min), math.log(s.r0_max)
     r0 = np.exp(lo + (a[..., :2] + 1.0) * 0.5 * (hi - lo))
-    w = (a[..., 2:] + 1.0) * 0.5 * s.w_max
+    w_lo, w_hi, log = _obstacle_weight_ends(cfg)
+    t = (a[..., 2:] + 1.0) * 0.5
+    if log:
+        w = np.exp(math.log(w_lo) + t * (math.log(w_hi) - math.log(w_lo)))
+    else:
+        w = w_lo + t * (w_hi - w_lo)
     return np.concatenate([r0, w], axis=-1)
 
 
@@ -50,7 +61,14 @@ def weights_to_supervisor_action(weights: np.ndarray, cfg: Config) -> np.ndarray
     weights = np.asarray(weights, dtype=np.float64)
     lo, hi = math.log(s.r0_min), math.log(s.r0_max)
     r0 = 2.0 * (np.log(np.maximum(weights[..., :2], 1e-300)) - lo) / (hi - lo) - 1.0
-    w = 2.0 * weights[..., 2:] / s.w_max - 1.0 if s.w_max > 0 else -np.ones_like(weights[..., 2:])
+    w_lo, w_hi, log = _obstacle_weight_ends(cfg)
+    om = weights[..., 2:]
+    if w_hi <= w_lo:
+        w = -np.ones_like(om)
+    elif log:
+        w = 2.0 * (np.log(np.maximum(om, 1e-300)) - math.log(w_lo)) / (math.log(w_hi) - math.log(w_lo)) - 1.0
+    else:
+        w = 2.0 * (om - w_lo) / (w_hi - w_lo) - 1.0
     return np.clip(np.concatenate([r0, w], axis=-1), -1.0, 1.0)
 
 
@@ -123,18 +141,29 @@ def layout(cfg: Config, agent: str, with_goal: bool = False) -> dict:
         base.update(obs_dim=task_obs_dim(cfg), act_dim=2, d_max_m=cfg.world.arena_size_m * math.sqrt(2.0))
     elif agent == "supervisor":
         base.update(obs_dim=supervisor_obs_dim(cfg, with_goal), act_dim=2 + l.n_sectors,
-                    with_goal=with_goal, r0_min=s.r0_min, r0_max=s.r0_max, w_max=s.w_max)
+                    with_goal=with_goal, r0_min=s.r0_min, r0_max=s.r0_max, w_min=s.w_min, w_max=s.w_max,
+                    w_scale=s.w_scale)
     else:
         raise ValueError(f"agent={agent!r}: expected 'task' or 'supervisor'")
     return base
 
 
+LEGACY_LAYOUT_FIELDS = {"w_min": 0.0, "w_scale": "linear"}
+"""Fields that policy files written before they existed lack, with the value those files were
+trained with: the first shield generation mapped obstacle weights linearly onto [0, w_max]."""
+
+
 def check_layout(stored: dict, expected: dict, source: str = "policy file") -> None:
     """Raise ValueError naming the first field whose value differs."""
     for key, want in expected.items():
-        if key not in stored:
+        legacy = key not in stored and key in LEGACY_LAYOUT_FIELDS
+        if key not in stored and not legacy:
             raise ValueError(f"{source}: layout field {key!r} missing; expected {want!r}")
-        got = stored[key]
+        got = LEGACY_LAYOUT_FIELDS[key] if legacy else stored[key]
+        if legacy and got != want and not (isinstance(want, float) and math.isclose(float(got), float(want))):
+            raise ValueError(f"{source}: layout field {key!r} is not stored: this policy was trained with the first "
+                             f"weight map ({key}={got!r}); this configuration expects {want!r} "
+                             f"(pass --set shield.{key}={got} or use a policy trained with the current map)")
         same = (math.isclose(float(got), float(want), rel_tol=1e-9, abs_tol=1e-12)
                 if isinstance(want, float) else got == want)
         if not same:

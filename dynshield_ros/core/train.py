@@ -55,7 +55,9 @@ class TrainConfig:
     r_goal: float = 10.0
     """Task reward for a reached goal."""
     r_collision: float = 100.0
-    """Supervisor penalty on collision or stuck."""
+    """Supervisor penalty on collision."""
+    r_stuck: float | None = None
+    """Supervisor penalty when stuck; None: r_collision (the paper: one penalty for both)."""
     supervisor_goal_reward: float = 10.0
     """ours_goal only: supervisor reward for a reached goal (the ablation)."""
     cost_collision: float = 1.0
@@ -122,6 +124,7 @@ def atomic_torch_save(obj: Any, path: str) -> None:
 
 METRIC_FIELDS = ["step", "episodes", "goals", "collisions", "stuck", "goals_to_collisions",
                  "task_return", "supervisor_return", "episode_cost", "task_alpha", "supervisor_alpha",
+                 "task_log_pi", "supervisor_log_pi",
                  "lambda", "task_critic_loss", "supervisor_critic_loss", "shield_fallbacks",
                  "shield_solve_ms_median", "shield_solve_ms_p99", "steps_per_s", "wall_s"]
 
@@ -234,7 +237,8 @@ class Trainer:
         if self.has_supervisor:
             min_dist = float(st["scan01"].min() * self.cfg.lidar.range_max_m)
             a_mpc = spaces.velocity_to_action(applied, self.cfg)
-            r_sup = supervisor_reward(collided or stuck, min_dist, a_rl, a_mpc, t.r_collision)
+            penalty = t.r_collision if collided or t.r_stuck is None else t.r_stuck
+            r_sup = supervisor_reward(collided or stuck, min_dist, a_rl, a_mpc, penalty)
             if self.sup_goal and "goal_reached" in ev:
                 r_sup += t.supervisor_goal_reward
             st["sup_return"] += r_sup
@@ -290,6 +294,9 @@ class Trainer:
                 "supervisor_return": mean(self.recent["supervisor_return"]),
                 "episode_cost": mean(self.recent["episode_cost"]),
                 "task_alpha": self.task.alpha, "supervisor_alpha": self.sup.alpha if self.sup else float("nan"),
+                # mean log π of the last update's batch: α·log π is the entropy term of each step's soft reward
+                "task_log_pi": -tu.get("entropy", float("nan")),
+                "supervisor_log_pi": -su.get("entropy", float("nan")),
                 "lambda": self.task.lambda_ if self.task.constrained else float("nan"),
                 "task_critic_loss": tu.get("critic_loss", float("nan")),
                 "supervisor_critic_loss": su.get("critic_loss", float("nan")),
