@@ -94,14 +94,15 @@ def test_task_command_non_finite_is_zero_and_out_of_bounds_is_clipped():
     (None, "weights_missing"), ([1, 1, 0.2], "weights_wrong_length"), ([1, 1, 0.2, 0.2, 0.2, 0.2, 0.2], "weights_wrong_length"),
     ([1, math.nan, 0.2, 0.2, 0.2, 0.2], "weights_nonfinite"), ([1, 1, math.inf, 0.2, 0.2, 0.2], "weights_nonfinite"),
     ([1, 1, -0.1, 0.2, 0.2, 0.2], "weights_negative"), ([1e6, 1, 0.2, 0.2, 0.2, 0.2], "weights_out_of_range"),
-    ([1, 1, 0.2, 5.0, 0.2, 0.2], "weights_out_of_range"), ([0.0, 1, 0.2, 0.2, 0.2, 0.2], "weights_out_of_range")])
+    ([1, 1, 0.2, 5.0, 0.2, 0.2], "weights_out_of_range"), ([0.0, 1, 0.2, 0.2, 0.2, 0.2], "weights_out_of_range"),
+    ([1, 1, 0.0, 0.2, 0.2, 0.2], "weights_out_of_range")])  # ω_j = 0 would switch an obstacle off
 def test_bad_weights_are_named(w, reason):
     assert safety.check_weights(w, CFG) == (None, reason)
 
 
 def test_weights_at_the_range_ends_in_float32_are_accepted_and_old_ones_are_stale():
     s = CFG.shield
-    w = np.array([s.r0_min, s.r0_max, 0.0, s.w_max, 0.5, 0.5], dtype=np.float32).astype(np.float64)
+    w = np.array([s.r0_min, s.r0_max, s.w_min, s.w_max, 0.5, 0.5], dtype=np.float32).astype(np.float64)
     got, why = safety.check_weights(w, CFG)
     assert why == "" and np.array_equal(got, w)
     assert safety.check_weights(w, CFG, age_s=0.6, timeout_s=0.5) == (None, "weights_stale")
@@ -470,8 +471,9 @@ def test_real_shields_behind_the_layer_solve_and_stay_in_bounds():
     from dynshield_ros.core.shield import DynamicShield, TunedShield
 
     lay = safety.SafetyLayer(CFG, safety.SafetyParams(), DynamicShield(CFG), TunedShield(CFG))
-    (cmd,) = tick(lay, 0.0, a=(0.5, 0.0), w=[1, 1, 0, 0, 0, 0])
+    w_lo = CFG.shield.w_min
+    (cmd,) = tick(lay, 0.0, a=(0.5, 0.0), w=[100, 100, w_lo, w_lo, w_lo, w_lo])
     assert cmd.decision == "optimal" and cmd.reasons == [] and cmd.result.status == "optimal"
-    np.testing.assert_allclose(cmd.action, [0.5, 0.0], atol=1e-3)  # no obstacle weight: a_RL
+    assert cmd.action[0] > 0.3 and abs(cmd.action[1]) < 0.1  # light obstacle weights, a heavy R0: close to a_RL
     _, _, values = lay.diagnostics(0.1)
     assert values["solve_ms_median"] > 0 and math.isfinite(values["solve_ms_p99"])

@@ -85,16 +85,36 @@ def test_an_offset_lidar_reports_points_from_the_base_link_origin(k, r, tx, ty, 
     assert np.array_equal(centred, adapt_scan(ranges, -math.pi, inc, 0.1, 10.0, CFG, yaw, (0.0, 0.0)))
 
 
-def test_an_offset_lidar_keeps_no_return_rays_free_and_a_touching_return_at_zero():
+def test_an_offset_lidar_keeps_no_return_rays_free_and_puts_a_too_close_return_at_range_min():
     ranges = np.full(720, 3.0)
     ranges[0], ranges[100], ranges[200], ranges[300] = np.nan, 0.05, -np.inf, np.inf  # 0.05 < range_min
     inc = 2 * math.pi / 720
     out = adapt_scan(ranges, -math.pi, inc, 0.1, 10.0, CFG, offset_xy_m=(0.2, 0.1))
-    assert out.min() == 0.0  # −inf: too close to measure, still touching after the offset
+    # −inf (REP 117): an object nearer than range_min on that ray — a point 0.1 m from the lidar,
+    # seen from base_link on its own bearing, never the robot's centre
+    a = -math.pi + 200 * inc
+    x, y = 0.1 * math.cos(a) + 0.2, 0.1 * math.sin(a) + 0.1
+    near = np.argmin(out)
+    assert out[near] * RMAX == pytest.approx(math.hypot(x, y), abs=1e-9) and out[near] > 0
+    assert abs(beam_angles(N)[near] - math.atan2(y, x)) <= math.pi / N + 1e-9
     # NaN, below range_min and +inf are no return: none of them becomes a near point; every other
     # bin holds a 3 m return seen from base_link, 3 m ± the offset's length
     rest = np.sort(out)[1:] * RMAX
     assert rest.min() >= 3.0 - math.hypot(0.2, 0.1) - 1e-9 and rest.max() <= 3.0 + math.hypot(0.2, 0.1) + 1e-9
+
+
+@pytest.mark.parametrize("range_min", [0.1, 0.0, float("nan")])
+def test_a_too_close_return_is_an_obstacle_at_range_min_never_at_the_centre(range_min):
+    """REP 117: −inf straight ahead is an object nearer than range_min on that bearing; a message
+    without a usable range_min puts it at lidar.range_min_m."""
+    r = np.full(100, np.inf)
+    r[50] = -np.inf  # straight ahead
+    out = adapt_scan(r, -math.pi, 2 * math.pi / 100, range_min, 5.0, CFG)
+    want = range_min if range_min and math.isfinite(range_min) else CFG.lidar.range_min_m
+    assert out[50] * RMAX == pytest.approx(want) and out.min() > 0
+    pts = sector_points(out, CFG)
+    ahead = pts[np.argmin(np.hypot(pts[:, 0], pts[:, 1]))]
+    assert ahead[0] == pytest.approx(want) and abs(ahead[1]) < 1e-9
 
 
 def test_an_offset_is_checked_like_the_other_mounting_values():
@@ -126,7 +146,7 @@ def test_special_values():
     r[0], r[1], r[2], r[3] = np.nan, np.inf, -np.inf, 0.05  # below range_min 0.1
     out = adapt_scan(r, -math.pi, inc, 0.1, 5.0, CFG)
     assert out[0] == 1.0 and out[1] == 1.0 and out[3] == 1.0
-    assert out[2] == 0.0
+    assert out[2] * RMAX == pytest.approx(0.1)  # REP 117 −inf: an object nearer than range_min, at range_min
     assert out[50] == pytest.approx(0.5)
 
 

@@ -1,4 +1,4 @@
-"""The MPC shields (core/shield.py): agreement with the IPOPT reference, constraints, behaviour."""
+"""The MPC shields (core/shield/): agreement with the IPOPT reference, constraints, behaviour."""
 from __future__ import annotations
 
 import casadi as ca
@@ -8,6 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dynshield_ros.core import shield as S
+from dynshield_ros.core.shield import formulation as F
+from dynshield_ros.core.shield import solver
 from dynshield_ros.core.config import default_config
 
 CFG = default_config()
@@ -38,7 +40,7 @@ def random_problem(rng: np.random.Generator):
     r0 = np.exp(rng.uniform(np.log(s.r0_min), np.log(s.r0_max), 2))
     d, b = rng.uniform(0.3, 5.0, M), rng.uniform(-np.pi, np.pi, M)
     obs = np.stack([d * np.cos(b), d * np.sin(b)], axis=1)
-    return a, obs, np.concatenate([r0, rng.uniform(0.0, s.w_max, M)])
+    return a, obs, np.concatenate([r0, rng.uniform(s.w_min, s.w_max, M)])
 
 
 def far_obstacles():
@@ -48,9 +50,9 @@ def far_obstacles():
 def test_structured_derivatives_equal_casadi_ad():
     T, r, s = 6, CFG.robot, CFG.shield
     u, p = ca.SX.sym("u", 2 * T), ca.SX.sym("p", 4 + 3 * M)
-    f, g, H, HG = S._sx_dynamic_derivatives(u, p, T, M, r.dt_s, r.radius_m, s.dist_eps_m, s.r_diag)
+    f, g, H, HG = F._sx_dynamic_derivatives(u, p, T, M, r.dt_s, r.radius_m, s.dist_eps_m, s.r_diag)
     mine = ca.Function("m", [u, p], [f, ca.vertcat(*g), ca.blockcat(H), ca.blockcat(HG)])
-    fa = S._sx_dynamic_cost(u, p, T, M, r.dt_s, r.radius_m, s.dist_eps_m, s.r_diag)
+    fa = F._sx_dynamic_cost(u, p, T, M, r.dt_s, r.radius_m, s.dist_eps_m, s.r_diag)
     Ha, ga = ca.hessian(fa, u)
     ad = ca.Function("a", [u, p], [fa, ga, Ha])
     rng = np.random.default_rng(3)
@@ -93,10 +95,10 @@ def test_dynamic_agrees_with_ipopt_reference(dyn, ref):
 
 
 STOP_GO_PROBLEMS = [  # (a_RL, obstacles, weights): the starts alone end one step off the best stop/go switch
-    ([0.2356, 0.3757], [[-0.2722, -4.3324], [0.858, -1.5117], [0.4241, 0.2308], [-3.9104, 0.0275]],
-     [0.2268, 51.1414, 0.2997, 0.4685, 0.6275, 0.6834]),
-    ([0.0845, -0.1114], [[-2.6788, 0.1595], [2.4684, -0.4568], [-2.0047, 4.1412], [0.3345, -0.0351]],
-     [66.3598, 3.4571, 0.8269, 0.0984, 0.4257, 0.7701]),
+    ([0.3195, 0.0763], [[0.332, 0.0281], [-1.0583, 1.2139], [-1.4558, -4.1066], [3.7952, -0.404]],
+     [22.5384, 0.2284, 0.1351, 0.585, 0.9184, 0.295]),
+    ([0.2651, 0.6529], [[-4.4362, -1.8994], [0.3854, 0.2544], [1.0838, -1.4225], [0.9713, 3.474]],
+     [66.6619, 2.5895, 0.1039, 0.2381, 0.946, 0.2737]),
 ]
 
 
@@ -133,7 +135,7 @@ def random_tuned_problem(rng: np.random.Generator, near: bool):
 
 def test_tuned_barrier_derivatives_equal_casadi_ad():
     T, r, s = 6, CFG.robot, CFG.shield
-    fns = S._sx_tuned_barrier_functions(T, M, r.dt_s, r.radius_m, s.tuned_clearance_m, s.tuned_r0, s.r_diag,
+    fns = F._sx_tuned_barrier_functions(T, M, r.dt_s, r.radius_m, s.tuned_clearance_m, s.tuned_r0, s.r_diag,
                                         S.TunedShield.RHO)
     x, p = ca.SX.sym("x", 2 * T + M), ca.SX.sym("p", 3 + 2 * M)
     phi = fns["cost"](x, p)
@@ -170,7 +172,7 @@ def test_tuned_satisfies_constraints_and_matches_reference_when_feasible(tuned, 
             assert res.status == "fallback" and res.reason.startswith("infeasible"), i
             continue
         checked += 1
-        active += S.tuned_violation(S.rollout(np.tile(S._Bounds(CFG, tuned.T).clip(a), (tuned.T, 1)),
+        active += S.tuned_violation(S.rollout(np.tile(solver._Bounds(CFG, tuned.T).clip(a), (tuned.T, 1)),
                                               CFG.robot.dt_s), o, CFG) > 0
         assert S.tuned_violation(res.trajectory, o, CFG) <= 1e-6, i
         assert res.status == "optimal", (i, res.reason)
@@ -265,7 +267,7 @@ def test_zero_weights_or_far_obstacles_follow_a_rl(dyn, a_rl):
 def test_more_weight_on_obstacle_ahead_never_speeds_up(dyn):
     o = np.array([[0.8, 0.0], [0.0, 4.0], [-4.0, 0.0], [0.0, -4.0]])
     speeds = []
-    for w_ahead in np.linspace(0.0, 1.0, 11):
+    for w_ahead in np.linspace(CFG.shield.w_min, 1.0, 10):
         dyn.reset()
         speeds.append(dyn.solve(np.array([0.5, 0.0]), o, np.array([1.0, 1.0, w_ahead, 0.2, 0.2, 0.2])).action[0])
     assert np.all(np.diff(speeds) <= 1e-6), speeds

@@ -104,7 +104,7 @@ def _agreement(shield, ref, cfg, n: int, seed: int) -> dict:
         r0 = np.exp(rng.uniform(math.log(s.r0_min), math.log(s.r0_max), 2))
         d, b = rng.uniform(0.3, 5.0, M), rng.uniform(-math.pi, math.pi, M)
         o = np.stack([d * np.cos(b), d * np.sin(b)], axis=1)
-        w = np.concatenate([r0, rng.uniform(0, s.w_max, M)])
+        w = np.concatenate([r0, rng.uniform(s.w_min, s.w_max, M)])
         shield.reset()
         j = shield.solve(a, o, w).cost
         j_ref, _ = ref.solve_dynamic(a, o, w)

@@ -267,7 +267,7 @@ def measure_node_latency(n: int = 500, mode: str = "dynamic", seed: int = 0, dom
             if mode == "dynamic":
                 s = cfg.shield
                 w = np.concatenate([np.exp(rng.uniform(np.log(s.r0_min), np.log(s.r0_max), 2)),
-                                    rng.uniform(0, s.w_max, cfg.lidar.n_sectors)])
+                                    rng.uniform(s.w_min, s.w_max, cfg.lidar.n_sectors)])
                 pubs["weights"].publish(Float32MultiArray(data=[float(x) for x in w]))
             if not spin_until(lambda k=k: len(got) > k, max(deadline - time.monotonic(), 0.0)):
                 break
