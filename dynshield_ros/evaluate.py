@@ -30,9 +30,6 @@ def trained_config(policy_dir: str):
         return cfg
     with open(path, encoding="utf-8") as f:
         trained = json.load(f).get("config", {})
-    shield = trained.get("shield")
-    if isinstance(shield, dict):  # a run of the first shield generation: its weight map
-        trained = {**trained, "shield": {**{k: v for k, v in spaces.LEGACY_LAYOUT_FIELDS.items()}, **shield}}
     return core_config.from_dict(core_config.typed_sections(trained), cfg)
 
 

@@ -477,3 +477,29 @@ def test_real_shields_behind_the_layer_solve_and_stay_in_bounds():
     assert cmd.action[0] > 0.3 and abs(cmd.action[1]) < 0.1  # light obstacle weights, a heavy R0: close to a_RL
     _, _, values = lay.diagnostics(0.1)
     assert values["solve_ms_median"] > 0 and math.isfinite(values["solve_ms_p99"])
+
+
+def test_the_optional_clearance_floor_hands_a_close_plan_to_the_tuned_shield_and_says_so():
+    """shield.min_clearance_m (beyond the paper): a dynamic plan whose predicted gap falls below it is
+    replaced by the tuned shield's plan, counted and named on /diagnostics; with the floor off the
+    same inputs keep the dynamic plan."""
+    from dynshield_ros.core.config import from_dict
+    from dynshield_ros.core.shield import DynamicShield, TunedShield, obstacle_gaps
+
+    ahead = np.array([[-4.0, 0.0], [0.0, -4.0], [0.34, 0.05], [0.0, 4.0]])  # gap 0.124 m now
+    s = CFG.shield
+    w = [s.r0_max, s.r0_max, s.w_min, s.w_min, s.w_min, s.w_min]
+    free = DynamicShield(CFG).solve(np.array([0.5, 0.0]), ahead, np.array(w, dtype=float))
+    closest = float(obstacle_gaps(free.trajectory[1:, :2], ahead, CFG.robot.radius_m).min())
+    assert free.status == "optimal" and 0 < closest < 0.08  # the scene: a plan that comes close
+    cfg = from_dict({"shield": {"min_clearance_m": 0.08, "time_budget_s": 1.0}}, CFG)  # a loaded machine: no budget fallback
+    lay = safety.SafetyLayer(cfg, safety.SafetyParams(), DynamicShield(cfg), TunedShield(cfg))
+    lay.put_odom(0.0)
+    lay.put_scan(0.0, scan(0, ahead))
+    lay.put_task(0.002, np.array([0.5, 0.0]))
+    cmd = lay.put_weights(0.004, np.array(w))
+    assert cmd.decision == "tuned" and cmd.reasons == ["plan_below_clearance"]
+    gaps = obstacle_gaps(cmd.result.trajectory[1:, :2], ahead, CFG.robot.radius_m)
+    assert gaps.min() >= cfg.shield.tuned_clearance_m - 1e-6
+    level, msg, values = lay.diagnostics(0.1)
+    assert level == safety.WARN and values["fallback_plan_below_clearance"] == 1 and "min_clearance_m" in msg

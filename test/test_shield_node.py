@@ -354,6 +354,47 @@ def test_no_task_command_publishes_nothing_and_a_dead_task_agent_decelerates(rig
     assert int(values["fallback_task_timeout"]) >= len(ramp)
 
 
+def wall_ranges(wall_x_m: float, pose) -> np.ndarray:
+    """The simulated lidar's ranges (beam i at −π + i·2π/N) of a wall x = wall_x_m seen from pose (x, y, θ)."""
+    ang = pose[2] + (-math.pi + np.arange(CFG.lidar.n_beams) * 2 * math.pi / CFG.lidar.n_beams)
+    c = np.cos(ang)
+    with np.errstate(divide="ignore"):
+        r = np.where(c > 1e-9, (wall_x_m - pose[0]) / c, np.inf)
+    return np.minimum(r, CFG.lidar.range_max_m + 1.0)
+
+
+def test_weights_at_every_corner_of_the_range_never_drive_into_a_wall_13_cm_ahead(rig):
+    """Through the node: the robot 0.13 m from a wall, the task agent asking for full speed ahead,
+    the supervisor's weights at each of the 2^(2+M) corners of its range. The robot follows each
+    command (the shield's own Euler model) for 5 ticks; the footprint never reaches the wall, and
+    every published plan keeps out of the obstacle points it was made for."""
+    from dynshield_ros.core import spaces
+
+    r = rig(mode="dynamic")
+    wall = R.radius_m + 0.13
+    worst = math.inf
+    for c in itertools.product((-1.0, 1.0), repeat=2 + CFG.lidar.n_sectors):
+        w = spaces.supervisor_action_to_weights(np.array(c), CFG)
+        r.pub["events"].publish(ros_io.event_msg("reset", sim_time_s=float(r.k)))
+        pose = np.zeros(3)
+        for _ in range(5):
+            n_plans, n_markers = len(r.plans), len(r.markers)
+            a = r.tick(ranges=wall_ranges(wall, pose), task=(R.v_max_mps, 0.0), weights=w.astype(np.float32))
+            assert a is not None, f"no command for weights {w.round(3).tolist()}"
+            assert_safe(a)
+            pose = pose + R.dt_s * np.array([a[0] * math.cos(pose[2]), a[0] * math.sin(pose[2]), a[1]])
+            gap = wall - pose[0] - R.radius_m
+            worst = min(worst, gap)
+            assert gap > 0, f"weights {w.round(3).tolist()}: command {a} reached the wall (gap {gap:.3f} m)"
+            # the tick's plan keeps out of the tick's obstacle points (both in base_link of that tick)
+            assert r.spin_until(lambda: len(r.plans) > n_plans and len(r.markers) > n_markers, 1.0)
+            plan = np.array([(q.pose.position.x, q.pose.position.y) for q in r.plans[-1].poses])
+            pts = np.array([(q.x, q.y) for q in r.markers[-1].markers[0].points])
+            plan_gap = np.min(np.linalg.norm(plan[:, None, :] - pts[None], axis=-1)) - R.radius_m
+            assert plan_gap > 0, f"weights {w.round(3).tolist()}: the published plan meets an obstacle point"
+    assert worst > 0
+
+
 @pytest.mark.parametrize("weights, reason", [([1.0, 1.0, 0.3], "weights_wrong_length"),
                                              ([1.0, math.nan, 0.3, 0.3, 0.3, 0.3], "weights_nonfinite"),
                                              ([1.0, 1.0, -0.3, 0.3, 0.3, 0.3], "weights_negative")])

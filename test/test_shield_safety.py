@@ -194,3 +194,26 @@ def test_the_barrier_has_no_plateau_and_is_c2():
         d = [f, lambda x: (f(x + h) - f(x - h)) / (2 * h), lambda x: (f(x + h) - 2 * f(x) + f(x - h)) / h ** 2][k]
         assert d(lo)[0] == pytest.approx(d(hi)[0], rel=1e-3), f"derivative {k} jumps at ε"
     assert barrier(np.array([0.0]), eps)[0] == pytest.approx(3.0 / eps)
+
+
+def test_a_first_generation_supervisor_file_loads_and_cannot_switch_an_obstacle_off():
+    """The shipped env1 supervisor was trained with ω_j linear on [0, w_max]: it loads, says so
+    (no w_min in its layout), and every weight it produces is at least w_min."""
+    import os
+
+    from dynshield_ros.core.pipeline import supervisor_step
+    from dynshield_ros.core.sac import load_policy
+
+    path = os.path.join(os.path.dirname(__file__), "..", "policies", "env1", "ours", "supervisor.pt")
+    if not os.path.exists(path):
+        pytest.skip("no shipped env1 supervisor")
+    pol = load_policy(path, spaces.layout(CFG, "supervisor"))
+    if not spaces.is_first_weight_map(pol.layout):
+        pytest.skip("the shipped supervisor is of the current weight map")
+    a_rl = np.array([0.5, 0.0])
+    for c in SUP_CORNERS[:: 7]:
+        _, _, w = supervisor_step(pol, np.ones(CFG.lidar.n_beams), a_rl, a_rl, scene("wall", 0.1), CFG, action=c)
+        assert np.all(w[2:] >= CFG.shield.w_min * (1 - 1e-6)), w
+    with pytest.raises(ValueError, match="w_max"):  # the fields it does store are still checked
+        from dynshield_ros.core.config import from_dict
+        load_policy(path, spaces.layout(from_dict({"shield": {"w_max": 2.0}}, CFG), "supervisor"))

@@ -107,7 +107,8 @@ def supervisor_step(policy, scan01: np.ndarray, a_rl_vel: np.ndarray, a_prev_vel
     a = policy.act(obs, deterministic=deterministic) if action is None else np.asarray(action)
     a_w = a if smoother is None else smoother(a)
     # float32, as /shield/weights (Float32MultiArray) carries them: trainer and graph agree exactly
-    weights = spaces.supervisor_action_to_weights(a_w, cfg).astype(np.float32).astype(np.float64)
+    first_map = spaces.is_first_weight_map(getattr(policy, "layout", None))
+    weights = spaces.supervisor_action_to_weights(a_w, cfg, first_map).astype(np.float32).astype(np.float64)
     return obs, a, weights
 
 

@@ -271,6 +271,8 @@ class Solve:
     reasons: list[str]
     solve_s: float
     """Wall time of all solver calls of this tick."""
+    detail: str = ""
+    """The shield's own words for a refused plan (plan_contact, plan_below_clearance)."""
 
 
 class GuardedShield:
@@ -308,10 +310,9 @@ class GuardedShield:
         if dt > self.budget_s:
             return None, "solver_over_budget", dt
         if res.status == "fallback":
-            if res.reason.startswith("contact"):
-                return None, "plan_contact", dt
-            if res.reason.startswith("clearance"):
-                return None, "plan_below_clearance", dt
+            if res.reason.startswith(("contact", "clearance")):
+                self.refusal = res.reason
+                return None, "plan_contact" if res.reason.startswith("contact") else "plan_below_clearance", dt
             if is_tuned and res.reason.startswith("infeasible"):
                 return res, "tuned_infeasible", dt  # the defined minimum-violation plan
             return None, "solver_failure" if is_tuned else "solver_not_converged", dt
@@ -322,6 +323,7 @@ class GuardedShield:
         """a_RL (2,) clean; obstacles (M, 2) finite; weights (2+M,) valid or None (tuned/passthrough)."""
         reasons: list[str] = []
         total = 0.0
+        self.refusal = ""
         if self.mode == "passthrough":
             shield, is_tuned = None, False
         elif use_tuned or self.mode == "tuned":
@@ -340,13 +342,13 @@ class GuardedShield:
                 reasons.append(why)
             used_fallback_shield = True
         if res is None:
-            return Solve(self.policy.stop(), None, "stop", reasons, total)
+            return Solve(self.policy.stop(), None, "stop", reasons, total, self.refusal)
         action = self.policy.clip(np.asarray(res.action, dtype=np.float64).reshape(2))
         if isinstance(res, PassthroughResult):
             status = "passthrough"
         else:
             status = "tuned" if used_fallback_shield else "optimal"
-        return Solve(action, res, status, reasons, total)
+        return Solve(action, res, status, reasons, total, self.refusal)
 
 
 # ----------------------------------------------------------------------------- the layer
@@ -528,7 +530,7 @@ class SafetyLayer:
         reasons += s.reasons
         level = max([REASONS[r] for r in reasons], default=OK)
         cmd = Command(s.action, s.status, reasons, level, "tick", s.result, scan.sectors, s.solve_s,
-                      scan.stamp_ns, received)
+                      scan.stamp_ns, received, detail=s.detail)
         self.solve_stats.add(s.solve_s)
         self.fault_since = self.stopped_at = None  # a healthy tick ends any fault episode
         return self._emit(cmd)
@@ -605,6 +607,8 @@ class SafetyLayer:
         if REASONS[reason] == ERROR or reason == "task_timeout":
             text = next((d for d in cmd.detail.split("; ") if d.startswith(reason.split("_")[0])), reason)
             return f"{text} → {'decelerate to zero' if reason == 'task_timeout' else 'stop'}"
+        if reason in ("plan_contact", "plan_below_clearance") and cmd.detail:
+            return f"{reason.replace('_', ' ')} ({cmd.detail.split('; ')[0]}) → {cmd.decision}"
         return f"{reason.replace('_', ' ')} → {cmd.decision}"
 
     def record_latency(self, cmd: Command, in_node_s: float, now: float) -> None:

@@ -36,11 +36,19 @@ def _obstacle_weight_ends(cfg: Config) -> tuple[float, float, bool]:
     return s.w_min, s.w_max, s.w_scale == "log"
 
 
-def supervisor_action_to_weights(a: np.ndarray, cfg: Config) -> np.ndarray:
+def is_first_weight_map(layout: dict | None) -> bool:
+    """Whether a stored supervisor layout is of the first generation (obstacle weights linear on
+    [0, w_max], before w_min existed)."""
+    return isinstance(layout, dict) and layout.get("agent") == "supervisor" and "w_min" not in layout
+
+
+def supervisor_action_to_weights(a: np.ndarray, cfg: Config, first_map: bool = False) -> np.ndarray:
     """Supervisor action in [-1, 1]^(2+M) → (r_v, r_ω, ω_1..ω_M).
 
     R0 entries on a log scale in [r0_min, r0_max]; obstacle weights in [w_min, w_max] (linear, or
     log with shield.w_scale), w_min > 0 so that no action switches an obstacle off.
+    `first_map`: a policy of the first generation, trained with ω_j linear on [0, w_max]: that map,
+    its weights then raised to w_min (never an obstacle switched off).
     """
     s = cfg.shield
     a = np.clip(np.asarray(a, dtype=np.float64), -1.0, 1.0)
@@ -48,7 +56,9 @@ def supervisor_action_to_weights(a: np.ndarray, cfg: Config) -> np.ndarray:
     r0 = np.exp(lo + (a[..., :2] + 1.0) * 0.5 * (hi - lo))
     w_lo, w_hi, log = _obstacle_weight_ends(cfg)
     t = (a[..., 2:] + 1.0) * 0.5
-    if log:
+    if first_map:
+        w = np.maximum(t * w_hi, w_lo)
+    elif log:
         w = np.exp(math.log(w_lo) + t * (math.log(w_hi) - math.log(w_lo)))
     else:
         w = w_lo + t * (w_hi - w_lo)
@@ -148,22 +158,21 @@ def layout(cfg: Config, agent: str, with_goal: bool = False) -> dict:
     return base
 
 
-LEGACY_LAYOUT_FIELDS = {"w_min": 0.0, "w_scale": "linear"}
-"""Fields that policy files written before they existed lack, with the value those files were
-trained with: the first shield generation mapped obstacle weights linearly onto [0, w_max]."""
+FIRST_MAP_FIELDS = ("w_min", "w_scale")
+"""Layout fields that supervisor files of the first generation lack: they map obstacle weights
+linearly onto [0, w_max]; `supervisor_action_to_weights(first_map=True)` applies that map."""
 
 
 def check_layout(stored: dict, expected: dict, source: str = "policy file") -> None:
-    """Raise ValueError naming the first field whose value differs."""
+    """Raise ValueError naming the first field whose value differs. A first-generation supervisor
+    file (no w_min stored) is accepted: its weight map is applied at run time (`is_first_weight_map`)."""
+    first = is_first_weight_map(stored)
     for key, want in expected.items():
-        legacy = key not in stored and key in LEGACY_LAYOUT_FIELDS
-        if key not in stored and not legacy:
+        if key not in stored and first and key in FIRST_MAP_FIELDS:
+            continue
+        if key not in stored:
             raise ValueError(f"{source}: layout field {key!r} missing; expected {want!r}")
-        got = LEGACY_LAYOUT_FIELDS[key] if legacy else stored[key]
-        if legacy and got != want and not (isinstance(want, float) and math.isclose(float(got), float(want))):
-            raise ValueError(f"{source}: layout field {key!r} is not stored: this policy was trained with the first "
-                             f"weight map ({key}={got!r}); this configuration expects {want!r} "
-                             f"(pass --set shield.{key}={got} or use a policy trained with the current map)")
+        got = stored[key]
         same = (math.isclose(float(got), float(want), rel_tol=1e-9, abs_tol=1e-12)
                 if isinstance(want, float) else got == want)
         if not same:

@@ -102,6 +102,11 @@ class PolicyNode(Node):
 
         torch.set_num_threads(threads)
         self.policy = self._load_policy()
+        if spaces.is_first_weight_map(self.policy.layout):
+            self.get_logger().warning(
+                f"{self.policy_path}: trained with the first weight map (obstacle weights linear on [0, "
+                f"{self.cfg.shield.w_max}]); its weights are raised to shield.w_min={self.cfg.shield.w_min} "
+                f"so that no obstacle is switched off")
         # the output exists before any input is subscribed: whoever waits for our subscriptions
         # (the lockstep simulator) finds the publisher already there
         msg_type, param, default = self.OUTPUT
