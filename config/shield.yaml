@@ -3,6 +3,7 @@ shield:
   horizon: 10             # T (2 s at dt 0.2)
   r_diag: [0.01, 0.01]    # R on a_1..a_{T-1}
   dist_eps_m: 0.01        # barrier w/gap for gap >= eps, its C2 quadratic continuation below (grows through contact)
+  barrier_margin_m: 0.05  # the barrier's gap is measured from radius + 0.05 m (sector points are a coarse picture of walls)
   r0_min: 0.01            # supervisor action -> R0 entries, log scale
   r0_max: 100.0
   w_min: 0.1              # supervisor action -> ω_j in [w_min, w_max]: w_min > 0, no action switches an obstacle off

@@ -85,6 +85,10 @@ class ShieldConfig:
     dist_eps_m: float = 0.05
     """ε of the obstacle barrier: ω/gap for gap ≥ ε, below ε its C² quadratic continuation, which
     keeps growing through contact (core/shield/formulation.py). gap = ‖p − o‖ − radius [m]."""
+    barrier_margin_m: float = 0.0
+    """The dynamic shield's barrier measures its gap from a circle this much wider than the
+    footprint (the sector points are a coarse picture of walls and pillars); contact checks use
+    the footprint itself."""
     r0_min: float = 0.01
     """Lower end of the supervisor's log-scale map to R0 entries."""
     r0_max: float = 100.0
@@ -221,6 +225,7 @@ def validate(cfg: Config) -> Config:
         (0 <= s.w_min <= s.w_max, f"shield.w_min={s.w_min}, w_max={s.w_max}: expected 0 <= w_min <= w_max"),
         (s.w_scale in ("linear", "log"), f"shield.w_scale={s.w_scale!r}: expected 'linear' or 'log'"),
         (s.w_scale == "linear" or s.w_min > 0, f"shield.w_scale='log' with w_min={s.w_min}: expected w_min > 0"),
+        (0 <= s.barrier_margin_m < 1.0, f"shield.barrier_margin_m={s.barrier_margin_m}: expected in [0, 1) m"),
         (s.min_clearance_m >= 0, f"shield.min_clearance_m={s.min_clearance_m}: expected >= 0"),
         (len(s.default_weights) == 2 + l.n_sectors, f"shield.default_weights has {len(s.default_weights)} values: expected 2 + n_sectors = {2 + l.n_sectors}"),
         (len(s.default_weights) != 2 + l.n_sectors

@@ -49,7 +49,7 @@ import time
 import numpy as np
 
 from ..config import Config
-from .formulation import _build_dynamic_functions, dynamic_cost, plan_hazard, rollout
+from .formulation import _build_dynamic_functions, barrier_radius, dynamic_cost, plan_hazard, rollout
 from .solver import (
     _SHIELD_ARCS,
     ShieldResult,
@@ -84,7 +84,7 @@ class DynamicShield:
         self.tol = tol
         self.duplicate_tol = duplicate_tol
         self.bounds = _Bounds(cfg, self.T)
-        self._fns = _build_dynamic_functions(self.T, self.M, r.dt_s, r.radius_m, s.dist_eps_m, s.r_diag)
+        self._fns = _build_dynamic_functions(self.T, self.M, r.dt_s, barrier_radius(cfg), s.dist_eps_m, s.r_diag)
         n = 2 * self.T
         rows = self.K + 2 * self.n_polish  # the starts, then two rows per polish round
         self._U = np.zeros((rows, n))

@@ -173,6 +173,11 @@ def _sx_chain(T: int, dt: float, cs, sn, px, py, gx, gy, grad: list):
 
 # ---------------------------------------------------------------- costs and obstacle terms
 
+def barrier_radius(cfg: Config) -> float:
+    """The radius the dynamic shield's barrier measures gaps from: footprint + shield.barrier_margin_m."""
+    return cfg.robot.radius_m + cfg.shield.barrier_margin_m
+
+
 def obstacle_gaps(points_xy: np.ndarray, obstacles: np.ndarray, radius: float) -> np.ndarray:
     """gap_j(x_k) = ‖p_k − o_j‖ − radius [m] for points (K, 2) and obstacles (M, 2) → (K, M); ≤ 0 is contact."""
     p = np.asarray(points_xy, dtype=np.float64).reshape(-1, 1, 2)
@@ -443,7 +448,7 @@ def dynamic_cost(plan_actions: np.ndarray, a_rl: np.ndarray, obstacles: np.ndarr
     a = np.asarray(plan_actions, dtype=np.float64).reshape(-1, 2)
     o = np.asarray(obstacles, dtype=np.float64).reshape(-1, 2)
     T, M = a.shape[0], o.shape[0]
-    key = (T, M, r.dt_s, r.radius_m, s.dist_eps_m, tuple(s.r_diag))
+    key = (T, M, r.dt_s, barrier_radius(cfg), s.dist_eps_m, tuple(s.r_diag))
     fn = _COST_FUNCTIONS.get(key)
     if fn is None:
         u, p = ca.SX.sym("u", 2 * T), ca.SX.sym("p", 4 + 3 * M)

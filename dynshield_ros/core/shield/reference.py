@@ -6,7 +6,7 @@ import casadi as ca
 import numpy as np
 
 from ..config import Config
-from .formulation import _sx_dynamic_cost, _sx_tuned_nlp, rollout, tuned_violation
+from .formulation import _sx_dynamic_cost, barrier_radius, _sx_tuned_nlp, rollout, tuned_violation
 from .solver import (
     _ARCS,
     _IPOPT_QUIET,
@@ -32,7 +32,7 @@ class IpoptReference:
         self.bounds = _Bounds(cfg, self.T)
         u = ca.SX.sym("u", 2 * self.T)
         p = ca.SX.sym("p", 4 + 3 * self.M)
-        nlp = {"x": u, "p": p, "f": _sx_dynamic_cost(u, p, self.T, self.M, r.dt_s, r.radius_m, s.dist_eps_m, s.r_diag)}
+        nlp = {"x": u, "p": p, "f": _sx_dynamic_cost(u, p, self.T, self.M, r.dt_s, barrier_radius(cfg), s.dist_eps_m, s.r_diag)}
         opts = {**_IPOPT_QUIET, "ipopt.tol": tol, "ipopt.max_iter": 500}
         self.dynamic_solver = ca.nlpsol("ref_dynamic", "ipopt", nlp, opts)
         self.tuned_hard = ca.nlpsol("ref_tuned", "ipopt", _sx_tuned_nlp(
