@@ -491,8 +491,10 @@ def test_the_optional_clearance_floor_hands_a_close_plan_to_the_tuned_shield_and
     w = [s.r0_max, s.r0_max, s.w_min, s.w_min, s.w_min, s.w_min]
     free = DynamicShield(CFG).solve(np.array([0.5, 0.0]), ahead, np.array(w, dtype=float))
     closest = float(obstacle_gaps(free.trajectory[1:, :2], ahead, CFG.robot.radius_m).min())
-    assert free.status == "optimal" and 0 < closest < 0.08  # the scene: a plan that comes close
-    cfg = from_dict({"shield": {"min_clearance_m": 0.08, "time_budget_s": 1.0}}, CFG)  # a loaded machine: no budget fallback
+    gap_now = float(np.linalg.norm(ahead[2])) - CFG.robot.radius_m
+    floor = round(closest + 0.01, 3)  # a floor the free plan falls below, while standing still keeps it
+    assert free.status == "optimal" and 0 < closest < floor < gap_now
+    cfg = from_dict({"shield": {"min_clearance_m": floor, "time_budget_s": 1.0}}, CFG)  # a loaded machine: no budget fallback
     lay = safety.SafetyLayer(cfg, safety.SafetyParams(), DynamicShield(cfg), TunedShield(cfg))
     lay.put_odom(0.0)
     lay.put_scan(0.0, scan(0, ahead))

@@ -28,6 +28,15 @@ from ..core.config import default_config, from_dict
 from ..core.spaces import action_to_velocity, supervisor_action_to_weights
 
 
+def _progress(what: str, i: int, n: int, t0: float) -> None:
+    """One line on stderr at every tenth of a phase (the whole bench takes minutes)."""
+    step = max(n // 10, 1)
+    if i == n or (i % step == 0 and i):
+        import sys  # noqa: PLC0415
+
+        print(f"bench shield: {what} {i}/{n} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+
+
 def _closed_loop_problems(cfg, n: int, seed: int):
     """Generator state for closed-loop problems; yields (a_rl, obstacles_base, weights, world)."""
     rng = np.random.default_rng(seed)
@@ -65,13 +74,15 @@ def _stats(times_s) -> dict:
             "max_ms": round(float(np.max(t)), 4), "n": int(t.size)}
 
 
-def _run_closed_loop(shield, cfg, n: int, seed: int, weights: bool, ref=None, ref_every: int = 0):
+def _run_closed_loop(shield, cfg, n: int, seed: int, weights: bool, ref=None, ref_every: int = 0, what: str = ""):
     """Closed-loop timing; every `ref_every`-th problem is kept and the IPOPT reference is timed on
     those afterwards (interleaving IPOPT would evict the shield's code and data from the caches)."""
     gen = _closed_loop_problems(cfg, n, seed)
     prob = next(gen)
     times, fallbacks, kept, iters = [], 0, [], []
+    t_start = time.perf_counter()
     for i in range(n):
+        _progress(f"{what} closed loop", i, n, t_start)
         a, o, w = prob
         res = shield.solve(a, o, w) if weights else shield.solve(a, o)
         times.append(res.solve_time_s)
@@ -84,14 +95,17 @@ def _run_closed_loop(shield, cfg, n: int, seed: int, weights: bool, ref=None, re
         except StopIteration:
             break
     ref_once, ref_multi = [], []
-    for a, o, w in kept:
+    t_start = time.perf_counter()
+    for k, (a, o, w) in enumerate(kept):
+        _progress(f"{what} IPOPT timing", k, len(kept), t_start)
         t0 = time.perf_counter()
         ref.solve_dynamic_once(a, o, w)
         ref_once.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         ref.solve_dynamic(a, o, w)
         ref_multi.append(time.perf_counter() - t0)
-    out = {**_stats(times), "fallbacks": fallbacks, "iterations_median": float(np.median(iters))}
+    out = {**_stats(times), "fallbacks": fallbacks, "iterations_median": float(np.median(iters)),
+           "refused_plans": getattr(shield, "refused", 0)}
     return out, ref_once, ref_multi
 
 
@@ -99,7 +113,9 @@ def _agreement(shield, ref, cfg, n: int, seed: int) -> dict:
     rng = np.random.default_rng(seed)
     s, r, M = cfg.shield, cfg.robot, cfg.lidar.n_sectors
     within, worse1, worst, misses = 0, 0, 0.0, []
+    t_start = time.perf_counter()
     for i in range(n):
+        _progress("dynamic agreement with the IPOPT reference", i, n, t_start)
         a = np.array([rng.uniform(r.v_min_mps, r.v_max_mps), rng.uniform(-r.omega_max_radps, r.omega_max_radps)])
         r0 = np.exp(rng.uniform(math.log(s.r0_min), math.log(s.r0_max), 2))
         d, b = rng.uniform(0.3, 5.0, M), rng.uniform(-math.pi, math.pi, M)
@@ -127,7 +143,9 @@ def _tuned_agreement(shield, ref, cfg, n: int, seed: int, d_range=(0.3, 5.0)) ->
     feasible = within = worse1 = viol_1e3 = not_optimal = infeasible_fallback = 0
     worst, worst_viol, misses = 0.0, 0.0, []
     rescues0 = getattr(shield, "rescues", 0)
+    t_start = time.perf_counter()
     for i in range(n):
+        _progress(f"tuned agreement, obstacles {d_range[0]}-{d_range[1]} m", i, n, t_start)
         a = np.array([rng.uniform(r.v_min_mps, r.v_max_mps), rng.uniform(-r.omega_max_radps, r.omega_max_radps)])
         d, b = rng.uniform(*d_range, M), rng.uniform(-math.pi, math.pi, M)
         o = np.stack([d * np.cos(b), d * np.sin(b)], axis=1)
@@ -187,11 +205,11 @@ def main(argv: list[str] | None = None) -> int:
         dyn = DynamicShield(cfg)
         build_s = time.perf_counter() - t0
         ref = IpoptReference(cfg)
-        d_stats, once, multi = _run_closed_loop(dyn, cfg, args.n, args.seed, True, ref, args.ref_every)
+        d_stats, once, multi = _run_closed_loop(dyn, cfg, args.n, args.seed, True, ref, args.ref_every, f"T={T} dynamic")
         t0 = time.perf_counter()
         tuned = TunedShield(cfg)
         t_build_s = time.perf_counter() - t0
-        t_stats, _, _ = _run_closed_loop(tuned, cfg, args.n_tuned, args.seed, False)
+        t_stats, _, _ = _run_closed_loop(tuned, cfg, args.n_tuned, args.seed, False, what=f"T={T} tuned")
         t_stats = {**t_stats, "backend": tuned.backend, "starts": tuned.K, "ipopt_rescues": tuned.rescues,
                    "build_s": round(t_build_s, 2)}
         entry = {"dynamic": {**d_stats, "backend": dyn.backend, "starts": dyn.K, "polish_rounds": dyn.n_polish,
@@ -202,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
             entry["ipopt_reference_multistart"]["median_ms"] / d_stats["median_ms"], 2)
         if args.n_tuned_ipopt > 0:
             tuned_ipopt = TunedShield(cfg, backend="ipopt")
-            entry["tuned_ipopt"], _, _ = _run_closed_loop(tuned_ipopt, cfg, args.n_tuned_ipopt, args.seed, False)
+            entry["tuned_ipopt"], _, _ = _run_closed_loop(tuned_ipopt, cfg, args.n_tuned_ipopt, args.seed, False,
+                                                          what=f"T={T} tuned (IPOPT backend)")
             entry["tuned_speedup_vs_ipopt"] = round(entry["tuned_ipopt"]["median_ms"] / t_stats["median_ms"], 2)
         if args.n_agree_tuned > 0:
             entry["tuned_agreement"] = [_tuned_agreement(tuned, ref, cfg, args.n_agree_tuned, args.seed + 2),
