@@ -202,6 +202,39 @@ def variants(runs: str, variants_dir: str) -> list[str]:
     return rows
 
 
+PILOT_STEPS = (10_000, 20_000, 30_000)
+
+
+def pilot_rows(runs: str, variants_dir: str, steps=PILOT_STEPS) -> list[str]:
+    """Table rows: every variant run and the comparison run of its method, env and seed, at each
+    of `steps` both reached: accumulated goals, collisions, stuck, and the agents' entropy
+    temperatures α and mean log π there (nan where a run did not log them)."""
+    from .plot import iter_runs, read_metrics  # noqa: PLC0415
+
+    def row(env, method, seed, label, m, step):
+        r = {k: v[m["step"] == step][0] for k, v in m.items()}
+        f = lambda k: f"{r[k]:.3g}" if k in r and np.isfinite(r[k]) else "–"  # noqa: E731
+        return (f"| {env} | {method} | {seed} | {label} | {step} | {int(r['goals'])} | {int(r['collisions'])} | "
+                f"{int(r['stuck'])} | {int(r['episodes'])} | {f('supervisor_alpha')} | {f('supervisor_log_pi')} | "
+                f"{f('task_alpha')} |")
+
+    out, done = [], set()
+    for env, name, seed, path in iter_runs(variants_dir):
+        with open(os.path.join(os.path.dirname(path), "config.json"), encoding="utf-8") as f:
+            method = json.load(f)["method"]
+        m = read_metrics(path)
+        base_path = os.path.join(runs, env, method, seed, "metrics.csv")
+        base = read_metrics(base_path) if os.path.exists(base_path) else {}
+        for step in steps:
+            if not len(m) or step not in set(m["step"].astype(int)):
+                continue
+            if base and (env, method, seed, step) not in done and step in set(base["step"].astype(int)):
+                out.append(row(env, method, seed, "comparison", base, step))
+                done.add((env, method, seed, step))
+            out.append(row(env, method, seed, name, m, step))
+    return out
+
+
 def _run_time(runs: str) -> list[str]:
     lines = []
     for (env, method), rows in sorted(final_rows(runs, common_step=False).items()):
@@ -269,6 +302,15 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
                   "reached. Accumulated counts; the last column is what the variant changed.", "",
                   "| env | method | seed | run | step | goals | collisions | stuck | episodes | goals / collisions "
                   "| changed |", "|---|---|---|---|---|---|---|---|---|---|---|", *var, ""]
+    pil = pilot_rows(runs, os.path.join(results, "variants"))
+    if pil:
+        parts += ["## Setting experiments over training", "",
+                  "The same runs at 10,000, 20,000 and 30,000 steps (the comparison run first at each step): "
+                  "accumulated counts, and the supervisor's and the task agent's entropy temperature α and the "
+                  "supervisor's mean log π of the last update there (the soft reward of a step is r − α·log π). "
+                  "The `gen2*` runs are the pilots of the second shield generation (docs/shield.md).", "",
+                  "| env | method | seed | run | step | goals | collisions | stuck | episodes | supervisor α "
+                  "| supervisor log π | task α |", "|---|---|---|---|---|---|---|---|---|---|---|---|", *pil, ""]
     cl = claims(data)
     if cl:
         parts += ["## The paper's claims, checked against these runs", "",

@@ -87,9 +87,9 @@ def test_preflight_checks_the_node_sections_of_a_profile(tmp_path, capsys):
 
 def test_preflight_fails_without_the_compiled_solver(monkeypatch):
     """No C compiler: the shield would solve ≈ 200× slower than with it; preflight says so."""
-    from dynshield_ros.core import shield
+    from dynshield_ros.core.shield import solver
 
-    monkeypatch.setattr(shield, "compile_library", lambda *a, **k: None)
+    monkeypatch.setattr(solver, "compile_library", lambda *a, **k: None)
     params = preflight.load_profile(PROFILE, "shield")
     (name, ok, text), = preflight.check_solver(params, preflight.profile_config(params))
     assert not ok and "build-essential" in text and "compiled-c" not in text

@@ -89,7 +89,7 @@ def test_every_corner_of_the_supervisor_range_keeps_every_plan_out_of_contact(dy
     of contact. Where the robot is outside the barrier's margin the optimiser's own plan already
     does (the weight and R0 ranges are chosen for it); wedged inside it (2 cm from three walls),
     escaping past one point can cost less than staying beside the others, and the contact check
-    stops the robot instead (240 of the 1,536 corner-scene problems at 2 cm when measured)."""
+    stops the robot instead (240 of the 384 corner-scene problems at 2 cm when measured)."""
     refused = []
     for kind, gap, c, a in itertools.product(KINDS, GRID_GAPS, SUP_CORNERS, A_RL_CORNERS):
         o = scene(kind, gap)
