@@ -299,7 +299,7 @@ class _FakeShield:
     def __init__(self, cfg):
         self.cfg = cfg
 
-    def solve(self, a_rl, obstacles, weights=None):
+    def solve(self, a_rl, obstacles, weights=None, scan_points=None):
         assert obstacles.shape == (self.cfg.lidar.n_sectors, 2)
         w = 1.0 if weights is None else float(weights[0])
         return _FakeResult(np.array([min(a_rl[0], 0.3), a_rl[1] * w]))

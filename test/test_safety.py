@@ -23,7 +23,7 @@ class FakeShield:
         self.delay_s, self.clock = delay_s, clock
         self.calls, self.resets = [], 0
 
-    def solve(self, a_rl, obstacles, weights=None):
+    def solve(self, a_rl, obstacles, weights=None, scan_points=None):
         self.calls.append((np.array(a_rl), None if weights is None else np.array(weights)))
         if self.clock is not None:
             self.clock.t += self.delay_s

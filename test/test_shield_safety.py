@@ -215,3 +215,25 @@ def test_a_first_generation_supervisor_file_loads_and_cannot_switch_an_obstacle_
     with pytest.raises(ValueError, match="w_max"):  # the fields it does store are still checked
         from dynshield_ros.core.config import from_dict
         load_policy(path, spaces.layout(from_dict({"shield": {"w_max": 2.0}}, CFG), "supervisor"))
+
+
+@pytest.mark.parametrize("which", ["dynamic", "tuned"])
+def test_the_first_action_is_checked_against_every_scan_return(dyn, tuned, which):
+    """The sector points are the nearest return of each sector from where the robot is now; a
+    return a little farther away can be the nearer one after the first step. A (0, 0.25) is the
+    front-left sector's point; B (0.30, 0.03) is farther now but within the footprint after 0.1 m
+    straight ahead. With the scan's returns the shield stops instead of driving into B."""
+    A, B = (0.0, 0.25), (0.30, 0.03)
+    o = np.array([[-4.0, 0.0], [0.0, -4.0], A, [-3.0, 3.0]])
+    a = np.array([R.v_max_mps, 0.0])
+    w = spaces.supervisor_action_to_weights(np.array([1.0, 1.0, -1.0, -1.0, -1.0, -1.0]), CFG)
+    sh = dyn if which == "dynamic" else tuned
+    solve = (lambda **k: sh.solve(a, o, w, **k)) if which == "dynamic" else (lambda **k: sh.solve(a, o, **k))
+    sh.reset()
+    blind = solve()
+    p1 = rollout(blind.action[None, :], R.dt_s)[1, :2]
+    assert np.hypot(*(p1 - B)) <= RAD, "the scene: without the returns the first action meets B"
+    sh.reset()
+    seen = solve(scan_points=np.array([*o, B]))
+    assert seen.status == "fallback" and "scan return" in seen.reason
+    np.testing.assert_allclose(seen.action, [0.0, 0.0])

@@ -112,16 +112,16 @@ def supervisor_step(policy, scan01: np.ndarray, a_rl_vel: np.ndarray, a_prev_vel
     return obs, a, weights
 
 
-def shield_step(shield, a_rl_vel: np.ndarray, sectors: np.ndarray, weights: np.ndarray | None, cfg: Config):
-    """The shield's safe action; without a shield, a_RL clipped to the bounds."""
+def shield_step(shield, a_rl_vel: np.ndarray, sectors: np.ndarray, weights: np.ndarray | None, cfg: Config,
+                scan_points: np.ndarray | None = None):
+    """The shield's safe action; without a shield, a_RL clipped to the bounds. `scan_points`
+    (every return of the scan, core.scan.scan_points) feed the shields' first-action contact check."""
     if shield is None:
         r = cfg.robot
         a = np.array([np.clip(a_rl_vel[0], r.v_min_mps, r.v_max_mps),
                       np.clip(a_rl_vel[1], -r.omega_max_radps, r.omega_max_radps)])
         return PassthroughResult(action=a)
-    if weights is None:
-        return shield.solve(a_rl_vel, sectors)
-    return shield.solve(a_rl_vel, sectors, weights)
+    return shield.solve(a_rl_vel, sectors, weights, scan_points=scan_points)
 
 
 def task_reward(goal_reached: bool, dist_before: float, dist_after: float, r_goal: float) -> float:
@@ -169,7 +169,9 @@ def control_tick(cfg: Config, shield, task_policy, sup_policy, scan01: np.ndarra
         sup_obs, sup_a, weights = supervisor_step(sup_policy, scan01, a_rl_vel, a_prev_vel, sectors, cfg, goal_feat,
                                                   deterministic=deterministic, action=sup_action,
                                                   smoother=smoother)
-    out = shield_step(shield, a_rl_vel, sectors, weights, cfg)
+    from .scan import scan_points  # noqa: PLC0415
+
+    out = shield_step(shield, a_rl_vel, sectors, weights, cfg, scan_points(scan01, cfg))
     return Tick(task_obs, a_rl, a_rl_vel, sup_obs, sup_a, weights, out, np.asarray(out.action, dtype=np.float64))
 
 

@@ -178,6 +178,9 @@ class ScanInput:
     """The node's clock minus header.stamp when the scan came (None: not known)."""
     clock_unset: bool = False
     """The node's clock read zero (use_sim_time without /clock yet): the age means nothing."""
+    points: np.ndarray | None = None
+    """(K, 2) every return of the scan in base_link (core.scan.scan_points), for the shields'
+    first-action contact check; None: the sector points only."""
 
 
 def stamp_age_problem(age_s: float | None, max_age_s: float, clock_unset: bool = False) -> str:
@@ -296,11 +299,11 @@ class GuardedShield:
         for s in {id(s): s for s in (self.primary, self.tuned) if s is not None}.values():
             s.reset()
 
-    def _try(self, shield, is_tuned: bool, a_rl, obstacles, weights) -> tuple[Any, str, float]:
+    def _try(self, shield, is_tuned: bool, a_rl, obstacles, weights, points=None) -> tuple[Any, str, float]:
         """One solver call → (result or None, failure reason or 'tuned_infeasible' or '', seconds)."""
         t0 = self.clock()
         try:
-            res = shield_step(shield, a_rl, obstacles, None if is_tuned else weights, self.cfg)
+            res = shield_step(shield, a_rl, obstacles, None if is_tuned else weights, self.cfg, points)
         except Exception:  # noqa: BLE001 — any solver error is a solver failure, never a crash
             return None, "solver_exception", self.clock() - t0
         dt = self.clock() - t0
@@ -319,8 +322,9 @@ class GuardedShield:
         return res, "", dt
 
     def solve(self, a_rl: np.ndarray, obstacles: np.ndarray, weights: np.ndarray | None,
-              use_tuned: bool = False) -> Solve:
-        """a_RL (2,) clean; obstacles (M, 2) finite; weights (2+M,) valid or None (tuned/passthrough)."""
+              use_tuned: bool = False, points: np.ndarray | None = None) -> Solve:
+        """a_RL (2,) clean; obstacles (M, 2) finite; weights (2+M,) valid or None (tuned/passthrough);
+        points (K, 2) every scan return, or None."""
         reasons: list[str] = []
         total = 0.0
         self.refusal = ""
@@ -330,13 +334,13 @@ class GuardedShield:
             shield, is_tuned = self.tuned if self.mode != "tuned" else self.primary, True
         else:
             shield, is_tuned = self.primary, False
-        res, why, dt = self._try(shield, is_tuned, a_rl, obstacles, weights)
+        res, why, dt = self._try(shield, is_tuned, a_rl, obstacles, weights, points)
         total += dt
         if why:
             reasons.append(why)
         used_fallback_shield = use_tuned
         if res is None and not is_tuned and self.solver_fallback == "tuned" and self.tuned is not None:
-            res, why, dt = self._try(self.tuned, True, a_rl, obstacles, None)
+            res, why, dt = self._try(self.tuned, True, a_rl, obstacles, None, points)
             total += dt
             if why:
                 reasons.append(why)
@@ -526,7 +530,7 @@ class SafetyLayer:
                     use_tuned = True
                 else:
                     weights = self.default_weights
-        s = self.shield.solve(a_rl, scan.sectors, weights, use_tuned)
+        s = self.shield.solve(a_rl, scan.sectors, weights, use_tuned, scan.points)
         reasons += s.reasons
         level = max([REASONS[r] for r in reasons], default=OK)
         cmd = Command(s.action, s.status, reasons, level, "tick", s.result, scan.sectors, s.solve_s,

@@ -96,3 +96,13 @@ def sector_points(scan01: np.ndarray, cfg: Config) -> np.ndarray:
     d = blocks[np.arange(m), j] * cfg.lidar.range_max_m
     theta = beam_angles(n)[idx]
     return np.stack([d * np.cos(theta), d * np.sin(theta)], axis=-1)
+
+
+def scan_points(scan01: np.ndarray, cfg: Config) -> np.ndarray:
+    """(K, 2) every return of the adapted scan as a point (x, y) [m] in base_link; beams without a
+    return (at range_max) are left out."""
+    scan01 = np.asarray(scan01, dtype=np.float64)
+    hit = scan01 < 1.0
+    d = scan01[hit] * cfg.lidar.range_max_m
+    theta = beam_angles(cfg.lidar.n_beams)[hit]
+    return np.stack([d * np.cos(theta), d * np.sin(theta)], axis=-1)

@@ -36,6 +36,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from .. import ros_io
 from ..core import safety
 from ..core.pipeline import make_shield
+from ..core.scan import scan_points
 
 
 class ShieldNode(Node):
@@ -106,15 +107,16 @@ class ShieldNode(Node):
     def _on_scan(self, msg: LaserScan) -> None:
         t0 = time.perf_counter()
         try:
-            _scan01, sectors = ros_io.scan_msg_to_arrays(msg, self.cfg, self.mount)
-            problem = "" if np.all(np.isfinite(sectors)) else "non-finite sector points"
+            scan01, sectors = ros_io.scan_msg_to_arrays(msg, self.cfg, self.mount)
+            points = scan_points(scan01, self.cfg)
+            problem = "" if np.all(np.isfinite(sectors)) and np.all(np.isfinite(points)) else "non-finite points"
         except Exception as exc:  # noqa: BLE001 — a malformed scan is a bad source, never a crash
-            sectors, problem = None, f"malformed: {exc}"
+            sectors, points, problem = None, None, f"malformed: {exc}"
         if problem:
-            sectors = None
+            sectors = points = None
         stamp_ns = ros_io.stamp_to_ns(msg.header.stamp)
         age_s, unset = ros_io.stamp_age_s(self.get_clock(), stamp_ns)
-        scan = safety.ScanInput(sectors, problem, stamp_ns, age_s, unset)
+        scan = safety.ScanInput(sectors, problem, stamp_ns, age_s, unset, points)
         self._publish(self.layer.put_scan(time.monotonic(), scan), t0)
 
     def _on_odom(self, msg: Odometry) -> None:

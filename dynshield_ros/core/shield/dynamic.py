@@ -125,8 +125,10 @@ class DynamicShield:
         """Forget the warm start (new episode)."""
         self._warm = None
 
-    def solve(self, a_rl: np.ndarray, obstacles: np.ndarray, weights: np.ndarray) -> ShieldResult:
-        """a_RL (2,) physical (v, ω); obstacles (M, 2) in base_link [m]; weights (2+M,) = (r_v, r_ω, ω_1..ω_M)."""
+    def solve(self, a_rl: np.ndarray, obstacles: np.ndarray, weights: np.ndarray,
+              scan_points: np.ndarray | None = None) -> ShieldResult:
+        """a_RL (2,) physical (v, ω); obstacles (M, 2) in base_link [m]; weights (2+M,) = (r_v, r_ω, ω_1..ω_M);
+        scan_points (K, 2): every return of the scan, for the first action's contact check (`plan_hazard`)."""
         t0 = time.perf_counter()
         a, o = _check_inputs(a_rl, obstacles, self.M)
         w = _check_weights(weights, self.M)
@@ -148,7 +150,7 @@ class DynamicShield:
         u = np.minimum(np.maximum(self._U[best], self.bounds.lb), self.bounds.ub)  # projected already; cheap guard
         plan = u.reshape(self.T, 2)
         info["best_start"] = int(best)  # ≥ starts: found by the polish
-        hazard = plan_hazard(plan, o, self.cfg, self.cfg.shield.min_clearance_m)
+        hazard = plan_hazard(plan, o, self.cfg, self.cfg.shield.min_clearance_m, scan_points)
         if hazard:
             self.refused += 1
             info["refused_plan_cost"] = float(self._F[best])

@@ -250,8 +250,11 @@ class TunedShield:
         """Forget the warm start (new episode)."""
         self._warm = None
 
-    def solve(self, a_rl: np.ndarray, obstacles: np.ndarray, weights: np.ndarray | None = None) -> ShieldResult:
-        """a_RL (2,) physical (v, ω); obstacles (M, 2) in base_link [m]; `weights` is ignored."""
+    def solve(self, a_rl: np.ndarray, obstacles: np.ndarray, weights: np.ndarray | None = None,
+              scan_points: np.ndarray | None = None) -> ShieldResult:
+        """a_RL (2,) physical (v, ω); obstacles (M, 2) in base_link [m]; `weights` is ignored;
+        scan_points (K, 2): every return of the scan, for the first action's contact check (`plan_hazard`)."""
+        self._scan_points = scan_points
         t0 = time.perf_counter()
         a, o = _check_inputs(a_rl, obstacles, self.M)
         if self._c_solve is None:
@@ -283,7 +286,7 @@ class TunedShield:
 
     def _result(self, plan, traj, cost, viol, o, iters, t0, info) -> ShieldResult:
         info["violation_m"] = viol
-        hazard = plan_hazard(plan, o, self.cfg) if viol > 1e-6 else ""  # a feasible plan keeps radius + δ
+        hazard = plan_hazard(plan, o, self.cfg, scan_points=getattr(self, "_scan_points", None))
         if hazard:  # the minimum-violation plan would accept contact: stop instead
             self.refused += 1
             self._warm = None
