@@ -13,16 +13,18 @@ a *multi-start projected Newton method* (Bertsekas 1982) and returns the best lo
   one step earlier, re-solved, repeated while it improves. Where v switches between its bounds
   (stop, then go) the neighbouring switch times are separate local minima that Newton steps cannot
   cross; this finds them (0.2–8 % lower J on ~1 % of random problems, ≈ 3 extra iterations).
-One iteration of one start: the exact gradient and Hessian written with the structure of the
-unicycle (suffix sums over the horizon, O(T²) instead of the O(T³) of AD on the single-shooting
-graph; checked against CasADi AD in the tests); ε-active set of the box constraints (Bertsekas),
-reduced Newton matrix and its Cholesky; only if a pivot shows it is not positive definite, the
-Gauss–Newton matrix (radial curvature of 1/dist only, positive semi-definite) is computed and
-factorised instead; backtracking projected Armijo line search (≤ 4 halvings), the step scale
-carried to the next iteration.
+One iteration of one start: the exact gradient and Hessian — CasADi AD of the per-point
+obstacle term with respect to the predicted position, chained through the unicycle with suffix
+sums over the horizon (`_sx_chain`, O(T²) instead of the O(T³) of AD on the single-shooting graph;
+checked against AD of the whole cost in the tests); ε-active set of the box constraints
+(Bertsekas), reduced Newton matrix and its Cholesky; only if a pivot shows it is not positive
+definite, the Gauss–Newton matrix (the barrier's curvature along each gap only, positive
+semi-definite) is computed and factorised instead; backtracking projected Armijo line search
+(≤ 4 halvings), the step scale carried to the next iteration. The best plan then goes through
+`plan_hazard` (formulation.py): a plan into contact is refused and the robot stopped.
 J/∇J/∇²J, the Gauss–Newton matrix and J are CasADi SX functions generated as C; the whole
-multi-start loop (active set, Cholesky, line search, basin test, polish) is hand-written C in the
-same file (`_DRIVER_C`), compiled once with gcc -O2 and cached on disk (`$DYNSHIELD_CACHE` or
+multi-start loop (active set, Cholesky, line search, basin test, polish) is hand-written C
+(`solver._DRIVER_C`: the algorithm only, no cost term), compiled once with gcc -O2 and cached on disk (`$DYNSHIELD_CACHE` or
 ~/.cache/dynshield_ros, keyed by a hash of the source), called once per solve through ctypes.
 Without a C compiler the same algorithm runs in Python (`_py_multistart`) on CasADi's SX virtual
 machine (≈ 200× slower, same results to rounding; a test holds them together).
@@ -38,6 +40,8 @@ T = 10, M = 4, random problems of issue 3 (median / p99 per solve):
   (≈ 40 Newton iterations per solve, ≈ 7–10 µs each, ≈ 0.1 ms Python per call); agreement with the
   IPOPT multi-start reference (16 arcs + 8 random starts) on 2,000 random problems (seeds 1, 7, 13
   of the bench's generator, on which the start order was chosen): 99.95 %, worst gap 0.2 %.
+  (Measured with the first shield generation's floored distance; results/bench/shield.json holds
+  the current numbers.)
   `dynshield bench shield` reports the current numbers (speed-up over one IPOPT start and over the
   multi-start reference, both timed in the same run).
 """
