@@ -72,6 +72,10 @@ def main(argv: list[str] | None = None) -> int:
         sup = None
         if mode == "dynamic" and args.supervisor == "policy" and os.path.exists(sup_path):
             sup = load_policy(sup_path, spaces.layout(cfg, "supervisor", with_goal=sup_goal))
+            if spaces.is_first_weight_map(sup.layout):
+                print(f"note: {sup_path}: trained with the first weight map (obstacle weights linear on "
+                      f"[0, {cfg.shield.w_max}]); its weights are raised to shield.w_min={cfg.shield.w_min}",
+                      file=sys.stderr)
         if cfg.shield.weight_smoothing and sup is None:
             raise ValueError(f"shield.weight_smoothing={cfg.shield.weight_smoothing}: smooths a supervisor's weights; "
                              f"this evaluation has none (shield {mode!r}, supervisor {args.supervisor!r})")
@@ -88,7 +92,9 @@ def main(argv: list[str] | None = None) -> int:
 
     r.update(policy=args.policy, method=method, env=env, overrides=args.set, supervisor="policy" if sup else
              ("default weights" if mode == "dynamic" else "none"), trained_steps=task.metadata.get("steps"),
-             seed=args.seed, code_version=code_version(), config=cfg.to_dict())
+             seed=args.seed, code_version=code_version(), config=cfg.to_dict(),
+             weight_map=None if sup is None else ("first generation: [0, w_max], raised to w_min"
+                                                  if spaces.is_first_weight_map(sup.layout) else cfg.shield.w_scale))
     lines = [f"{k:>24}: {r[k]:.4g}" for k in (
         "goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "shield_fallbacks",
         "mean_speed_mps", "turn_reversal_rate", "task_turn_reversal_rate", "r0_jump_rate", "intervention_rate")]
