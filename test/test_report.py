@@ -103,3 +103,27 @@ def test_evaluations_of_a_policy_about_to_be_replaced_are_kept_under_its_length(
                                       "env2_ours100k_smooth05.json", "env2_ours_nosteps.json",
                                       "env2_ours_other.json", "env2_sac_own.json"]
     assert report.read_evaluation(str(ev / "env2_ours100k_own.json")) == {"policy": pol, "trained_steps": 100000}
+
+
+def test_pilot_rows_show_each_variant_beside_its_comparison_run_at_10k_20k_30k(tmp_path):
+    import json as _json
+
+    header = "step,episodes,goals,collisions,stuck,supervisor_alpha,supervisor_log_pi,task_alpha\n"
+
+    def run(root, method, seed, rows, with_log_pi=True):
+        d = root / "env2" / method / seed
+        d.mkdir(parents=True)
+        (d / "config.json").write_text(_json.dumps({"method": "ours", "config": {}}))
+        (d / "metrics.csv").write_text(header + "".join(
+            f"{s},{s // 1000},{g},{c},1,0.5,{'6.0' if with_log_pi else 'nan'},0.1\n" for s, g, c in rows))
+
+    runs, variants = tmp_path / "runs", tmp_path / "variants"
+    run(runs, "ours", "0", [(10000, 3, 28), (20000, 12, 45), (30000, 31, 68)], with_log_pi=False)
+    run(variants, "gen2", "0", [(10000, 4, 1), (20000, 9, 2), (25000, 11, 2)])
+    rows = report.pilot_rows(str(runs), str(variants))
+    assert rows == [
+        "| env2 | ours | 0 | comparison | 10000 | 3 | 28 | 1 | 10 | 0.5 | – | 0.1 |",
+        "| env2 | ours | 0 | gen2 | 10000 | 4 | 1 | 1 | 10 | 0.5 | 6 | 0.1 |",
+        "| env2 | ours | 0 | comparison | 20000 | 12 | 45 | 1 | 20 | 0.5 | – | 0.1 |",
+        "| env2 | ours | 0 | gen2 | 20000 | 9 | 2 | 1 | 20 | 0.5 | 6 | 0.1 |",
+    ]  # 30,000 steps: the variant has not reached it
