@@ -22,6 +22,7 @@ COMMANDS = {
     "preflight": ("dynshield_ros.preflight", "check topics and policy files before the robot moves"),
     "report": ("dynshield_ros.report", "generate docs/results.md from the committed runs"),
     "params": ("dynshield_ros.params", "the nodes' parameter reference (docs/parameters.md)"),
+    "manifest": ("dynshield_ros.manifest_cli", "write or check a policy folder's manifest.json (SHA-256 of its files)"),
 }
 BENCHES = ("sim", "shield", "sac", "pendulum", "train", "loop")
 

@@ -29,6 +29,7 @@ fi
 mkdir -p "$dst"
 cp "$run/task.pt" "$run/metrics.csv" "$run/config.json" "$dst/"
 [ -f "$run/supervisor.pt" ] && cp "$run/supervisor.pt" "$dst/"
+dynshield manifest "$dst" >/dev/null
 episodes=${EPISODES:-100}
 dynshield evaluate --policy "$dst" --episodes "$episodes" --out "results/eval/${env}_${method}_own.json"
 case $method in ours|mpc_tuned)

@@ -609,16 +609,40 @@ def check_policy_layout(metadata: dict, expected_layout: dict, path: str) -> Non
     check_layout(stored, expected_layout, source=path)
 
 
+def read_policy_file(path: str) -> tuple[dict, bool]:
+    """(the file's contents, whether its folder's manifest vouched for it), read with torch.load
+    weights_only=True after the manifest check. A damaged, truncated or code-carrying file, or one
+    its manifest does not match, is a `manifest.PolicyFileError` (a ValueError): one line naming it."""
+    from .manifest import PolicyFileError, verify  # noqa: PLC0415
+
+    verified = verify(path)
+    try:
+        data = torch.load(path, weights_only=True, map_location="cpu")
+    except FileNotFoundError:
+        raise PolicyFileError(f"{path}: no such file") from None
+    except Exception as exc:  # noqa: BLE001 — whatever torch makes of a bad file, it is one clear line
+        text = str(exc).strip()
+        first = text.splitlines()[0] if text else type(exc).__name__
+        what = ("it holds code or objects a policy file never has (refused by torch.load weights_only)"
+                if "weights_only" in text or "Weights only" in text else f"unreadable ({first[:160]})")
+        raise PolicyFileError(f"{path}: not a usable policy file: {what}") from None
+    if not isinstance(data, dict) or not isinstance(data.get("metadata"), dict):
+        raise PolicyFileError(f"{path}: not a {POLICY_FORMAT} file (no metadata)")
+    return data, verified
+
+
 def load_policy(path: str, expected_layout: dict | None = None) -> Policy:
-    """Load a policy file (torch.load weights_only=True); a layout mismatch is a ValueError naming the field."""
-    data = torch.load(path, weights_only=True, map_location="cpu")
+    """Load a policy file (`read_policy_file`: manifest check, torch.load weights_only=True); a
+    layout mismatch is a ValueError naming the field. `Policy.metadata["verified"]` says whether a
+    manifest vouched for the file."""
+    data, verified = read_policy_file(path)
     if not isinstance(data, dict) or data.get("format") != POLICY_FORMAT:
         raise ValueError(f"{path}: not a {POLICY_FORMAT} file (field 'format' is "
                          f"{data.get('format') if isinstance(data, dict) else type(data).__name__!r})")
     if data.get("format_version") != POLICY_FORMAT_VERSION:
         raise ValueError(f"{path}: field 'format_version' is {data.get('format_version')!r}; "
                          f"this code reads {POLICY_FORMAT_VERSION}")
-    metadata = data["metadata"]
+    metadata = {**data["metadata"], "verified": verified}
     if expected_layout is not None:
         check_policy_layout(metadata, expected_layout, path)
     sac = data["sac"]

@@ -339,6 +339,9 @@ class Trainer:
         self.task.save_policy(os.path.join(folder, "task.pt"), self.policy_metadata("task"))
         if self.sup is not None:
             self.sup.save_policy(os.path.join(folder, "supervisor.pt"), self.policy_metadata("supervisor"))
+        from .manifest import write_manifest  # noqa: PLC0415
+
+        write_manifest(folder)
 
     def checkpoint_state(self) -> dict:
         st = self._state

@@ -102,6 +102,9 @@ class PolicyNode(Node):
 
         torch.set_num_threads(threads)
         self.policy = self._load_policy()
+        if not self.policy.metadata.get("verified"):
+            self.get_logger().warning(f"{self.policy_path}: no manifest.json beside it: loaded unverified "
+                                      f"(`dynshield manifest FOLDER` writes one)")
         if spaces.is_first_weight_map(self.policy.layout):
             self.get_logger().warning(
                 f"{self.policy_path}: trained with the first weight map (obstacle weights linear on [0, "
@@ -289,10 +292,10 @@ class SupervisorNode(PolicyNode):
         return per_tick, []
 
     def expected_layout(self) -> dict:
-        import torch  # noqa: PLC0415
+        from ..core.sac import read_policy_file  # noqa: PLC0415
 
         # the ablation's file says with_goal; the layout check covers every other field
-        meta = torch.load(self.policy_path, weights_only=True).get("metadata", {})
+        meta = read_policy_file(self.policy_path)[0]["metadata"]
         with_goal = bool(meta.get("layout", {}).get("with_goal", False))
         return spaces.layout(self.cfg, "supervisor", with_goal=with_goal)
 
