@@ -55,6 +55,8 @@ shield:
       # hard floor beyond the paper: a dynamic plan whose predicted gap to an obstacle falls below
       # 5 cm is replaced by the tuned shield's plan, or a stop (counted on /diagnostics)
       min_clearance_m: 0.05
+      # and check the first action against every return of the scan, not only each sector's nearest
+      check_scan_returns: true
 
 task_policy:
   ros__parameters:

@@ -10,6 +10,7 @@ shield:
   w_max: 1.0
   w_scale: linear         # linear | log
   min_clearance_m: 0.0    # optional hard floor on the dynamic plan's predicted gap (0: off; contact is always refused)
+  check_scan_returns: false  # beyond the paper: also check the first action against every scan return (on for the robot)
   tuned_r0: [1.0, 1.0]    # tuned (hard-constraint) shield
   tuned_clearance_m: 0.1  # δ: centre distance >= radius + δ
   default_weights: [1.0, 1.0, 0.2, 0.2, 0.2, 0.2]

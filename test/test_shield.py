@@ -229,7 +229,10 @@ def test_tuned_infeasible_is_the_minimum_violation_plan(tuned):
         o[0] *= rng.uniform(0.5, 1.0) * 0.3 / np.linalg.norm(o[0])  # inside the clearance
         tuned.reset(), ip.reset()
         res, want = tuned.solve(a, o), ip.solve(a, o)
-        if want.status != "fallback":
+        if res.reason.startswith("contact"):  # the minimum-violation plan would meet an obstacle: a stop
+            np.testing.assert_allclose(res.action, [0.0, 0.0])
+            continue
+        if not want.reason.startswith("infeasible"):
             continue
         n += 1
         assert res.status == "fallback" and res.reason.startswith("infeasible")

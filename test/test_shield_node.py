@@ -513,3 +513,28 @@ def test_a_reset_with_a_time_that_is_no_float_still_resets(fuzz_node):
     resets = fuzz_node.layer.counts["resets"]
     fuzz_node._on_event(String(data='{"event": "reset", "sim_time_s": 1' + "0" * 400 + "}"))  # float() overflows
     assert fuzz_node.layer.counts["resets"] == resets + 1
+
+
+def test_with_check_scan_returns_the_node_does_not_step_into_a_return_its_sector_point_hides(rig):
+    """One sector, two returns: A (0.25 m at 79°) is the sector's point, B (0.30 m at 7°) is
+    farther now but within the footprint after one step at full speed. As config/rosbot_xl.yaml
+    runs it (shield.check_scan_returns), the node's command keeps out of B and /diagnostics
+    names the refusal; with the comparison's defaults the same tick drives into B."""
+    n = CFG.lidar.n_beams
+    ranges = np.full(n, np.inf)
+    ranges[n // 2 + 2], ranges[n // 2 + 22] = 0.30, 0.25  # beams at 7.2° and 79.2°
+    ang = -math.pi + (n // 2 + 2) * 2 * math.pi / n
+    B = 0.30 * np.array([math.cos(ang), math.sin(ang)])
+    s = CFG.shield
+    w = [s.r0_max, s.r0_max, s.w_min, s.w_min, s.w_min, s.w_min]
+
+    def one_step_gap(a):
+        return float(np.hypot(*(np.array([a[0] * R.dt_s, 0.0]) - B))) - R.radius_m
+
+    blind = rig(mode="dynamic").tick(ranges=ranges, task=(R.v_max_mps, 0.0), weights=w)
+    assert blind is not None and one_step_gap(blind) <= 0  # the scene: without the check, contact
+    r = rig(mode="dynamic", **{"shield.check_scan_returns": True})
+    a = r.tick(ranges=ranges, task=(R.v_max_mps, 0.0), weights=w)
+    assert a is not None and one_step_gap(a) > 0
+    _, values = r.diag_values(ranges=ranges, task=(R.v_max_mps, 0.0), weights=w)
+    assert int(values["fallback_plan_contact"]) >= 1

@@ -100,6 +100,10 @@ class ShieldConfig:
     """Upper end of the supervisor's map to obstacle weights ω_j ∈ [w_min, w_max]."""
     w_scale: str = "linear"
     """Scale of the supervisor's map to obstacle weights: linear or log (log needs w_min > 0)."""
+    check_scan_returns: bool = False
+    """Also check the first action against every return of the scan, not only the sector points
+    (beyond the paper; stop where the next step would touch one). Off in the comparison config,
+    on in config/rosbot_xl.yaml."""
     min_clearance_m: float = 0.0
     """Optional hard floor (beyond the paper): a dynamic plan whose predicted gap falls below it is
     replaced by the tuned shield's plan, or a stop. 0: off; contact (gap ≤ 0) is always refused."""

@@ -171,7 +171,8 @@ def control_tick(cfg: Config, shield, task_policy, sup_policy, scan01: np.ndarra
                                                   smoother=smoother)
     from .scan import scan_points  # noqa: PLC0415
 
-    out = shield_step(shield, a_rl_vel, sectors, weights, cfg, scan_points(scan01, cfg))
+    points = scan_points(scan01, cfg) if cfg.shield.check_scan_returns else None
+    out = shield_step(shield, a_rl_vel, sectors, weights, cfg, points)
     return Tick(task_obs, a_rl, a_rl_vel, sup_obs, sup_a, weights, out, np.asarray(out.action, dtype=np.float64))
 
 

@@ -471,57 +471,41 @@ def plan_hazard(plan_actions: np.ndarray, obstacles: np.ndarray, cfg: Config, fl
     """Why a plan must not be applied ("" when it may): the check both shields end with.
 
     Against the M obstacle points the plan was made for:
-    - no obstacle touches the footprint now (every gap > 0): every predicted gap over the horizon
-      must stay above max(floor_m, 0) — or, for an obstacle already nearer than floor_m, not shrink;
-    - an obstacle touches now (gap ≤ 0): the first action must not shrink its gap.
+    - an obstacle that touches the footprint now (gap ≤ 0): the first action must not shrink its gap;
+    - every other obstacle: its predicted gap must stay above max(floor_m, 0) over the whole
+      horizon — or, for one already nearer than floor_m, not shrink below where it is.
     Against `scan_points` (K, 2), every return of the scan in base_link (beyond the paper: the M
-    sector points are a coarse picture of walls and pillars), the first action only: it must not
-    bring the footprint into contact with one, nor shrink the gap of one that already touches.
+    sector points are a coarse picture of walls and pillars), the first action only, with the same
+    rules at floor 0: it must not bring the footprint into contact with a return, nor shrink the
+    gap of one that already touches.
     A plan that fails is replaced by the stop (v = 0, ω = 0), which keeps every gap as it is.
     """
     r = cfg.robot
-    o = np.asarray(obstacles, dtype=np.float64).reshape(-1, 2)
     traj = rollout(plan_actions, r.dt_s)
-    touching = _touching_rule(o, traj, r.radius_m, "obstacle")
-    if touching:
-        return touching
-    if scan_points is not None and len(scan_points):
-        why = _touching_rule(np.asarray(scan_points, dtype=np.float64).reshape(-1, 2), traj, r.radius_m,
-                             "scan return", first_step_only=True)
-        if why:
-            return why
-    if touching is not None:  # an obstacle touches and the first action keeps its gap: nothing more to ask
-        return ""
-    gaps0 = np.linalg.norm(o, axis=1) - r.radius_m
-    g = obstacle_gaps(traj[1:, :2], o, r.radius_m)
+    o = np.asarray(obstacles, dtype=np.float64).reshape(-1, 2)
+    why = _gap_rules(o, obstacle_gaps(traj[1:, :2], o, r.radius_m), r.radius_m, floor_m, "obstacle")
+    if why or scan_points is None or not len(scan_points):
+        return why
+    pts = np.asarray(scan_points, dtype=np.float64).reshape(-1, 2)
+    return _gap_rules(pts, obstacle_gaps(traj[1:2, :2], pts, r.radius_m), r.radius_m, 0.0, "scan return")
+
+
+def _gap_rules(points: np.ndarray, g: np.ndarray, radius: float, floor_m: float, what: str) -> str:
+    """plan_hazard's two rules for points (P, 2) with predicted gaps g (K, P) over K steps."""
+    gaps0 = np.linalg.norm(points, axis=1) - radius
+    touching = gaps0 <= 0.0
+    closer = np.flatnonzero(touching & (g[0] < gaps0 - 1e-9))
+    if closer.size:
+        j = int(closer[0])
+        return (f"contact: {what} {j} already touches the footprint (gap {gaps0[j]:.3f} m) and the first "
+                f"action would shrink the gap to {g[0, j]:.3f} m")
     floor = np.where(gaps0 > floor_m, max(floor_m, 0.0), gaps0 - 1e-9)
-    bad = g <= floor[None, :] if floor_m <= 0.0 else g < floor[None, :]
+    bad = (g <= floor[None, :] if floor_m <= 0.0 else g < floor[None, :]) & ~touching[None, :]
     if not bad.any():
         return ""
     k, j = np.unravel_index(int(np.argmin(np.where(bad, g, np.inf))), g.shape)
     if g[k, j] <= 0.0:
-        return f"contact: the plan meets obstacle {j} at step {k + 1} (predicted gap {g[k, j]:.3f} m)"
-    return (f"clearance: predicted gap {g[k, j]:.3f} m to obstacle {j} at step {k + 1} is below "
+        step = "the first action meets" if g.shape[0] == 1 else f"the plan meets at step {k + 1}"
+        return f"contact: {step} {what} {j} (predicted gap {g[k, j]:.3f} m)"
+    return (f"clearance: predicted gap {g[k, j]:.3f} m to {what} {j} at step {k + 1} is below "
             f"shield.min_clearance_m={floor_m}")
-
-
-def _touching_rule(points: np.ndarray, traj: np.ndarray, radius: float, what: str,
-                   first_step_only: bool = False) -> str | None:
-    """For points already touching the footprint: the reason if the first action shrinks one's gap,
-    else "" (and the horizon check does not apply). None when no point touches; with
-    `first_step_only`, also the reason if the first action brings one into contact."""
-    gaps0 = np.linalg.norm(points, axis=1) - radius
-    g1 = obstacle_gaps(traj[1:2, :2], points, radius)[0]
-    touching = np.flatnonzero(gaps0 <= 0.0)
-    closer = touching[g1[touching] < gaps0[touching] - 1e-9]
-    if closer.size:
-        j = int(closer[0])
-        return (f"contact: {what} {j} already touches the footprint (gap {gaps0[j]:.3f} m) and the first "
-                f"action would shrink the gap to {g1[j]:.3f} m")
-    if first_step_only:
-        hit = np.flatnonzero((gaps0 > 0.0) & (g1 <= 0.0))
-        if hit.size:
-            j = int(hit[np.argmin(g1[hit])])
-            return f"contact: the first action meets {what} {j} (predicted gap {g1[j]:.3f} m)"
-        return ""
-    return "" if touching.size else None
