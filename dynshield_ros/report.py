@@ -173,6 +173,10 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
+RUN_ONLY_KEYS = ("checkpoint_every", "metrics_every", "torch_threads")
+"""Config keys that say how a run was kept, not what it trained: left out of a variant's changes."""
+
+
 def variants(runs: str, variants_dir: str) -> list[str]:
     """Table rows: each run under <variants_dir>/<env>/<name>/<seed> beside the comparison run of
     its method, env and seed, both at the last step both reached, with the settings that differ."""
@@ -188,8 +192,8 @@ def variants(runs: str, variants_dir: str) -> list[str]:
         with open(os.path.join(base_dir, "config.json"), encoding="utf-8") as f:
             base_cfg = json.load(f)
         a, b = _flat(base_cfg["config"]), _flat(var_cfg["config"])
-        diff = ", ".join(f"{k} {a.get(k)} → {b.get(k)}" for k in sorted(set(a) | set(b))
-                         if a.get(k) != b.get(k) and not k.startswith("extra.")) or "none"
+        diff = ", ".join(f"{k.removeprefix('extra.')} {a.get(k)} → {b.get(k)}" for k in sorted(set(a) | set(b))
+                         if a.get(k) != b.get(k) and k.rsplit(".", 1)[-1] not in RUN_ONLY_KEYS) or "none"
         tables = {"default": read_metrics(os.path.join(base_dir, "metrics.csv")), name: read_metrics(path)}
         step = max(set(tables["default"]["step"].astype(int)) & set(tables[name]["step"].astype(int)), default=None)
         if step is None:

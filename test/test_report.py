@@ -38,7 +38,7 @@ def test_a_variant_run_is_shown_beside_its_comparison_run_at_the_common_step(tmp
         d = root / "env2" / name / "0"
         d.mkdir(parents=True)
         (d / "config.json").write_text(_json.dumps({"method": "ours", "config": {"shield": {"n_starts": n_starts},
-                                                                                 "extra": {"x": n_starts}}}))
+                                                                                 "extra": {"train": {"checkpoint_every": n_starts}}}}))
         lines = ["step,episodes,goals,collisions,stuck,goals_to_collisions"]
         lines += [f"{s},{s // 100},{s // 10},{s // 1000 + n_starts},1,{(s // 10) / (s // 1000 + n_starts):.4f}"
                   for s in steps]
@@ -52,6 +52,13 @@ def test_a_variant_run_is_shown_beside_its_comparison_run_at_the_common_step(tmp
     assert "| env2 | ours | 0 | ours_two_starts | 2000 | 200 | 4 | 1 | 20 | 50.00 | shield.n_starts 10 → 2 |" in rows
     assert "| env2 | ours | 0 | ours_orphan | 1000 | 100 | 3 | 1 | 10 | 33.33 | shield.n_starts 10 → 2 |" in rows
     assert report.variants(str(tmp_path / "none"), str(tmp_path / "variants")) == []
+    # a training setting is a change (how the run was kept, e.g. checkpoint_every above, is not)
+    cfg_path = tmp_path / "variants" / "env2" / "ours_two_starts" / "0" / "config.json"
+    cfg = _json.loads(cfg_path.read_text())
+    cfg["config"]["extra"]["train"]["r_collision"] = 1000.0
+    cfg_path.write_text(_json.dumps(cfg))
+    rows = report.variants(str(tmp_path / "runs"), str(tmp_path / "variants"))
+    assert any(r.endswith("| train.r_collision None → 1000.0, shield.n_starts 10 → 2 |") for r in rows), rows
 
 
 def test_claims_say_whether_the_deciding_difference_is_beyond_the_seeds_spread():
