@@ -59,6 +59,7 @@ def test_a_folder_with_a_manifest_loads_verified_and_the_shipped_ones_verify():
                     assert verify(os.path.join(d, name)), f"{d}/{name} has no manifest entry"
     manifest = json.load(open(os.path.join(ROOT, "policies", "env1", "ours", "manifest.json")))
     assert set(manifest["sha256"]) == {"task.pt", "supervisor.pt", "config.json"} and manifest["config_sha256"]
+    assert load_policy(os.path.join(ROOT, "policies", "env1", "ours", "task.pt")).verified
 
 
 @pytest.mark.parametrize("how", ["overwritten", "truncated", "code"])

@@ -572,6 +572,8 @@ class Policy:
         self.actor = actor.eval().requires_grad_(False)
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.metadata, self.sac = metadata, sac
+        self.verified = False
+        """Whether the manifest beside the file vouched for it (set by load_policy)."""
         self.gen = torch.Generator().manual_seed(seed)
         # The deterministic action tanh(mean(obs)) in float32 numpy: for one observation per tick the
         # few matrix-vector products cost less than torch's per-call work (tensor wrapping,
@@ -633,8 +635,8 @@ def read_policy_file(path: str) -> tuple[dict, bool]:
 
 def load_policy(path: str, expected_layout: dict | None = None) -> Policy:
     """Load a policy file (`read_policy_file`: manifest check, torch.load weights_only=True); a
-    layout mismatch is a ValueError naming the field. `Policy.metadata["verified"]` says whether a
-    manifest vouched for the file."""
+    layout mismatch is a ValueError naming the field. `Policy.verified` says whether a manifest
+    vouched for the file."""
     data, verified = read_policy_file(path)
     if not isinstance(data, dict) or data.get("format") != POLICY_FORMAT:
         raise ValueError(f"{path}: not a {POLICY_FORMAT} file (field 'format' is "
@@ -642,10 +644,12 @@ def load_policy(path: str, expected_layout: dict | None = None) -> Policy:
     if data.get("format_version") != POLICY_FORMAT_VERSION:
         raise ValueError(f"{path}: field 'format_version' is {data.get('format_version')!r}; "
                          f"this code reads {POLICY_FORMAT_VERSION}")
-    metadata = {**data["metadata"], "verified": verified}
+    metadata = data["metadata"]
     if expected_layout is not None:
         check_policy_layout(metadata, expected_layout, path)
     sac = data["sac"]
     actor = Actor(data["obs_dim"], data["act_dim"], tuple(sac["hidden"]), sac["log_std_min"], sac["log_std_max"])
     actor.load_state_dict(data["actor"])
-    return Policy(actor, data["obs_dim"], data["act_dim"], metadata, sac)
+    policy = Policy(actor, data["obs_dim"], data["act_dim"], metadata, sac)
+    policy.verified = verified
+    return policy

@@ -102,7 +102,7 @@ class PolicyNode(Node):
 
         torch.set_num_threads(threads)
         self.policy = self._load_policy()
-        if not self.policy.metadata.get("verified"):
+        if not getattr(self.policy, "verified", False):
             self.get_logger().warning(f"{self.policy_path}: no manifest.json beside it: loaded unverified "
                                       f"(`dynshield manifest FOLDER` writes one)")
         if spaces.is_first_weight_map(self.policy.layout):
