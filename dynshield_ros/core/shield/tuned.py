@@ -214,7 +214,8 @@ class TunedShield:
         self.rescues = 0
         """Solves handed to IPOPT by the compiled backend since construction."""
         self.refused = 0
-        """Minimum-violation plans refused by `plan_hazard` (they would accept contact) since construction."""
+        """Plans refused by `plan_hazard` since construction (a minimum-violation plan that would accept
+        contact, or with scan returns a first action into one)."""
 
     # -- compiled barrier method
     def _bind_compiled(self) -> None:
@@ -254,11 +255,19 @@ class TunedShield:
               scan_points: np.ndarray | None = None) -> ShieldResult:
         """a_RL (2,) physical (v, ω); obstacles (M, 2) in base_link [m]; `weights` is ignored;
         scan_points (K, 2): every return of the scan, for the first action's contact check (`plan_hazard`)."""
-        self._scan_points = scan_points
         t0 = time.perf_counter()
         a, o = _check_inputs(a_rl, obstacles, self.M)
-        if self._c_solve is None:
-            return self._solve_ipopt(a, o, t0, {})
+        res = self._solve_ipopt(a, o, t0, {}) if self._c_solve is None else self._solve_compiled(a, o, t0)
+        hazard = plan_hazard(res.plan_actions, o, self.cfg, scan_points=scan_points)
+        if not hazard:
+            return res
+        self.refused += 1  # e.g. a minimum-violation plan that would accept contact: stop instead
+        self._warm = None
+        plan = np.tile(self.bounds.stop(), (self.T, 1))
+        return ShieldResult(plan[0].copy(), rollout(plan, self.cfg.robot.dt_s), plan, res.cost, "fallback",
+                            f"{hazard}; stopping", res.iterations, time.perf_counter() - t0, res.info)
+
+    def _solve_compiled(self, a: np.ndarray, o: np.ndarray, t0: float) -> ShieldResult:
         n = 2 * self.T
         warm = self._warm is not None
         self._P[:2], self._P[2:2 + 2 * self.M] = a, o.reshape(-1)
@@ -286,13 +295,6 @@ class TunedShield:
 
     def _result(self, plan, traj, cost, viol, o, iters, t0, info) -> ShieldResult:
         info["violation_m"] = viol
-        hazard = plan_hazard(plan, o, self.cfg, scan_points=getattr(self, "_scan_points", None))
-        if hazard:  # the minimum-violation plan would accept contact: stop instead
-            self.refused += 1
-            self._warm = None
-            plan = np.tile(self.bounds.stop(), (self.T, 1))
-            return ShieldResult(plan[0].copy(), rollout(plan, self.cfg.robot.dt_s), plan, cost, "fallback",
-                                f"{hazard}; stopping", iters, time.perf_counter() - t0, info)
         self._warm = np.concatenate([plan[1:], plan[-1:]]).reshape(-1)
         status, reason = "optimal", ""
         if viol > 1e-6:
