@@ -299,27 +299,28 @@ class GuardedShield:
         for s in {id(s): s for s in (self.primary, self.tuned) if s is not None}.values():
             s.reset()
 
-    def _try(self, shield, is_tuned: bool, a_rl, obstacles, weights, points=None) -> tuple[Any, str, float]:
-        """One solver call → (result or None, failure reason or 'tuned_infeasible' or '', seconds)."""
+    def _try(self, shield, is_tuned: bool, a_rl, obstacles, weights, points=None) -> tuple[Any, str, float, str]:
+        """One solver call → (result or None, failure reason or 'tuned_infeasible' or '', seconds,
+        the shield's own words for a refused plan or '')."""
         t0 = self.clock()
         try:
             res = shield_step(shield, a_rl, obstacles, None if is_tuned else weights, self.cfg, points)
         except Exception:  # noqa: BLE001 — any solver error is a solver failure, never a crash
-            return None, "solver_exception", self.clock() - t0
+            return None, "solver_exception", self.clock() - t0, ""
         dt = self.clock() - t0
         a = np.asarray(res.action, dtype=np.float64).reshape(-1)
         if a.shape != (2,) or not np.all(np.isfinite(a)):
-            return None, "solver_nonfinite", dt
+            return None, "solver_nonfinite", dt, ""
         if dt > self.budget_s:
-            return None, "solver_over_budget", dt
+            return None, "solver_over_budget", dt, ""
         if res.status == "fallback":
             if res.reason.startswith(("contact", "clearance")):
-                self.refusal = res.reason
-                return None, "plan_contact" if res.reason.startswith("contact") else "plan_below_clearance", dt
+                code = "plan_contact" if res.reason.startswith("contact") else "plan_below_clearance"
+                return None, code, dt, res.reason
             if is_tuned and res.reason.startswith("infeasible"):
-                return res, "tuned_infeasible", dt  # the defined minimum-violation plan
-            return None, "solver_failure" if is_tuned else "solver_not_converged", dt
-        return res, "", dt
+                return res, "tuned_infeasible", dt, ""  # the defined minimum-violation plan
+            return None, "solver_failure" if is_tuned else "solver_not_converged", dt, ""
+        return res, "", dt, ""
 
     def solve(self, a_rl: np.ndarray, obstacles: np.ndarray, weights: np.ndarray | None,
               use_tuned: bool = False, points: np.ndarray | None = None) -> Solve:
@@ -327,32 +328,32 @@ class GuardedShield:
         points (K, 2) every scan return, or None."""
         reasons: list[str] = []
         total = 0.0
-        self.refusal = ""
         if self.mode == "passthrough":
             shield, is_tuned = None, False
         elif use_tuned or self.mode == "tuned":
             shield, is_tuned = self.tuned if self.mode != "tuned" else self.primary, True
         else:
             shield, is_tuned = self.primary, False
-        res, why, dt = self._try(shield, is_tuned, a_rl, obstacles, weights, points)
+        res, why, dt, refusal = self._try(shield, is_tuned, a_rl, obstacles, weights, points)
         total += dt
         if why:
             reasons.append(why)
         used_fallback_shield = use_tuned
         if res is None and not is_tuned and self.solver_fallback == "tuned" and self.tuned is not None:
-            res, why, dt = self._try(self.tuned, True, a_rl, obstacles, None, points)
+            res, why, dt, refused_too = self._try(self.tuned, True, a_rl, obstacles, None, points)
+            refusal = refused_too or refusal
             total += dt
             if why:
                 reasons.append(why)
             used_fallback_shield = True
         if res is None:
-            return Solve(self.policy.stop(), None, "stop", reasons, total, self.refusal)
+            return Solve(self.policy.stop(), None, "stop", reasons, total, refusal)
         action = self.policy.clip(np.asarray(res.action, dtype=np.float64).reshape(2))
         if isinstance(res, PassthroughResult):
             status = "passthrough"
         else:
             status = "tuned" if used_fallback_shield else "optimal"
-        return Solve(action, res, status, reasons, total, self.refusal)
+        return Solve(action, res, status, reasons, total, refusal)
 
 
 # ----------------------------------------------------------------------------- the layer
