@@ -53,7 +53,7 @@ def profile_config(params: dict) -> core_config.Config:
 
 
 def check_policies(policy_dir: str, cfg: core_config.Config) -> list[tuple[str, bool, str]]:
-    from .core.sac import load_policy, read_policy_file  # noqa: PLC0415
+    from .core.sac import load_policy  # noqa: PLC0415
 
     out = []
     for agent in ("task", "supervisor"):
@@ -62,8 +62,7 @@ def check_policies(policy_dir: str, cfg: core_config.Config) -> list[tuple[str, 
             out.append((f"policy {agent}", False, f"{path}: missing"))
             continue
         try:
-            with_goal = bool(read_policy_file(path)[0]["metadata"].get("layout", {}).get("with_goal", False))
-            load_policy(path, spaces.layout(cfg, agent, with_goal=with_goal))
+            load_policy(path, lambda meta, agent=agent: spaces.expected_layout(cfg, agent, meta))
             out.append((f"policy {agent}", True, path))
         except Exception as exc:  # the reason is the message
             out.append((f"policy {agent}", False, str(exc)))

@@ -633,10 +633,11 @@ def read_policy_file(path: str) -> tuple[dict, bool]:
     return data, verified
 
 
-def load_policy(path: str, expected_layout: dict | None = None) -> Policy:
+def load_policy(path: str, expected_layout: dict | Callable[[dict], dict] | None = None) -> Policy:
     """Load a policy file (`read_policy_file`: manifest check, torch.load weights_only=True); a
-    layout mismatch is a ValueError naming the field. `Policy.verified` says whether a manifest
-    vouched for the file."""
+    layout mismatch is a ValueError naming the field. `expected_layout` may be a function of the
+    file's metadata (the ablation's supervisor says with_goal itself). `Policy.verified` says
+    whether a manifest vouched for the file."""
     data, verified = read_policy_file(path)
     if not isinstance(data, dict) or data.get("format") != POLICY_FORMAT:
         raise ValueError(f"{path}: not a {POLICY_FORMAT} file (field 'format' is "
@@ -645,6 +646,8 @@ def load_policy(path: str, expected_layout: dict | None = None) -> Policy:
         raise ValueError(f"{path}: field 'format_version' is {data.get('format_version')!r}; "
                          f"this code reads {POLICY_FORMAT_VERSION}")
     metadata = data["metadata"]
+    if callable(expected_layout):
+        expected_layout = expected_layout(metadata)
     if expected_layout is not None:
         check_policy_layout(metadata, expected_layout, path)
     sac = data["sac"]

@@ -158,6 +158,13 @@ def layout(cfg: Config, agent: str, with_goal: bool = False) -> dict:
     return base
 
 
+def expected_layout(cfg: Config, agent: str, metadata: dict) -> dict:
+    """The layout a policy file of `agent` must have under `cfg`; whether a supervisor sees the goal
+    (the ablation) is the file's own (`metadata` as stored in it)."""
+    stored = metadata.get("layout", {}) if isinstance(metadata, dict) else {}
+    return layout(cfg, agent, with_goal=bool(isinstance(stored, dict) and stored.get("with_goal", False)))
+
+
 FIRST_MAP_FIELDS = ("w_min", "w_scale")
 """Layout fields that supervisor files of the first generation lack: they map obstacle weights
 linearly onto [0, w_max]; `supervisor_action_to_weights(first_map=True)` applies that map."""

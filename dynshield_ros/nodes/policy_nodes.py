@@ -63,7 +63,7 @@ class PolicyNode(Node):
     """What both policy nodes share: parameters, policy loading, the tick gate, diagnostics.
 
     Subclasses define AGENT, OUTPUT, TICKS_ON_SCAN, `input_spec()` → (per-tick inputs, latest inputs),
-    `expected_layout()`, `compute(values)` and `publish(out)`.
+    `compute(values)` and `publish(out)`.
     """
 
     AGENT = ""
@@ -150,7 +150,7 @@ class PolicyNode(Node):
         if not os.path.exists(self.policy_path):
             raise ValueError(f"policy_path={self.policy_path!r}: no such file; train one with "
                              f"`dynshield train` or pass -p policy_path:=FILE")
-        return load_policy(self.policy_path, self.expected_layout())
+        return load_policy(self.policy_path, lambda meta: spaces.expected_layout(self.cfg, self.AGENT, meta))
 
     def _put(self, name: str, msg) -> None:
         now = time.monotonic()
@@ -241,9 +241,6 @@ class TaskPolicyNode(PolicyNode):
         per_tick = list(dict.fromkeys(["scan", "odom", self.prev_input()]))
         return (per_tick + ["goal"], []) if self.goal_per_tick else (per_tick, ["goal"])
 
-    def expected_layout(self) -> dict:
-        return spaces.layout(self.cfg, "task")
-
     def compute(self, values: dict) -> np.ndarray:
         scan01, _sectors = ros_io.scan_msg_to_arrays(values["scan"], self.cfg, self.mount)
         pose = ros_io.odom_to_pose(values["odom"])
@@ -290,14 +287,6 @@ class SupervisorNode(PolicyNode):
             per_tick = list(dict.fromkeys(per_tick + ["odom"]))
             return (per_tick + ["goal"], []) if self.goal_per_tick else (per_tick, ["goal"])
         return per_tick, []
-
-    def expected_layout(self) -> dict:
-        from ..core.sac import read_policy_file  # noqa: PLC0415
-
-        # the ablation's file says with_goal; the layout check covers every other field
-        meta = read_policy_file(self.policy_path)[0]["metadata"]
-        with_goal = bool(meta.get("layout", {}).get("with_goal", False))
-        return spaces.layout(self.cfg, "supervisor", with_goal=with_goal)
 
     def compute(self, values: dict) -> np.ndarray:
         scan01, sectors = ros_io.scan_msg_to_arrays(values["scan"], self.cfg, self.mount)
