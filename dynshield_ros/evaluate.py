@@ -73,9 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         if mode == "dynamic" and args.supervisor == "policy" and os.path.exists(sup_path):
             sup = load_policy(sup_path, spaces.layout(cfg, "supervisor", with_goal=sup_goal))
             if spaces.is_first_weight_map(sup.layout):
-                print(f"note: {sup_path}: trained with the first weight map (obstacle weights linear on "
-                      f"[0, {cfg.shield.w_max}]); its weights are raised to shield.w_min={cfg.shield.w_min}",
-                      file=sys.stderr)
+                print(f"note: {spaces.first_map_note(sup_path, cfg)}", file=sys.stderr)
         if cfg.shield.weight_smoothing and sup is None:
             raise ValueError(f"shield.weight_smoothing={cfg.shield.weight_smoothing}: smooths a supervisor's weights; "
                              f"this evaluation has none (shield {mode!r}, supervisor {args.supervisor!r})")

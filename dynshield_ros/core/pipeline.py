@@ -14,6 +14,7 @@ import numpy as np
 
 from . import spaces
 from .config import Config
+from .scan import scan_points
 
 METHODS = ("ours", "ours_goal", "sac", "sac_lag", "sac_pid", "mpc_tuned")
 # method -> (shield mode, has supervisor, supervisor sees the goal, task variant)
@@ -169,8 +170,6 @@ def control_tick(cfg: Config, shield, task_policy, sup_policy, scan01: np.ndarra
         sup_obs, sup_a, weights = supervisor_step(sup_policy, scan01, a_rl_vel, a_prev_vel, sectors, cfg, goal_feat,
                                                   deterministic=deterministic, action=sup_action,
                                                   smoother=smoother)
-    from .scan import scan_points  # noqa: PLC0415
-
     points = scan_points(scan01, cfg) if cfg.shield.check_scan_returns else None
     out = shield_step(shield, a_rl_vel, sectors, weights, cfg, points)
     return Tick(task_obs, a_rl, a_rl_vel, sup_obs, sup_a, weights, out, np.asarray(out.action, dtype=np.float64))

@@ -42,6 +42,12 @@ def is_first_weight_map(layout: dict | None) -> bool:
     return isinstance(layout, dict) and layout.get("agent") == "supervisor" and "w_min" not in layout
 
 
+def first_map_note(path: str, cfg: Config) -> str:
+    """What loaders say of a first-generation supervisor file."""
+    return (f"{path}: trained with the first weight map (obstacle weights linear on [0, {cfg.shield.w_max}]); "
+            f"its weights are raised to shield.w_min={cfg.shield.w_min} so that no obstacle is switched off")
+
+
 def supervisor_action_to_weights(a: np.ndarray, cfg: Config, first_map: bool = False) -> np.ndarray:
     """Supervisor action in [-1, 1]^(2+M) → (r_v, r_ω, ω_1..ω_M).
 

@@ -106,10 +106,7 @@ class PolicyNode(Node):
             self.get_logger().warning(f"{self.policy_path}: no manifest.json beside it: loaded unverified "
                                       f"(`dynshield manifest FOLDER` writes one)")
         if spaces.is_first_weight_map(self.policy.layout):
-            self.get_logger().warning(
-                f"{self.policy_path}: trained with the first weight map (obstacle weights linear on [0, "
-                f"{self.cfg.shield.w_max}]); its weights are raised to shield.w_min={self.cfg.shield.w_min} "
-                f"so that no obstacle is switched off")
+            self.get_logger().warning(spaces.first_map_note(self.policy_path, self.cfg))
         # the output exists before any input is subscribed: whoever waits for our subscriptions
         # (the lockstep simulator) finds the publisher already there
         msg_type, param, default = self.OUTPUT

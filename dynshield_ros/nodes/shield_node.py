@@ -108,9 +108,9 @@ class ShieldNode(Node):
         t0 = time.perf_counter()
         try:
             scan01, sectors = ros_io.scan_msg_to_arrays(msg, self.cfg, self.mount)
+            problem = "" if np.all(np.isfinite(sectors)) else "non-finite sector points"
+            # the same adapted scan as the sectors: finite with them
             points = scan_points(scan01, self.cfg) if self.cfg.shield.check_scan_returns else None
-            finite = np.all(np.isfinite(sectors)) and (points is None or np.all(np.isfinite(points)))
-            problem = "" if finite else "non-finite points"
         except Exception as exc:  # noqa: BLE001 — a malformed scan is a bad source, never a crash
             sectors, points, problem = None, None, f"malformed: {exc}"
         if problem:
