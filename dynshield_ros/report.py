@@ -177,29 +177,47 @@ RUN_ONLY_KEYS = ("checkpoint_every", "metrics_every", "torch_threads")
 """Config keys that say how a run was kept, not what it trained: left out of a variant's changes."""
 
 
-def variants(runs: str, variants_dir: str) -> list[str]:
-    """Table rows: each run under <variants_dir>/<env>/<name>/<seed> beside the comparison run of
-    its method, env and seed, both at the last step both reached, with the settings that differ."""
+def _variant_runs(runs: str, variants_dir: str):
+    """(env, name, seed, its config.json, its metrics, comparison run folder or None) of each run
+    under <variants_dir>/<env>/<name>/<seed>; the comparison run is <runs>/<env>/<method>/<seed>."""
     from .plot import iter_runs, read_metrics  # noqa: PLC0415
 
-    rows = []
     for env, name, seed, path in iter_runs(variants_dir):
         with open(os.path.join(os.path.dirname(path), "config.json"), encoding="utf-8") as f:
             var_cfg = json.load(f)
         base_dir = os.path.join(runs, env, var_cfg["method"], seed)
-        if not os.path.exists(os.path.join(base_dir, "metrics.csv")):
+        yield (env, name, seed, var_cfg, read_metrics(path),
+               base_dir if os.path.exists(os.path.join(base_dir, "metrics.csv")) else None)
+
+
+def _at_step(m: dict, step: int) -> dict:
+    return {k: v[m["step"] == step][0] for k, v in m.items()}
+
+
+def _steps(m: dict) -> set:
+    return set(m["step"].astype(int)) if len(m) else set()
+
+
+def variants(runs: str, variants_dir: str) -> list[str]:
+    """Table rows: each run under <variants_dir>/<env>/<name>/<seed> beside the comparison run of
+    its method, env and seed, both at the last step both reached, with the settings that differ."""
+    from .plot import read_metrics  # noqa: PLC0415
+
+    rows = []
+    for env, name, seed, var_cfg, var_m, base_dir in _variant_runs(runs, variants_dir):
+        if base_dir is None:
             continue
         with open(os.path.join(base_dir, "config.json"), encoding="utf-8") as f:
             base_cfg = json.load(f)
         a, b = _flat(base_cfg["config"]), _flat(var_cfg["config"])
         diff = ", ".join(f"{k.removeprefix('extra.')} {a.get(k)} → {b.get(k)}" for k in sorted(set(a) | set(b))
                          if a.get(k) != b.get(k) and k.rsplit(".", 1)[-1] not in RUN_ONLY_KEYS) or "none"
-        tables = {"default": read_metrics(os.path.join(base_dir, "metrics.csv")), name: read_metrics(path)}
-        step = max(set(tables["default"]["step"].astype(int)) & set(tables[name]["step"].astype(int)), default=None)
+        tables = {"default": read_metrics(os.path.join(base_dir, "metrics.csv")), name: var_m}
+        step = max(_steps(tables["default"]) & _steps(var_m), default=None)
         if step is None:
             continue
         for label, m in tables.items():
-            r = {k: v[m["step"] == step][0] for k, v in m.items()}
+            r = _at_step(m, step)
             rows.append(f"| {env} | {var_cfg['method']} | {seed} | {label} | {step} | {int(r['goals'])} | "
                         f"{int(r['collisions'])} | {int(r['stuck'])} | {int(r['episodes'])} | "
                         f"{r['goals_to_collisions']:.2f} | {diff if label == name else ''} |")
@@ -213,26 +231,23 @@ def pilot_rows(runs: str, variants_dir: str, steps=PILOT_STEPS) -> list[str]:
     """Table rows: every variant run and the comparison run of its method, env and seed, at each
     of `steps` both reached: accumulated goals, collisions, stuck, and the agents' entropy
     temperatures α and mean log π there (nan where a run did not log them)."""
-    from .plot import iter_runs, read_metrics  # noqa: PLC0415
+    from .plot import read_metrics  # noqa: PLC0415
 
     def row(env, method, seed, label, m, step):
-        r = {k: v[m["step"] == step][0] for k, v in m.items()}
+        r = _at_step(m, step)
         f = lambda k: f"{r[k]:.3g}" if k in r and np.isfinite(r[k]) else "–"  # noqa: E731
         return (f"| {env} | {method} | {seed} | {label} | {step} | {int(r['goals'])} | {int(r['collisions'])} | "
                 f"{int(r['stuck'])} | {int(r['episodes'])} | {f('supervisor_alpha')} | {f('supervisor_log_pi')} | "
                 f"{f('task_alpha')} |")
 
     out, done = [], set()
-    for env, name, seed, path in iter_runs(variants_dir):
-        with open(os.path.join(os.path.dirname(path), "config.json"), encoding="utf-8") as f:
-            method = json.load(f)["method"]
-        m = read_metrics(path)
-        base_path = os.path.join(runs, env, method, seed, "metrics.csv")
-        base = read_metrics(base_path) if os.path.exists(base_path) else {}
+    for env, name, seed, var_cfg, m, base_dir in _variant_runs(runs, variants_dir):
+        method = var_cfg["method"]
+        base = read_metrics(os.path.join(base_dir, "metrics.csv")) if base_dir else {}
         for step in steps:
-            if not len(m) or step not in set(m["step"].astype(int)):
+            if step not in _steps(m):
                 continue
-            if base and (env, method, seed, step) not in done and step in set(base["step"].astype(int)):
+            if (env, method, seed, step) not in done and step in _steps(base):
                 out.append(row(env, method, seed, "comparison", base, step))
                 done.add((env, method, seed, step))
             out.append(row(env, method, seed, name, m, step))
