@@ -25,6 +25,7 @@ import torch
 from . import config as core_config
 from . import spaces
 from .config import Config, code_version
+from .manifest import write_manifest
 from .pipeline import (METHOD_SPEC, check_method, control_tick, make_shield, observe, supervisor_reward,
                        task_reward, task_step)
 from .replay import ReplayBuffer
@@ -339,8 +340,6 @@ class Trainer:
         self.task.save_policy(os.path.join(folder, "task.pt"), self.policy_metadata("task"))
         if self.sup is not None:
             self.sup.save_policy(os.path.join(folder, "supervisor.pt"), self.policy_metadata("supervisor"))
-        from .manifest import write_manifest  # noqa: PLC0415
-
         write_manifest(folder)
 
     def checkpoint_state(self) -> dict:
