@@ -11,7 +11,7 @@ source scripts/env.sh
 run=$1 env=$2 method=$3 dst=policies/$2/$3
 [ -f "$run/task.pt" ] || { echo "$run has no task.pt: is the run finished?" >&2; exit 1; }
 trained() {  # exits (set -e) where the folder has no metrics.csv with a step
-  python -c "import sys; from dynshield_ros.report import policy_steps; s = policy_steps(sys.argv[1])
+  python -c "import sys; from dynshield_ros.cli.report import policy_steps; s = policy_steps(sys.argv[1])
 sys.exit(f'{sys.argv[1]} has no metrics.csv with a step') if s is None else print(s)" "$1"
 }
 new=$(trained "$run")
@@ -22,7 +22,7 @@ if [ -f "$dst/metrics.csv" ]; then
     exit 0
   fi
   if [ "$old" -lt "$new" ]; then  # keep the replaced policy's evaluations (own, noshield, variants)
-    python -c "import sys; from dynshield_ros.report import keep_replaced_evaluations as k; k('results', *sys.argv[1:])" \
+    python -c "import sys; from dynshield_ros.cli.report import keep_replaced_evaluations as k; k('results', *sys.argv[1:])" \
       "$env" "$method" "$dst"
   fi
 fi

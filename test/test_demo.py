@@ -6,11 +6,12 @@ import subprocess
 import sys
 import time
 
-from dynshield_ros.core.config import default_config
-from dynshield_ros.demo_monitor import stop_point
-from dynshield_ros.recording import read_info, read_messages
 from conftest import unique_domain_id
 from policy_files import make_policy_files
+
+from dynshield_ros.cli.demo_monitor import stop_point
+from dynshield_ros.core.config import default_config
+from dynshield_ros.ros.recording import read_info, read_messages
 
 
 def _env():
@@ -65,7 +66,7 @@ def test_demo_refuses_a_limit_below_one():
 def test_weight_smoothing_goes_to_the_supervisor_node_only_and_is_range_checked(capsys):
     from argparse import Namespace  # noqa: PLC0415
 
-    from dynshield_ros import demo  # noqa: PLC0415
+    from dynshield_ros.cli import demo  # noqa: PLC0415
 
     args = Namespace(env="env1", seed=0, mode="dynamic", supervisor=True, policy="p", weight_smoothing=0.8)
     params = {n: demo.node_params(args, n) for n in demo.NODES}

@@ -6,10 +6,16 @@ import os
 import numpy as np
 import pytest
 
-from dynshield_ros import evaluate as evaluate_cli
+from dynshield_ros.cli import evaluate as evaluate_cli
 from dynshield_ros.core import config as core_config
 from dynshield_ros.core import spaces
-from dynshield_ros.core.evaluate import at_bounds, evaluate, interventions, r0_jumps, turn_reversals
+from dynshield_ros.core.evaluate import (
+    at_bounds,
+    evaluate,
+    interventions,
+    r0_jumps,
+    turn_reversals,
+)
 from dynshield_ros.core.pipeline import WeightSmoother
 from dynshield_ros.core.sac import load_policy
 

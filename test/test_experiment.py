@@ -5,8 +5,8 @@ import os
 import numpy as np
 import pytest
 
-from dynshield_ros import experiment, train_cli
-from dynshield_ros.cli import parse_sets
+from dynshield_ros.cli import experiment, parse_sets
+from dynshield_ros.cli import train as train_cli
 
 TINY = ["--set", "start_steps=40", "--set", "update_after=40", "--set", "metrics_every=40",
         "--set", "checkpoint_every=40", "--set", "buffer_size=500",

@@ -2,7 +2,7 @@
 every parameter says what it is for."""
 import os
 
-from dynshield_ros import params
+from dynshield_ros.cli import params
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DOC = os.path.join(ROOT, "docs", "parameters.md")

@@ -6,17 +6,17 @@ shield_node on one executor, against core.pipeline.control_tick driving core.wor
 import numpy as np
 import pytest
 from geometry_msgs.msg import Twist
+from policy_files import make_policy_files
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rosutil import spin_until
 
-from dynshield_ros import ros_io
 from dynshield_ros.core.config import default_config
 from dynshield_ros.core.pipeline import control_tick, make_shield, observe
 from dynshield_ros.core.sac import load_policy
 from dynshield_ros.core.world import World
-from policy_files import make_policy_files
-from rosutil import spin_until
+from dynshield_ros.ros import convert, qos
 
 STEPS = 200
 SEED = 5
@@ -64,7 +64,7 @@ def test_node_graph_matches_in_process_loop(ros_context, tmp_path, mode):
         nodes.append(mk(SupervisorNode, policy_path=f"{folder}/supervisor.pt"))
     probe = Node("probe", context=ros_context)
     got = []
-    probe.create_subscription(Twist, "/cmd_vel", lambda m: got.append(ros_io.twist_to_vel(m)), ros_io.CMD_QOS)
+    probe.create_subscription(Twist, "/cmd_vel", lambda m: got.append(convert.twist_to_vel(m)), qos.CMD_QOS)
     ex = SingleThreadedExecutor(context=ros_context)
     for n in nodes + [probe]:
         ex.add_node(n)

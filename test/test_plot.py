@@ -6,7 +6,7 @@ import struct
 
 import pytest
 
-from dynshield_ros import plot
+from dynshield_ros.cli import plot
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CSV = os.path.join(ROOT, "results", "runs", "env1", "ours", "0", "metrics.csv")

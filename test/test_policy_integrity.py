@@ -6,13 +6,13 @@ import shutil
 
 import pytest
 import torch
+from policy_files import make_policy_files
 
-from dynshield_ros import evaluate as evaluate_cli
+from dynshield_ros.cli import evaluate as evaluate_cli
 from dynshield_ros.core.config import default_config
 from dynshield_ros.core.manifest import PolicyFileError, verify, write_manifest
 from dynshield_ros.core.sac import load_policy
 from dynshield_ros.nodes import policy_nodes
-from policy_files import make_policy_files
 
 CFG = default_config("env1")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -3,19 +3,24 @@ import numpy as np
 import pytest
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Twist
+from policy_files import make_policy_files
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rosutil import Collector, spin_until
 from std_msgs.msg import Float32MultiArray, String
 
-from dynshield_ros import ros_io
 from dynshield_ros.core.config import default_config, from_dict
-from dynshield_ros.core.pipeline import WeightSmoother, observe, supervisor_step, task_step
+from dynshield_ros.core.pipeline import (
+    WeightSmoother,
+    observe,
+    supervisor_step,
+    task_step,
+)
 from dynshield_ros.core.sac import load_policy
 from dynshield_ros.core.world import World
 from dynshield_ros.nodes.policy_nodes import SupervisorNode, TaskPolicyNode
-from policy_files import make_policy_files
-from rosutil import Collector, spin_until
+from dynshield_ros.ros import convert, diagnostics, qos
 
 CFG = default_config("env1")
 
@@ -48,9 +53,9 @@ def _world_msgs(seed=0):
     w = World(CFG)
     res = w.reset(seed)
     res = w.step(0.2, 0.1)
-    stamp = ros_io.ns_to_stamp(200_000_000)
-    msgs = (ros_io.make_scan_msg(res.ranges, stamp, "laser", CFG), ros_io.make_odom_msg(res.pose, res.velocity, stamp),
-            ros_io.make_goal_msg(res.goal, stamp))
+    stamp = convert.ns_to_stamp(200_000_000)
+    msgs = (convert.make_scan_msg(res.ranges, stamp, "laser", CFG), convert.make_odom_msg(res.pose, res.velocity, stamp),
+            convert.make_goal_msg(res.goal, stamp))
     w.close()
     return res, msgs
 
@@ -60,10 +65,10 @@ def _task_rig(graph, policies, **params):
     make, probe, ex = graph
     node = make(TaskPolicyNode, policy_path=f"{policies}/task.pt", **params)
     ex.add_node(node)
-    out = Collector(probe, Twist, "/task/cmd_vel", ros_io.CMD_QOS)
+    out = Collector(probe, Twist, "/task/cmd_vel", qos.CMD_QOS)
     scan, odom, goal = _world_msgs()[1]
     pubs = {t: probe.create_publisher(type(m), t, q) for t, m, q in
-            (("/scan", scan, ros_io.SENSOR_QOS), ("/odom", odom, ros_io.ODOM_QOS), ("/goal_pose", goal, ros_io.GOAL_QOS))}
+            (("/scan", scan, qos.SENSOR_QOS), ("/odom", odom, qos.ODOM_QOS), ("/goal_pose", goal, qos.GOAL_QOS))}
     assert spin_until(ex, lambda: all(p.get_subscription_count() > 0 for p in pubs.values()))
     return node, out, pubs, ex
 
@@ -80,7 +85,7 @@ def test_task_node_publishes_once_per_scan_the_core_action(graph, policies):
     assert len(out.msgs) == 1  # once per tick, not per message
     scan01, _ = observe(res.ranges, CFG)
     want = task_step(load_policy(f"{policies}/task.pt"), scan01, res.velocity, res.pose, res.goal, CFG)[2]
-    got = ros_io.twist_to_vel(out.msgs[0])
+    got = convert.twist_to_vel(out.msgs[0])
     np.testing.assert_allclose(got, want, atol=1e-5)
     # a scan without a new odometry message: no output (per-tick inputs must both be new)
     pubs["/scan"].publish(scan)
@@ -117,15 +122,15 @@ def _supervisor_tick(graph, policies, task_cmd, **params):
     make, probe, ex = graph
     node = make(SupervisorNode, policy_path=f"{policies}/supervisor.pt", **params)
     ex.add_node(node)
-    out = Collector(probe, Float32MultiArray, "/shield/weights", ros_io.CMD_QOS)
+    out = Collector(probe, Float32MultiArray, "/shield/weights", qos.CMD_QOS)
     res, (scan, odom, _goal) = _world_msgs()
-    ps = probe.create_publisher(type(scan), "/scan", ros_io.SENSOR_QOS)
-    po = probe.create_publisher(type(odom), "/odom", ros_io.ODOM_QOS)
-    pt = probe.create_publisher(Twist, "/task/cmd_vel", ros_io.CMD_QOS)
+    ps = probe.create_publisher(type(scan), "/scan", qos.SENSOR_QOS)
+    po = probe.create_publisher(type(odom), "/odom", qos.ODOM_QOS)
+    pt = probe.create_publisher(Twist, "/task/cmd_vel", qos.CMD_QOS)
     assert spin_until(ex, lambda: ps.get_subscription_count() and po.get_subscription_count() and pt.get_subscription_count())
 
     def tick(cmd):
-        pt.publish(ros_io.make_twist(*cmd))  # arrives before the scan: still paired with it
+        pt.publish(convert.make_twist(*cmd))  # arrives before the scan: still paired with it
         po.publish(odom)
         ps.publish(scan)
 
@@ -160,9 +165,9 @@ def test_supervisor_node_smooths_its_weights_like_the_core_and_a_reset_starts_ov
     np.testing.assert_allclose(np.array([m.data for m in out.msgs]), want, rtol=1e-5)
     assert not np.allclose(want[1], raw, rtol=1e-3)  # the second tick was smoothed
     # a reset event: the next tick's weights are the policy's own again
-    pe = graph[1].create_publisher(String, "/episode/events", ros_io.EVENTS_QOS)
+    pe = graph[1].create_publisher(String, "/episode/events", qos.EVENTS_QOS)
     assert spin_until(ex, lambda: pe.get_subscription_count() > 0)
-    pe.publish(ros_io.event_msg("reset"))
+    pe.publish(convert.event_msg("reset"))
     spin_until(ex, lambda: False, timeout_s=0.2)
     tick((-0.3, 0.5))
     assert spin_until(ex, lambda: len(out.msgs) == 3)
@@ -210,7 +215,7 @@ def test_goal_in_another_frame_is_bad_input_not_driven_to(graph, policies):
     assert spin_until(ex, lambda: node.stats["bad_input"] == 1, timeout_s=2.0)
     assert out.msgs == [] and "goal frame_id 'map': expected 'odom'" in node.last_problem
     goal.header.frame_id = "/odom"  # the same frame as odom, with a leading slash
-    scan.header.stamp = odom.header.stamp = ros_io.ns_to_stamp(400_000_000)  # the next tick
+    scan.header.stamp = odom.header.stamp = convert.ns_to_stamp(400_000_000)  # the next tick
     pubs["/goal_pose"].publish(goal)
     spin_until(ex, lambda: False, timeout_s=0.3)  # the new goal is taken before the tick's scan
     pubs["/odom"].publish(odom)
@@ -219,12 +224,12 @@ def test_goal_in_another_frame_is_bad_input_not_driven_to(graph, policies):
 
 
 def test_stamps_round_trip_and_clamp_to_the_int32_seconds_of_a_time_message():
-    t = ros_io.ns_to_stamp(1_700_000_000_123_456_789)
-    assert (t.sec, t.nanosec) == (1_700_000_000, 123_456_789) and ros_io.stamp_to_ns(t) == 1_700_000_000_123_456_789
-    bad_clock = ros_io.stamp_to_ns(Time(sec=2**31 - 1, nanosec=2**32 - 1))  # nanosec beyond a second
-    t = ros_io.ns_to_stamp(bad_clock)
+    t = convert.ns_to_stamp(1_700_000_000_123_456_789)
+    assert (t.sec, t.nanosec) == (1_700_000_000, 123_456_789) and convert.stamp_to_ns(t) == 1_700_000_000_123_456_789
+    bad_clock = convert.stamp_to_ns(Time(sec=2**31 - 1, nanosec=2**32 - 1))  # nanosec beyond a second
+    t = convert.ns_to_stamp(bad_clock)
     assert (t.sec, t.nanosec) == (2**31 - 1, 999_999_999)
-    assert ros_io.ns_to_stamp(-(10**30)).sec == -(2**31)
+    assert convert.ns_to_stamp(-(10**30)).sec == -(2**31)
 
 
 @pytest.mark.parametrize("tick_at_dt, expected", [(True, 5), (False, 10)])
@@ -235,13 +240,13 @@ def test_task_node_ticks_at_dt_whatever_the_lidar_rate(graph, policies, tick_at_
     _, (scan, odom, goal) = _world_msgs()
     pubs["/goal_pose"].publish(goal)
     for k in range(10):
-        scan.header.stamp = odom.header.stamp = ros_io.ns_to_stamp(k * 100_000_000)
+        scan.header.stamp = odom.header.stamp = convert.ns_to_stamp(k * 100_000_000)
         pubs["/odom"].publish(odom)
         pubs["/scan"].publish(scan)
         assert spin_until(ex, lambda: node.stats["published"] + node.stats["scans_skipped"] == k + 1, timeout_s=3.0), (k, node.stats)
         assert spin_until(ex, lambda: len(out.msgs) == node.stats["published"], timeout_s=3.0)  # depth 1: one at a time
     assert len(out.msgs) == expected and node.stats["scans_skipped"] == 10 - expected
-    scan.header.stamp = odom.header.stamp = ros_io.ns_to_stamp((8 if tick_at_dt else 9) * 100_000_000)
+    scan.header.stamp = odom.header.stamp = convert.ns_to_stamp((8 if tick_at_dt else 9) * 100_000_000)
     pubs["/odom"].publish(odom)
     pubs["/scan"].publish(scan)  # the stamp of the last scan answered, again
     assert spin_until(ex, lambda: len(out.msgs) == expected + 1, timeout_s=3.0)
@@ -250,20 +255,20 @@ def test_task_node_ticks_at_dt_whatever_the_lidar_rate(graph, policies, tick_at_
 def test_task_node_stops_at_the_goal_when_asked(graph, policies):
     node, out, pubs, ex = _task_rig(graph, policies, stop_at_goal=True)
     res, (scan, odom, goal) = _world_msgs()
-    near = ros_io.make_goal_msg(res.pose[:2] + np.array([0.2, 0.1]), goal.header.stamp)  # 0.22 m < 0.3 m
+    near = convert.make_goal_msg(res.pose[:2] + np.array([0.2, 0.1]), goal.header.stamp)  # 0.22 m < 0.3 m
     pubs["/goal_pose"].publish(near)
     pubs["/odom"].publish(odom)
     pubs["/scan"].publish(scan)
     assert spin_until(ex, lambda: len(out.msgs) == 1)
-    assert ros_io.twist_to_vel(out.msgs[0]).tolist() == [0.0, 0.0] and node.stats["at_goal"] == 1
+    assert convert.twist_to_vel(out.msgs[0]).tolist() == [0.0, 0.0] and node.stats["at_goal"] == 1
     assert "at the goal" in node.status_note()
     pubs["/goal_pose"].publish(goal)  # a goal farther away: the policy drives again
     assert spin_until(ex, lambda: node.sync.slots["goal"].value.pose.position.x == goal.pose.position.x)
-    scan.header.stamp = odom.header.stamp = ros_io.ns_to_stamp(400_000_000)
+    scan.header.stamp = odom.header.stamp = convert.ns_to_stamp(400_000_000)
     pubs["/odom"].publish(odom)
     pubs["/scan"].publish(scan)
     assert spin_until(ex, lambda: len(out.msgs) == 2)
-    assert np.any(ros_io.twist_to_vel(out.msgs[1]) != 0) and node.status_note() == ""
+    assert np.any(convert.twist_to_vel(out.msgs[1]) != 0) and node.status_note() == ""
 
 
 def test_a_cmd_vel_that_never_answers_is_reported_and_a_too_short_timeout_refused(graph, policies):
@@ -271,7 +276,7 @@ def test_a_cmd_vel_that_never_answers_is_reported_and_a_too_short_timeout_refuse
     _, (scan, odom, goal) = _world_msgs()
     pubs["/goal_pose"].publish(goal)
     for k in (1, 2):
-        scan.header.stamp = odom.header.stamp = ros_io.ns_to_stamp(k * 200_000_000)
+        scan.header.stamp = odom.header.stamp = convert.ns_to_stamp(k * 200_000_000)
         pubs["/odom"].publish(odom)
         pubs["/scan"].publish(scan)
         assert spin_until(ex, lambda: node.stats["published"] == k, timeout_s=3.0)
@@ -291,7 +296,7 @@ def test_diagnostics_keep_coming_while_sim_time_stands_still(graph, policies):
     diags = Collector(probe, DiagnosticArray, "/diagnostics", 10)
     assert spin_until(ex, lambda: any(s.name == node.get_name() for m in diags.msgs for s in m.status), timeout_s=5.0)
     status = next(s for m in diags.msgs for s in m.status if s.name == node.get_name())
-    assert status.level == ros_io.WARN and "stale or missing input" in status.message
+    assert status.level == diagnostics.WARN and "stale or missing input" in status.message
 
 
 def test_a_scan_in_another_frame_than_frames_scan_is_bad_input(graph, policies):

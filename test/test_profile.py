@@ -6,7 +6,7 @@ import os
 import pytest
 from rclpy.parameter import Parameter
 
-from dynshield_ros import preflight
+from dynshield_ros.cli import preflight
 from dynshield_ros.nodes.policy_nodes import SupervisorNode, TaskPolicyNode
 from dynshield_ros.nodes.shield_node import ShieldNode
 
@@ -103,14 +103,14 @@ def test_the_profile_loop_starts_without_a_cmd_vel_and_then_uses_it(ros_context)
     from nav_msgs.msg import Odometry
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
+    from rosutil import Collector, spin_until
     from sensor_msgs.msg import LaserScan
     from std_msgs.msg import Float32MultiArray
 
-    from dynshield_ros import ros_io
     from dynshield_ros.core.pipeline import task_step
     from dynshield_ros.core.sac import load_policy
     from dynshield_ros.core.world import World
-    from rosutil import Collector, spin_until
+    from dynshield_ros.ros import convert, qos
 
     task, params = _make(ros_context, "task_policy")
     sup, _ = _make(ros_context, "supervisor")
@@ -119,33 +119,33 @@ def test_the_profile_loop_starts_without_a_cmd_vel_and_then_uses_it(ros_context)
     for n in (task, sup, probe):
         ex.add_node(n)
     try:
-        out = Collector(probe, ros_io.twist_type(False), "/task/cmd_vel", ros_io.CMD_QOS)
-        weights = Collector(probe, Float32MultiArray, "/shield/weights", ros_io.CMD_QOS)
-        pubs = {"scan": probe.create_publisher(LaserScan, params["topics.scan"], ros_io.SENSOR_QOS),
-                "odom": probe.create_publisher(Odometry, params["topics.odom"], ros_io.ODOM_QOS),
-                "goal": probe.create_publisher(PoseStamped, params["topics.goal"], ros_io.GOAL_QOS),
-                "cmd": probe.create_publisher(TwistStamped, params["topics.cmd_vel"], ros_io.CMD_QOS)}
+        out = Collector(probe, convert.twist_type(False), "/task/cmd_vel", qos.CMD_QOS)
+        weights = Collector(probe, Float32MultiArray, "/shield/weights", qos.CMD_QOS)
+        pubs = {"scan": probe.create_publisher(LaserScan, params["topics.scan"], qos.SENSOR_QOS),
+                "odom": probe.create_publisher(Odometry, params["topics.odom"], qos.ODOM_QOS),
+                "goal": probe.create_publisher(PoseStamped, params["topics.goal"], qos.GOAL_QOS),
+                "cmd": probe.create_publisher(TwistStamped, params["topics.cmd_vel"], qos.CMD_QOS)}
         assert spin_until(ex, lambda: all(p.get_subscription_count() > 0 for p in pubs.values()))
         w = World(task.cfg)
         res = w.reset(0)
         w.close()
         goal = res.goal
-        pubs["goal"].publish(ros_io.make_goal_msg(goal, ros_io.ns_to_stamp(0)))
+        pubs["goal"].publish(convert.make_goal_msg(goal, convert.ns_to_stamp(0)))
         policy = load_policy(params["policy_path"])
 
         def tick(k):
-            stamp = ros_io.ns_to_stamp(k * 200_000_000)
-            scan = ros_io.make_scan_msg(res.ranges, stamp, "laser", task.cfg)
-            pubs["odom"].publish(ros_io.make_odom_msg(res.pose, res.velocity, stamp))
+            stamp = convert.ns_to_stamp(k * 200_000_000)
+            scan = convert.make_scan_msg(res.ranges, stamp, "laser", task.cfg)
+            pubs["odom"].publish(convert.make_odom_msg(res.pose, res.velocity, stamp))
             pubs["scan"].publish(scan)
-            scan01, _ = ros_io.scan_msg_to_arrays(scan, task.cfg, task.mount)
+            scan01, _ = convert.scan_msg_to_arrays(scan, task.cfg, task.mount)
             return scan01
 
         scan01 = tick(1)
         assert spin_until(ex, lambda: len(out.msgs) == 1 and len(weights.msgs) == 0, timeout_s=5.0), task.stats
         assert task.stats["prev_action_zero"] == 1
         want = task_step(policy, scan01, np.zeros(2), res.pose, goal, task.cfg)[2]
-        np.testing.assert_allclose(ros_io.twist_to_vel(out.msgs[0]), want, atol=1e-5)
+        np.testing.assert_allclose(convert.twist_to_vel(out.msgs[0]), want, atol=1e-5)
         assert spin_until(ex, lambda: len(weights.msgs) == 1, timeout_s=5.0), sup.stats  # no /cmd_vel either
 
         cmd = TwistStamped()
@@ -155,7 +155,7 @@ def test_the_profile_loop_starts_without_a_cmd_vel_and_then_uses_it(ros_context)
         scan01 = tick(2)
         assert spin_until(ex, lambda: len(out.msgs) == 2, timeout_s=5.0), task.stats
         want = task_step(policy, scan01, np.array([0.3, 0.2]), res.pose, goal, task.cfg)[2]
-        np.testing.assert_allclose(ros_io.twist_to_vel(out.msgs[1]), want, atol=1e-5)
+        np.testing.assert_allclose(convert.twist_to_vel(out.msgs[1]), want, atol=1e-5)
         assert task.stats["prev_action_zero"] == 1 and task.last_problem == ""  # answered: nothing to report
     finally:
         ex.shutdown()
@@ -181,10 +181,10 @@ def test_the_profile_drives_the_simulated_robot_in_realtime(ros_context):
     from nav_msgs.msg import Odometry
     from rclpy.executors import MultiThreadedExecutor
     from rclpy.node import Node
-
-    from dynshield_ros import ros_io
-    from dynshield_ros.nodes.rosbot_sim_node import RosbotSimNode
     from rosutil import Collector, spin_until
+
+    from dynshield_ros.nodes.rosbot_sim_node import RosbotSimNode
+    from dynshield_ros.ros import qos
 
     # the simulated lidar is mounted without a turn and stamps with sim time (from 0), not this clock
     sim_yaw = {"lidar_yaw_offset_rad": 0.0, "scan_stamp_max_age_s": 0.0}
@@ -200,8 +200,8 @@ def test_the_profile_drives_the_simulated_robot_in_realtime(ros_context):
         "mode": "realtime", "cmd_vel_stamped": True, "topics.odom": params["topics.odom"], "seed": 0}.items()])
     nodes.append(sim)
     probe = Node("probe", context=ros_context)
-    cmds = Collector(probe, TwistStamped, params["topics.cmd_vel"], ros_io.CMD_QOS)
-    odoms = Collector(probe, Odometry, params["topics.odom"], ros_io.ODOM_QOS)
+    cmds = Collector(probe, TwistStamped, params["topics.cmd_vel"], qos.CMD_QOS)
+    odoms = Collector(probe, Odometry, params["topics.odom"], qos.ODOM_QOS)
     ex = MultiThreadedExecutor(num_threads=4, context=ros_context)
     for n in nodes + [probe]:
         ex.add_node(n)
@@ -234,7 +234,7 @@ def test_preflight_topic_checks_against_live_topics(ros_context, yaw, beam):
     from rclpy.node import Node
     from sensor_msgs.msg import LaserScan
 
-    from dynshield_ros import ros_io
+    from dynshield_ros.ros import convert, qos
 
     # the stamps count timer periods, which fall behind the clock on a loaded machine: a wide age limit
     params = dict(preflight.load_profile(PROFILE, "shield"), lidar_yaw_offset_rad=yaw, scan_stamp_max_age_s=5.0)
@@ -242,14 +242,14 @@ def test_preflight_topic_checks_against_live_topics(ros_context, yaw, beam):
     robot = Node("robot", context=ros_context)
     ranges = np.full(100, 4.0)
     ranges[beam] = 0.5  # raw beam at −180° (−90°) in the lidar's frame: straight ahead once turned by the yaw
-    pub_scan = robot.create_publisher(LaserScan, params["topics.scan"], ros_io.SENSOR_QOS)
-    pub_odom = robot.create_publisher(Odometry, params["topics.odom"], ros_io.ODOM_QOS)
+    pub_scan = robot.create_publisher(LaserScan, params["topics.scan"], qos.SENSOR_QOS)
+    pub_odom = robot.create_publisher(Odometry, params["topics.odom"], qos.ODOM_QOS)
     t = {"ns": robot.get_clock().now().nanoseconds}  # a driver stamps with the robot's clock
 
     def publish():
-        stamp = ros_io.ns_to_stamp(t["ns"])
-        pub_scan.publish(ros_io.make_scan_msg(ranges, stamp, "laser", cfg))
-        pub_odom.publish(ros_io.make_odom_msg(np.zeros(3), np.zeros(2), stamp))
+        stamp = convert.ns_to_stamp(t["ns"])
+        pub_scan.publish(convert.make_scan_msg(ranges, stamp, "laser", cfg))
+        pub_odom.publish(convert.make_odom_msg(np.zeros(3), np.zeros(2), stamp))
         t["ns"] += 100_000_000
 
     robot.create_timer(0.1, publish)

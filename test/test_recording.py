@@ -22,8 +22,8 @@ from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import LaserScan  # noqa: E402
 from std_msgs.msg import Float32MultiArray, String  # noqa: E402
 
-from dynshield_ros import recording as rec_mod  # noqa: E402
-from dynshield_ros.recording import (  # noqa: E402
+from dynshield_ros.ros import recording as rec_mod  # noqa: E402
+from dynshield_ros.ros.recording import (  # noqa: E402
     EpisodeRecorder,
     RecordingDamagedWarning,
     RecordingError,
@@ -451,7 +451,7 @@ def test_recorder_misuse_and_options(tmp_path):
 def test_qos_from_recorded_profiles():
     from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
-    from dynshield_ros.recording import TOPIC_QOS, qos_to_yaml
+    from dynshield_ros.ros.recording import TOPIC_QOS, qos_to_yaml
 
     goal = qos_from_yaml(qos_to_yaml([TOPIC_QOS["/goal_pose"]]))
     assert goal.durability == DurabilityPolicy.TRANSIENT_LOCAL and goal.depth == 1

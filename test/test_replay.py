@@ -22,12 +22,10 @@ from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import LaserScan  # noqa: E402
 from std_msgs.msg import Float32MultiArray  # noqa: E402
 
-from dynshield_ros import (
-    replay,  # noqa: E402
-    ros_io,  # noqa: E402
-)
-from dynshield_ros.recording import EpisodeRecorder  # noqa: E402
-from dynshield_ros.replay import RecordingPlayer  # noqa: E402
+from dynshield_ros.cli import replay  # noqa: E402
+from dynshield_ros.ros import convert, diagnostics, qos  # noqa: E402
+from dynshield_ros.ros.recording import EpisodeRecorder  # noqa: E402
+from dynshield_ros.ros.replay import RecordingPlayer  # noqa: E402
 
 DT_NS = 200_000_000
 
@@ -61,7 +59,7 @@ def make_recording(path, seconds: float = 10.0, with_events: bool = True) -> int
         cmd.linear.x = float(i)
         rec.write("/cmd_vel", cmd, t)
     if with_events:
-        rec.write("/episode/events", ros_io.event_msg("goal_reached", step=3), 3 * DT_NS)
+        rec.write("/episode/events", convert.event_msg("goal_reached", step=3), 3 * DT_NS)
     rec.end_episode([{"event": "time_limit", "step": n - 1}], step_end=n - 1)
     return n
 
@@ -87,8 +85,8 @@ def test_ten_seconds_at_rate_two_replay_in_about_five_seconds_in_order(tmp_path,
     play_node = rclpy.create_node("player", context=ros_context)
     got_cmd, got_clock, got_scan = [], [], []
     sub_node.create_subscription(Twist, "/cmd_vel", lambda m: got_cmd.append((time.monotonic(), m.linear.x)), 100)
-    sub_node.create_subscription(Clock, "/clock", lambda m: got_clock.append(ros_io.stamp_to_ns(m.clock)), 100)
-    sub_node.create_subscription(LaserScan, "/scan", lambda m: got_scan.append(m), ros_io.SENSOR_QOS)
+    sub_node.create_subscription(Clock, "/clock", lambda m: got_clock.append(convert.stamp_to_ns(m.clock)), 100)
+    sub_node.create_subscription(LaserScan, "/scan", lambda m: got_scan.append(m), qos.SENSOR_QOS)
     executor = SingleThreadedExecutor(context=ros_context)
     executor.add_node(sub_node)
     stop, th = spin_in_background(executor)
@@ -203,7 +201,7 @@ def test_replay_node_plays_and_shuts_down(tmp_path, ros_context):
     assert not ros_context.ok()
     assert node.stats is not None and node.stats.per_topic == {"/cmd_vel": n, "/scan": n}
     assert got == [float(i) for i in range(n)]
-    assert diags and diags[-1].level == ros_io.OK and diags[-1].message == "done"  # the final count
+    assert diags and diags[-1].level == diagnostics.OK and diags[-1].message == "done"  # the final count
     values = {kv.key: kv.value for kv in diags[-1].values}
     assert values["path"] == str(path) and int(values["messages"]) == int(values["published"]) == 2 * n
 
@@ -274,7 +272,7 @@ def test_cli_skips_channels_that_are_not_ros_messages(tmp_path, ros_context, cap
 
 
 def test_longest_gap_finds_a_clock_jump():
-    from dynshield_ros.recording import RawMessage
+    from dynshield_ros.ros.recording import RawMessage
 
     msgs = [RawMessage("/cmd_vel", "geometry_msgs/msg/Twist", b"", t) for t in (0, DT_NS, 2**62, 2**62 + DT_NS)]
     assert replay.longest_gap(msgs) == (2**62 - DT_NS, DT_NS)

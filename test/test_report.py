@@ -1,7 +1,7 @@
 """docs/results.md is what `dynshield report` makes of the committed runs: nothing in it is typed by hand."""
 import os
 
-from dynshield_ros import report
+from dynshield_ros.cli import report
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -8,10 +8,17 @@ import numpy as np
 import pytest
 import torch
 
-from dynshield_ros.bench.sac import PlainSAC
+from dynshield_ros.cli.bench.sac import PlainSAC
 from dynshield_ros.core.config import Config
 from dynshield_ros.core.replay import ReplayBuffer
-from dynshield_ros.core.sac import Actor, Agent, FusedAdam, SACConfig, load_policy, lr_factor
+from dynshield_ros.core.sac import (
+    Actor,
+    Agent,
+    FusedAdam,
+    SACConfig,
+    load_policy,
+    lr_factor,
+)
 from dynshield_ros.core.spaces import layout
 
 torch.set_num_threads(1)  # the tests run in parallel workers on a 2-core machine

@@ -8,9 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dynshield_ros.core import shield as S
+from dynshield_ros.core.config import default_config
 from dynshield_ros.core.shield import formulation as F
 from dynshield_ros.core.shield import solver
-from dynshield_ros.core.config import default_config
 
 CFG = default_config()
 M = CFG.lidar.n_sectors

@@ -20,12 +20,12 @@ from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Float32MultiArray, String
 from visualization_msgs.msg import MarkerArray
 
-from dynshield_ros import ros_io
 from dynshield_ros.core.config import default_config
 from dynshield_ros.core.pipeline import observe
 from dynshield_ros.core.shield import DynamicShield
 from dynshield_ros.nodes import shield_node
 from dynshield_ros.nodes.shield_node import ShieldNode
+from dynshield_ros.ros import convert, diagnostics, qos
 
 CFG = default_config("env1")
 R = CFG.robot
@@ -79,16 +79,16 @@ class Rig:
         self.plans, self.markers = [], []
         self.raw_cmds = []
         t = self.t
-        self.probe.create_subscription(ros_io.twist_type(params.get("cmd_vel_stamped", False)), t["cmd_vel"],
-                                       self._on_cmd, ros_io.CMD_QOS)
+        self.probe.create_subscription(convert.twist_type(params.get("cmd_vel_stamped", False)), t["cmd_vel"],
+                                       self._on_cmd, qos.CMD_QOS)
         self.probe.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
         self.probe.create_subscription(Path, t["plan"], self.plans.append, 10)
         self.probe.create_subscription(MarkerArray, t["obstacles"], self.markers.append, 10)
-        self.pub = {"scan": self.probe.create_publisher(LaserScan, t["scan"], ros_io.SENSOR_QOS),
-                    "odom": self.probe.create_publisher(Odometry, t["odom"], ros_io.ODOM_QOS),
-                    "task": self.probe.create_publisher(Twist, t["task_cmd_vel"], ros_io.CMD_QOS),
-                    "weights": self.probe.create_publisher(Float32MultiArray, t["weights"], ros_io.CMD_QOS),
-                    "events": self.probe.create_publisher(String, t["events"], ros_io.EVENTS_QOS)}
+        self.pub = {"scan": self.probe.create_publisher(LaserScan, t["scan"], qos.SENSOR_QOS),
+                    "odom": self.probe.create_publisher(Odometry, t["odom"], qos.ODOM_QOS),
+                    "task": self.probe.create_publisher(Twist, t["task_cmd_vel"], qos.CMD_QOS),
+                    "weights": self.probe.create_publisher(Float32MultiArray, t["weights"], qos.CMD_QOS),
+                    "events": self.probe.create_publisher(String, t["events"], qos.EVENTS_QOS)}
         self.ex = SingleThreadedExecutor(context=ctx)
         self.ex.add_node(self.node)
         self.ex.add_node(self.probe)
@@ -103,7 +103,7 @@ class Rig:
 
     def _on_cmd(self, m):
         self.raw_cmds.append(m)
-        self.cmds.append((time.monotonic(), ros_io.twist_to_vel(m)))
+        self.cmds.append((time.monotonic(), convert.twist_to_vel(m)))
 
     def spin_until(self, cond, timeout_s):
         end = time.monotonic() + timeout_s
@@ -119,14 +119,14 @@ class Rig:
     def send(self, scan=True, odom=True, task=(0.4, 0.1), weights=W, ranges=None, scan_msg=None):
         """Publish one tick's inputs (as the sim, task agent and supervisor would)."""
         self.k += 1
-        stamp = ros_io.ns_to_stamp(self.k * 200_000_000)
+        stamp = convert.ns_to_stamp(self.k * 200_000_000)
         if odom:
-            self.pub["odom"].publish(ros_io.make_odom_msg(np.zeros(3), np.zeros(2), stamp))
+            self.pub["odom"].publish(convert.make_odom_msg(np.zeros(3), np.zeros(2), stamp))
         if scan:
-            msg = scan_msg or ros_io.make_scan_msg(ring_ranges() if ranges is None else ranges, stamp, "laser", CFG)
+            msg = scan_msg or convert.make_scan_msg(ring_ranges() if ranges is None else ranges, stamp, "laser", CFG)
             self.pub["scan"].publish(msg)
         if task is not None:
-            self.pub["task"].publish(ros_io.make_twist(*task))
+            self.pub["task"].publish(convert.make_twist(*task))
         if weights is not None:
             self.pub["weights"].publish(Float32MultiArray(data=[float(x) for x in weights]))
 
@@ -260,7 +260,7 @@ def test_nan_and_inf_scans_are_adapted_not_fatal(rig, value):
 def test_malformed_scan_stops_with_an_error_naming_the_scan(rig, kind):
     r = rig(mode="passthrough", **{"frames.scan": "laser"})  # the rig's scans are in laser
     r.run_healthy(2, task=(0.4, 0.0))
-    msg = ros_io.make_scan_msg(ring_ranges(), ros_io.ns_to_stamp(10**9), "laser", CFG)
+    msg = convert.make_scan_msg(ring_ranges(), convert.ns_to_stamp(10**9), "laser", CFG)
     if kind == "other_frame":  # e.g. a second scanner's topic: the yaw offset is not its mounting
         msg.header.frame_id = "camera_depth_frame"
     elif kind == "no_ranges":
@@ -275,7 +275,7 @@ def test_malformed_scan_stops_with_an_error_naming_the_scan(rig, kind):
     assert r.cmds[-1][0] - t0 < PERIOD
     status, values = r.diag_values()
     # ≥ 1: the watchdog may already have repeated the stop for the still-invalid source
-    assert status.level == ros_io.ERROR and "scan" in status.message and int(values["fallback_scan_invalid"]) >= 1
+    assert status.level == diagnostics.ERROR and "scan" in status.message and int(values["fallback_scan_invalid"]) >= 1
     if kind == "other_frame":
         assert "frame_id 'camera_depth_frame': expected 'laser'" in status.message
 
@@ -284,15 +284,15 @@ def test_a_scan_stamped_long_before_the_clock_stops_the_robot(rig):
     """scan_stamp_max_age_s (the real-robot profile sets it): a frozen lidar driver republishing its
     last scan arrives fresh but keeps its stamp."""
     r = rig(mode="passthrough", scan_stamp_max_age_s=0.5)
-    scan_at = lambda age_s: ros_io.make_scan_msg(  # noqa: E731
-        ring_ranges(), ros_io.ns_to_stamp(r.node.get_clock().now().nanoseconds - int(age_s * 1e9)), "laser", CFG)
+    scan_at = lambda age_s: convert.make_scan_msg(  # noqa: E731
+        ring_ranges(), convert.ns_to_stamp(r.node.get_clock().now().nanoseconds - int(age_s * 1e9)), "laser", CFG)
     for _ in range(2):
         a = r.tick(scan_msg=scan_at(0.05), task=(0.4, 0.0))
         assert a is not None and a[0] == pytest.approx(0.4)
     a = r.tick(scan_msg=scan_at(3.0), task=(0.4, 0.0))
     assert a is not None and np.all(a == 0)
     status, _ = r.diag_values(scan_msg=scan_at(3.0), task=(0.4, 0.0))
-    assert status.level == ros_io.ERROR and "behind the node's clock" in status.message
+    assert status.level == diagnostics.ERROR and "behind the node's clock" in status.message
 
 
 def test_stale_odom_stops_within_one_control_period(rig):
@@ -309,7 +309,7 @@ def test_stale_odom_stops_within_one_control_period(rig):
     assert hit[0] - (t_last_odom + 0.3) <= PERIOD
     assert all(np.all(a == 0) for t, a in r.cmds if t >= hit[0])
     status, values = r.diag_values(odom=False)
-    assert status.level == ros_io.ERROR and "odom" in status.message and values["source_odom"] == "odom_stale"
+    assert status.level == diagnostics.ERROR and "odom" in status.message and values["source_odom"] == "odom_stale"
 
 
 def test_scan_that_stops_arriving_stops_the_robot_then_goes_quiet(rig):
@@ -325,7 +325,7 @@ def test_scan_that_stops_arriving_stops_the_robot_then_goes_quiet(rig):
     assert after[0][0] - (t_last + 0.3) <= PERIOD
     assert after[-1][0] - after[0][0] <= 0.5 + PERIOD  # bounded, then silent
     status, _ = r.diag_values(scan=False)
-    assert status.level == ros_io.ERROR and "scan" in status.message
+    assert status.level == diagnostics.ERROR and "scan" in status.message
 
 
 def test_no_task_command_publishes_nothing_and_a_dead_task_agent_decelerates(rig):
@@ -375,7 +375,7 @@ def test_weights_at_every_corner_of_the_range_never_drive_into_a_wall_13_cm_ahea
     worst = math.inf
     for c in itertools.product((-1.0, 1.0), repeat=2 + CFG.lidar.n_sectors):
         w = spaces.supervisor_action_to_weights(np.array(c), CFG)
-        r.pub["events"].publish(ros_io.event_msg("reset", sim_time_s=float(r.k)))
+        r.pub["events"].publish(convert.event_msg("reset", sim_time_s=float(r.k)))
         pose = np.zeros(3)
         for _ in range(5):
             n_plans, n_markers = len(r.plans), len(r.markers)
@@ -406,7 +406,7 @@ def test_garbage_weights_take_the_configured_fallback_in_the_same_tick(rig, refe
     assert a is not None and r.cmds[0][0] - t0 <= PERIOD
     np.testing.assert_allclose(a, want, atol=1e-6)
     status, values = r.diag_values()
-    assert status.level == ros_io.WARN and int(values[f"fallback_{reason}"]) == 1 and "default weights" in status.message
+    assert status.level == diagnostics.WARN and int(values[f"fallback_{reason}"]) == 1 and "default weights" in status.message
 
 
 def test_weights_that_stop_arriving_fall_back_to_tuned_within_one_period(rig):
@@ -430,7 +430,7 @@ def test_task_command_nan_is_treated_as_zero_and_events_reset_the_shield(rig):
     assert_safe(a)
     _, values = r.diag_values()
     assert int(values["fallback_task_nonfinite"]) == 1
-    r.pub["events"].publish(ros_io.event_msg("reset", sim_time_s=1.0))
+    r.pub["events"].publish(convert.event_msg("reset", sim_time_s=1.0))
     assert r.spin_until(lambda: r.node.layer.counts["resets"] == 1, 2.0)
 
 
@@ -489,7 +489,7 @@ def test_fuzzed_messages_never_crash_and_never_give_an_unsafe_command(fuzz_node,
     node._publish_diagnostics()
     assert len(rec.msgs) - n0 >= 1  # one tick per complete input set (plus watchdog commands)
     for m in rec.msgs[n0:]:
-        assert_safe(ros_io.twist_to_vel(m))
+        assert_safe(convert.twist_to_vel(m))
 
 
 # ----------------------------------------------------------------------------- latency

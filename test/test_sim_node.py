@@ -4,18 +4,18 @@ import math
 
 import numpy as np
 import pytest
+from geometry_msgs.msg import Twist
+from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from geometry_msgs.msg import Twist
-from nav_msgs.msg import Odometry
 from rosgraph_msgs.msg import Clock
+from rosutil import Collector, spin_until
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import String
 
-from dynshield_ros import ros_io
 from dynshield_ros.nodes.rosbot_sim_node import RosbotSimNode
-from rosutil import Collector, spin_until
+from dynshield_ros.ros import convert, qos
 
 
 @pytest.fixture
@@ -28,12 +28,12 @@ def sim(ros_context):
         ex.add_node(node)
         ex.add_node(probe)
         col = {
-            "scan": Collector(probe, LaserScan, "/scan", ros_io.SENSOR_QOS),
-            "odom": Collector(probe, Odometry, "/odom", ros_io.ODOM_QOS),
+            "scan": Collector(probe, LaserScan, "/scan", qos.SENSOR_QOS),
+            "odom": Collector(probe, Odometry, "/odom", qos.ODOM_QOS),
             "clock": Collector(probe, Clock, "/clock", 10),
-            "events": Collector(probe, String, "/episode/events", ros_io.EVENTS_QOS),
+            "events": Collector(probe, String, "/episode/events", qos.EVENTS_QOS),
         }
-        pub = probe.create_publisher(Twist, "/cmd_vel", ros_io.CMD_QOS)
+        pub = probe.create_publisher(Twist, "/cmd_vel", qos.CMD_QOS)
         made.append((node, probe, ex))
         # wait until the probe is matched so no command is lost
         assert spin_until(ex, lambda: pub.get_subscription_count() > 0 and node.pub_scan.get_subscription_count() > 0)
@@ -54,9 +54,9 @@ def drive(node, ex, col, pub, v, w, steps):
     start = node.sim_steps
     while node.sim_steps < start + steps:
         n = node.sim_steps
-        pub.publish(ros_io.make_twist(v, w))
+        pub.publish(convert.make_twist(v, w))
         assert spin_until(ex, lambda: node.sim_steps > n, timeout_s=5.0)
-    spin_until(ex, lambda: len(col["odom"].msgs) > 0 and ros_io.stamp_to_ns(col["odom"].msgs[-1].header.stamp)
+    spin_until(ex, lambda: len(col["odom"].msgs) > 0 and convert.stamp_to_ns(col["odom"].msgs[-1].header.stamp)
                == node.sim_time_ns(), timeout_s=2.0)
 
 
@@ -66,7 +66,7 @@ def test_drive_forward_0p3_for_10_steps_moves_0p6(sim):
     node.world._box_array = node.world._box_array[:0]
     start = node.world.pose.copy()
     drive(node, ex, col, pub, 0.3, 0.0, 10)
-    p = ros_io.odom_to_pose(col["odom"].msgs[-1])
+    p = convert.odom_to_pose(col["odom"].msgs[-1])
     assert math.dist(p[:2], start[:2]) == pytest.approx(0.6, abs=1e-6)
     assert col["odom"].msgs[-1].twist.twist.linear.x == pytest.approx(0.3)
 
@@ -74,24 +74,24 @@ def test_drive_forward_0p3_for_10_steps_moves_0p6(sim):
 def test_lockstep_sim_time_advances_exactly_dt(sim):
     node, ex, col, pub = sim()
     drive(node, ex, col, pub, 0.0, 0.5, 5)
-    stamps = [ros_io.stamp_to_ns(m.header.stamp) for m in col["scan"].msgs]
+    stamps = [convert.stamp_to_ns(m.header.stamp) for m in col["scan"].msgs]
     diffs = np.diff(stamps)
     assert len(diffs) >= 4 and np.all(diffs == int(0.2e9)) and stamps[-1] == 5 * int(0.2e9)
-    assert spin_until(ex, lambda: ros_io.stamp_to_ns(col["clock"].msgs[-1].clock) == 5 * int(0.2e9), 3.0)
+    assert spin_until(ex, lambda: convert.stamp_to_ns(col["clock"].msgs[-1].clock) == 5 * int(0.2e9), 3.0)
 
 
 def test_lockstep_timeout_publishes_the_observation_again_without_stepping(sim):
     node, ex, col, pub = sim(lockstep_timeout_s=0.2)
     assert spin_until(ex, lambda: len(col["scan"].msgs) >= 3, timeout_s=5.0)  # first one + two repeats
     assert node.sim_steps == 0 and node.counts["republished"] >= 2
-    assert {ros_io.stamp_to_ns(m.header.stamp) for m in col["scan"].msgs} == {0}
+    assert {convert.stamp_to_ns(m.header.stamp) for m in col["scan"].msgs} == {0}
     assert len(col["scan"].msgs[0].ranges) == len(col["scan"].msgs[-1].ranges)
     assert list(col["scan"].msgs[0].ranges) == list(col["scan"].msgs[-1].ranges)
     ex.spin_once(timeout_sec=0.3)
     # events are not repeated (the first "reset" may go out before this probe is matched)
     assert [json.loads(m.data)["event"] for m in col["events"].msgs] in ([], ["reset"])
     drive(node, ex, col, pub, 0.2, 0.0, 1)  # the loop answers: one step, as usual
-    assert node.sim_steps == 1 and ros_io.stamp_to_ns(col["odom"].msgs[-1].header.stamp) == int(0.2e9)
+    assert node.sim_steps == 1 and convert.stamp_to_ns(col["odom"].msgs[-1].header.stamp) == int(0.2e9)
 
 
 def test_nan_command_does_not_move_the_robot(sim):

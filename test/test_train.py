@@ -10,11 +10,11 @@ import time
 import pytest
 import torch
 
+from dynshield_ros.core import config as core_config
+from dynshield_ros.core import spaces
 from dynshield_ros.core.pipeline import METHODS
 from dynshield_ros.core.sac import load_policy
 from dynshield_ros.core.train import make_trainer
-from dynshield_ros.core import config as core_config
-from dynshield_ros.core import spaces
 
 SMALL = dict(start_steps=60, update_after=60, metrics_every=50, checkpoint_every=100, buffer_size=2000,
              sac_common={"hidden": [32, 32], "batch_size": 32})

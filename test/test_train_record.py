@@ -11,11 +11,11 @@ from nav_msgs.msg import Odometry
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Float32MultiArray, String
 
-from dynshield_ros import ros_io
 from dynshield_ros.core.config import default_config, from_dict
 from dynshield_ros.core.train import Trainer, train_config_from
-from dynshield_ros.recording import RecordingError, read_info, read_messages
-from dynshield_ros.train_record import TrainingRecorder
+from dynshield_ros.ros import convert
+from dynshield_ros.ros.recording import RecordingError, read_info, read_messages
+from dynshield_ros.ros.train_record import TrainingRecorder
 
 SMALL = dict(start_steps=1000, update_after=1000, metrics_every=50, checkpoint_every=0, buffer_size=2000,
              sac_common={"hidden": [16, 16], "batch_size": 16})
@@ -40,7 +40,7 @@ def test_trainer_recording_reads_back_with_types_and_sim_time(tmp_path):
         if topic in TYPES:
             assert isinstance(msg, TYPES[topic]), topic
     scans = [(m, t_ns) for topic, m, t_ns in msgs if topic == "/scan"]
-    stamps = [ros_io.stamp_to_ns(m.header.stamp) for m, _ in scans]
+    stamps = [convert.stamp_to_ns(m.header.stamp) for m, _ in scans]
     assert stamps == [t_ns for _, t_ns in scans]  # log time = header stamp = sim time
     assert all(b - a == 200_000_000 for a, b in zip(stamps, stamps[1:]))
     assert len([1 for topic, *_ in msgs if topic == "/cmd_vel"]) == len(scans)

@@ -8,8 +8,8 @@ from rclpy.parameter import Parameter
 from rosutil import Collector, spin_until
 from std_msgs.msg import String
 
-from dynshield_ros import ros_io
 from dynshield_ros.nodes.trainer_node import TrainerNode
+from dynshield_ros.ros import qos
 
 TERMINAL = {"collision", "stuck", "time_limit"}  # goal_reached moves the goal on
 
@@ -17,7 +17,7 @@ TERMINAL = {"collision", "stuck", "time_limit"}  # goal_reached moves the goal o
 def _train(ros_context, topic, tmp_path, **params):
     """Run a trainer node to its end; its events, in order, and the node."""
     probe = Node("probe", context=ros_context)
-    got = Collector(probe, String, topic, ros_io.EVENTS_QOS)
+    got = Collector(probe, String, topic, qos.EVENTS_QOS)
     params = {"method": "sac", "env": "env1", "seed": 3, "steps": 700, "out": str(tmp_path / "run"),
               "record_every": 0, "steps_per_callback": 50, "topics.events": topic, **params}
     node = TrainerNode(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])

@@ -14,7 +14,7 @@ Speed (DESIGN: the gradient updates bound how much we can train on 2 cores): the
 ensemble evaluated with batched matmuls, the optimisers are fused Adam, the Polyak update is one
 foreach call, and `update` syncs with the host once per call, not per gradient step. The maths is
 that of the plain update; `test/test_sac.py` checks losses, gradients and parameters against a
-straightforward CleanRL-style implementation (`dynshield_ros.bench.sac.PlainSAC`).
+straightforward CleanRL-style implementation (`dynshield_ros.cli.bench.sac.PlainSAC`).
 """
 from __future__ import annotations
 

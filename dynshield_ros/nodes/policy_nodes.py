@@ -37,12 +37,13 @@ from rclpy.node import Node
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, String
 
-from .. import ros_io
 from ..core import config as core_config
 from ..core import spaces
 from ..core.pipeline import WeightSmoother, supervisor_step, task_step
 from ..core.sac import load_policy
 from ..core.sync import ScanDecimator, TickSync, tick_min_interval_ns
+from ..ros import convert, diagnostics, parameters, qos
+from ..ros.run import run_node
 
 
 def default_policy_path(env: str, method: str, agent: str) -> str:
@@ -51,11 +52,11 @@ def default_policy_path(env: str, method: str, agent: str) -> str:
 
 # input name -> (message type, topic parameter, default topic, QoS)
 INPUTS = {
-    "scan": (LaserScan, "scan", "/scan", ros_io.SENSOR_QOS),
-    "odom": (Odometry, "odom", "/odom", ros_io.ODOM_QOS),
-    "goal": (PoseStamped, "goal", "/goal_pose", ros_io.GOAL_QOS),
-    "task": (Twist, "task_cmd_vel", "/task/cmd_vel", ros_io.CMD_QOS),
-    "cmd": (None, "cmd_vel", "/cmd_vel", ros_io.CMD_QOS),  # Twist or TwistStamped by parameter
+    "scan": (LaserScan, "scan", "/scan", qos.SENSOR_QOS),
+    "odom": (Odometry, "odom", "/odom", qos.ODOM_QOS),
+    "goal": (PoseStamped, "goal", "/goal_pose", qos.GOAL_QOS),
+    "task": (Twist, "task_cmd_vel", "/task/cmd_vel", qos.CMD_QOS),
+    "cmd": (None, "cmd_vel", "/cmd_vel", qos.CMD_QOS),  # Twist or TwistStamped by parameter
 }
 
 
@@ -74,8 +75,8 @@ class PolicyNode(Node):
 
     def __init__(self, name: str, **kwargs):
         super().__init__(name, **kwargs)
-        self.cfg = ros_io.declare_config(self, core_config.SECTIONS)
-        d = ros_io.describe
+        self.cfg = parameters.declare_config(self, core_config.SECTIONS)
+        d = parameters.describe
         p = lambda n, v, text, *r: self.declare_parameter(n, v, d(n, text, *r)).value  # noqa: E731
         self.method = p("method", "ours", "method whose shipped policy is the default")
         path = p("policy_path", "", "policy file; empty: policies/<world.env>/<method>/<agent>.pt")
@@ -88,7 +89,7 @@ class PolicyNode(Node):
         self.goal_per_tick = bool(p("goal_per_tick", False, "wait for a /goal_pose every tick (lockstep simulation)"))
         self.decimator = ScanDecimator(tick_min_interval_ns(self.cfg.robot.dt_s) if self.TICKS_ON_SCAN and bool(
             p("tick_at_dt", True, "skip scans stamped less than 0.9·robot.dt_s after the last one used")) else 0)
-        self.mount = ros_io.declare_lidar_mount(self)
+        self.mount = parameters.declare_lidar_mount(self)
         max_age = {"scan": float(p("scan_timeout_s", 0.5, "max age of /scan", 0.01, 60.0)),
                    "odom": float(p("odom_timeout_s", 0.5, "max age of /odom", 0.01, 60.0)),
                    "task": float(p("task_timeout_s", 0.5, "max age of /task/cmd_vel", 0.01, 60.0)),
@@ -110,19 +111,19 @@ class PolicyNode(Node):
         # the output exists before any input is subscribed: whoever waits for our subscriptions
         # (the lockstep simulator) finds the publisher already there
         msg_type, param, default = self.OUTPUT
-        self.pub = self.create_publisher(msg_type, p(f"topics.{param}", default, "output topic"), ros_io.CMD_QOS)
+        self.pub = self.create_publisher(msg_type, p(f"topics.{param}", default, "output topic"), qos.CMD_QOS)
         self.subscribe_events(p)  # before the inputs: a reset is handled before the reset's scan
         per_tick, latest = self.input_spec()
         # a_prev from /cmd_vel: none within its timeout reads as zero (the robot is not being driven)
-        defaults = {"cmd": ros_io.twist_type(self.stamped)()} if "cmd" in per_tick + latest else {}
+        defaults = {"cmd": convert.twist_type(self.stamped)()} if "cmd" in per_tick + latest else {}
         self.sync = TickSync(per_tick, latest, max_age, defaults)
         self.max_gap_s = max(max_age.values())  # longer without output: the state kept across ticks is dropped
         self._last_out_t = -float("inf")
         for name in per_tick + latest:
-            msg_type, param, default, qos = INPUTS[name]
+            msg_type, param, default, profile = INPUTS[name]
             topic = p(f"topics.{param}", default, f"topic of the {name} input")
-            self.create_subscription(msg_type or ros_io.twist_type(self.stamped), topic,
-                                     lambda m, n=name: self._put(n, m), qos)
+            self.create_subscription(msg_type or convert.twist_type(self.stamped), topic,
+                                     lambda m, n=name: self._put(n, m), profile)
         self.stats = {"published": 0, "stale": 0, "bad_input": 0, "prev_action_zero": 0, "scans_skipped": 0}
         self.infer_ms: list[float] = []
         self.last_problem = ""
@@ -151,7 +152,7 @@ class PolicyNode(Node):
 
     def _put(self, name: str, msg) -> None:
         now = time.monotonic()
-        if name == "scan" and self.decimator.skip(ros_io.stamp_to_ns(msg.header.stamp)):
+        if name == "scan" and self.decimator.skip(convert.stamp_to_ns(msg.header.stamp)):
             self.stats["scans_skipped"] += 1
             return
         self.sync.put(name, msg, now)
@@ -190,14 +191,14 @@ class PolicyNode(Node):
     @staticmethod
     def goal_xy(values: dict) -> np.ndarray:
         """The goal's (x, y), which must be stamped in the frame of the odometry it is used with."""
-        return ros_io.goal_to_xy(values["goal"], values["odom"].header.frame_id)
+        return convert.goal_to_xy(values["goal"], values["odom"].header.frame_id)
 
     def prev_action(self, values: dict) -> np.ndarray:
         if self.prev_source == "odom":
             t = values["odom"].twist.twist
             vel = np.array([t.linear.x, t.angular.z])
         else:
-            vel = ros_io.twist_to_vel(values["cmd"])
+            vel = convert.twist_to_vel(values["cmd"])
         if not np.all(np.isfinite(vel)):
             raise ValueError(f"previous action {vel.tolist()}: expected finite values")
         return vel
@@ -206,14 +207,14 @@ class PolicyNode(Node):
         now = time.monotonic()
         ms = np.array(self.infer_ms[-500:]) if self.infer_ms else np.array([np.nan])
         stale = self.sync.stale(now)
-        level = ros_io.OK if not stale and not self.last_problem else ros_io.WARN
+        level = diagnostics.OK if not stale and not self.last_problem else diagnostics.WARN
         values = {"policy": self.policy_path, "inference_ms_median": float(np.median(ms)),
                   "inference_ms_p99": float(np.percentile(ms, 99)), **self.stats,
                   **{f"age_{n}_s": self.sync.age(n, now) for n in self.sync.slots}}
         msg = self.last_problem or ("stale or missing input: " + ", ".join(stale) if stale else self.status_note() or "ok")
         self.last_problem = ""
-        self.pub_diag.publish(ros_io.diagnostic_array(
-            self.get_clock().now().to_msg(), [ros_io.diagnostic(self.get_name(), level, msg, values)]))
+        self.pub_diag.publish(diagnostics.diagnostic_array(
+            self.get_clock().now().to_msg(), [diagnostics.diagnostic(self.get_name(), level, msg, values)]))
 
 
 class TaskPolicyNode(PolicyNode):
@@ -223,8 +224,8 @@ class TaskPolicyNode(PolicyNode):
 
     def __init__(self, **kwargs):
         super().__init__("task_policy", **kwargs)
-        ros_io.warn_if_smoothing_set(self, self.cfg)
-        self.stop_at_goal = bool(self.declare_parameter("stop_at_goal", False, ros_io.describe(
+        parameters.warn_if_smoothing_set(self, self.cfg)
+        self.stop_at_goal = bool(self.declare_parameter("stop_at_goal", False, parameters.describe(
             "stop_at_goal", "within world.goal_tolerance_m of the goal publish zero, not the policy's action "
             "(a real robot; the simulator moves the goal on instead)")).value)
         self.stats["at_goal"] = 0
@@ -239,8 +240,8 @@ class TaskPolicyNode(PolicyNode):
         return (per_tick + ["goal"], []) if self.goal_per_tick else (per_tick, ["goal"])
 
     def compute(self, values: dict) -> np.ndarray:
-        scan01, _sectors = ros_io.scan_msg_to_arrays(values["scan"], self.cfg, self.mount)
-        pose = ros_io.odom_to_pose(values["odom"])
+        scan01, _sectors = convert.scan_msg_to_arrays(values["scan"], self.cfg, self.mount)
+        pose = convert.odom_to_pose(values["odom"])
         goal = self.goal_xy(values)
         self.at_goal = self.stop_at_goal and np.hypot(*(goal - pose[:2])) <= self.cfg.world.goal_tolerance_m
         if self.at_goal:  # the policy never learnt to stand at a goal: in training it was moved on
@@ -251,7 +252,7 @@ class TaskPolicyNode(PolicyNode):
         return a_vel
 
     def publish(self, a_vel: np.ndarray) -> None:
-        self.pub.publish(ros_io.make_twist(float(a_vel[0]), float(a_vel[1])))
+        self.pub.publish(convert.make_twist(float(a_vel[0]), float(a_vel[1])))
 
 
 class SupervisorNode(PolicyNode):
@@ -264,10 +265,10 @@ class SupervisorNode(PolicyNode):
     def subscribe_events(self, p) -> None:
         self.smoother = WeightSmoother(self.cfg.shield.weight_smoothing)
         self.create_subscription(String, p("topics.events", "/episode/events", "episode events (a reset resets the smoother)"),
-                                 self._on_event, ros_io.EVENTS_QOS)
+                                 self._on_event, qos.EVENTS_QOS)
 
     def _on_event(self, msg: String) -> None:
-        ev = ros_io.parse_event(msg)
+        ev = convert.parse_event(msg)
         if ev is not None and ev.get("event") == "reset":
             self.forget()
 
@@ -286,13 +287,13 @@ class SupervisorNode(PolicyNode):
         return per_tick, []
 
     def compute(self, values: dict) -> np.ndarray:
-        scan01, sectors = ros_io.scan_msg_to_arrays(values["scan"], self.cfg, self.mount)
-        a_rl = ros_io.twist_to_vel(values["task"])
+        scan01, sectors = convert.scan_msg_to_arrays(values["scan"], self.cfg, self.mount)
+        a_rl = convert.twist_to_vel(values["task"])
         if not np.all(np.isfinite(a_rl)):
             raise ValueError(f"/task/cmd_vel {a_rl.tolist()}: expected finite values")
         goal_feat = None
         if self.with_goal:
-            goal_feat = spaces.goal_features(ros_io.odom_to_pose(values["odom"]), self.goal_xy(values), self.cfg)
+            goal_feat = spaces.goal_features(convert.odom_to_pose(values["odom"]), self.goal_xy(values), self.cfg)
         _obs, _a, weights = supervisor_step(self.policy, scan01, a_rl, self.prev_action(values), sectors, self.cfg,
                                             goal_feat, deterministic=self.deterministic, smoother=self.smoother)
         return weights
@@ -305,11 +306,11 @@ class SupervisorNode(PolicyNode):
 
 
 def task_main(args=None) -> int:
-    return ros_io.run_node(TaskPolicyNode, __doc__, args)
+    return run_node(TaskPolicyNode, __doc__, args)
 
 
 def supervisor_main(args=None) -> int:
-    return ros_io.run_node(SupervisorNode, __doc__, args)
+    return run_node(SupervisorNode, __doc__, args)
 
 
 if __name__ == "__main__":

@@ -17,15 +17,16 @@ from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from .. import ros_io
-from ..recording import RecordingError
-from ..replay import RecordingPlayer
+from ..ros import diagnostics, parameters
+from ..ros.recording import RecordingError
+from ..ros.replay import RecordingPlayer
+from ..ros.run import run_node
 
 
 class ReplayNode(Node):
     def __init__(self, **kwargs):
         super().__init__("replay", **kwargs)
-        d = ros_io.describe
+        d = parameters.describe
         path = self.declare_parameter("path", "", d("path", "the .mcap recording to play")).value
         rate = float(self.declare_parameter("rate", 1.0, d("rate", "playback speed factor", 0.001, 1000.0)).value)
         loop = bool(self.declare_parameter("loop", False, d("loop", "start over at the end")).value)
@@ -70,10 +71,10 @@ class ReplayNode(Node):
         values = {"path": p.path, "messages": len(p.messages), "published": live.published if live else 0,
                   "loops": live.loops if live else 0, "rate": p.rate, "skipped_topics": ",".join(p.skipped)}
         state = "waiting to play" if live is None else "done" if self.stats is not None else "playing"
-        level, text = (ros_io.WARN, f"{state}; damaged recording, playing what was read: {p.problem}") \
-            if p.problem else (ros_io.OK, state)
-        self.pub_diag.publish(ros_io.diagnostic_array(
-            self.get_clock().now().to_msg(), [ros_io.diagnostic(self.get_name(), level, text, values)]))
+        level, text = (diagnostics.WARN, f"{state}; damaged recording, playing what was read: {p.problem}") \
+            if p.problem else (diagnostics.OK, state)
+        self.pub_diag.publish(diagnostics.diagnostic_array(
+            self.get_clock().now().to_msg(), [diagnostics.diagnostic(self.get_name(), level, text, values)]))
 
     def close(self) -> None:
         self._stop.set()
@@ -81,7 +82,7 @@ class ReplayNode(Node):
 
 
 def main(args=None) -> int:
-    return ros_io.run_node(ReplayNode, __doc__, args)
+    return run_node(ReplayNode, __doc__, args)
 
 
 if __name__ == "__main__":

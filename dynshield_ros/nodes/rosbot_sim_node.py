@@ -21,23 +21,24 @@ import sys
 import time
 
 import numpy as np
-from rclpy.node import Node
-from rosgraph_msgs.msg import Clock
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import String
 
-from .. import ros_io
 from ..core.world import StepResult, World
+from ..ros import convert, diagnostics, parameters, qos
+from ..ros.run import run_node
 
 
 class RosbotSimNode(Node):
     def __init__(self, **kwargs):
         super().__init__("rosbot_sim", **kwargs)
-        self.cfg = ros_io.declare_config(self, ("robot", "lidar", "world"))
-        d = ros_io.describe
+        self.cfg = parameters.declare_config(self, ("robot", "lidar", "world"))
+        d = parameters.describe
         self.mode = self.declare_parameter("mode", "realtime", d("mode", "realtime (5 Hz wall clock) or lockstep")).value
         if self.mode not in ("realtime", "lockstep"):
             raise ValueError(f"parameter mode={self.mode!r}: expected 'realtime' or 'lockstep'")
@@ -55,13 +56,13 @@ class RosbotSimNode(Node):
         frame = lambda name, default: self.declare_parameter(f"frames.{name}", default, d(f"frames.{name}", f"frame id of {name}")).value  # noqa: E731
         self.frames = {k: frame(k, v) for k, v in (("odom", "odom"), ("base", "base_link"), ("laser", "laser"))}
 
-        self.pub_scan = self.create_publisher(LaserScan, topic("scan", "/scan"), ros_io.SENSOR_QOS)
-        self.pub_odom = self.create_publisher(Odometry, topic("odom", "/odom"), ros_io.ODOM_QOS)
-        self.pub_goal = self.create_publisher(PoseStamped, topic("goal", "/goal_pose"), ros_io.GOAL_QOS)
+        self.pub_scan = self.create_publisher(LaserScan, topic("scan", "/scan"), qos.SENSOR_QOS)
+        self.pub_odom = self.create_publisher(Odometry, topic("odom", "/odom"), qos.ODOM_QOS)
+        self.pub_goal = self.create_publisher(PoseStamped, topic("goal", "/goal_pose"), qos.GOAL_QOS)
         self.pub_clock = self.create_publisher(Clock, topic("clock", "/clock"), 10)
-        self.pub_events = self.create_publisher(String, topic("events", "/episode/events"), ros_io.EVENTS_QOS)
+        self.pub_events = self.create_publisher(String, topic("events", "/episode/events"), qos.EVENTS_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(ros_io.twist_type(self.stamped), topic("cmd_vel", "/cmd_vel"), self._on_cmd, ros_io.CMD_QOS)
+        self.create_subscription(convert.twist_type(self.stamped), topic("cmd_vel", "/cmd_vel"), self._on_cmd, qos.CMD_QOS)
 
         self.world = World(self.cfg)
         self.dt_ns = int(round(self.cfg.robot.dt_s * 1e9))
@@ -109,7 +110,7 @@ class RosbotSimNode(Node):
 
     # ----- inputs -------------------------------------------------------------------------------
     def _on_cmd(self, msg) -> None:
-        vel = ros_io.twist_to_vel(msg)
+        vel = convert.twist_to_vel(msg)
         if not np.all(np.isfinite(vel)):
             self.counts["rejected_cmd"] += 1
             self.get_logger().warn(f"rejected non-finite /cmd_vel {vel.tolist()}: treated as zero",
@@ -174,11 +175,11 @@ class RosbotSimNode(Node):
 
     def _publish(self, res: StepResult, events: bool = True, observation: bool = True) -> None:
         ns = self.sim_time_ns()
-        stamp = ros_io.ns_to_stamp(ns)
+        stamp = convert.ns_to_stamp(ns)
         self.pub_clock.publish(Clock(clock=stamp))
         for e in res.events if events else ():
             extra = {"obstacles": self.world.obstacles()} if e == "reset" else {}
-            self.pub_events.publish(ros_io.event_msg(e, sim_time_s=ns * 1e-9, step=res.step,
+            self.pub_events.publish(convert.event_msg(e, sim_time_s=ns * 1e-9, step=res.step,
                                                      episode=self.world.episode,
                                                      pose=[round(float(x), 4) for x in res.pose],
                                                      goal=[round(float(x), 4) for x in res.goal], **extra))
@@ -186,22 +187,22 @@ class RosbotSimNode(Node):
             return
         goal = tuple(np.round(res.goal, 9))
         if goal != self._last_goal or self.goal_every_tick:
-            self.pub_goal.publish(ros_io.make_goal_msg(res.goal, stamp, self.frames["odom"]))
+            self.pub_goal.publish(convert.make_goal_msg(res.goal, stamp, self.frames["odom"]))
             self._last_goal = goal
-        self.pub_odom.publish(ros_io.make_odom_msg(res.pose, res.velocity, stamp, self.frames["odom"], self.frames["base"]))
-        self.pub_scan.publish(ros_io.make_scan_msg(res.ranges, stamp, self.frames["laser"], self.cfg))
+        self.pub_odom.publish(convert.make_odom_msg(res.pose, res.velocity, stamp, self.frames["odom"], self.frames["base"]))
+        self.pub_scan.publish(convert.make_scan_msg(res.ranges, stamp, self.frames["laser"], self.cfg))
         if self.mode == "lockstep":
             self.waiting_since = time.monotonic()
 
     def _publish_diagnostics(self) -> None:
-        st = ros_io.diagnostic("rosbot_sim", ros_io.OK, f"{self.mode}, episode {self.world.episode}",
+        st = diagnostics.diagnostic("rosbot_sim", diagnostics.OK, f"{self.mode}, episode {self.world.episode}",
                                {"sim_time_s": self.sim_time_ns() * 1e-9, "steps": self.sim_steps,
                                 "env": self.cfg.world.env, **self.counts})
-        self.pub_diag.publish(ros_io.diagnostic_array(self.get_clock().now().to_msg(), [st]))
+        self.pub_diag.publish(diagnostics.diagnostic_array(self.get_clock().now().to_msg(), [st]))
 
 
 def main(args=None) -> int:
-    return ros_io.run_node(RosbotSimNode, __doc__, args)
+    return run_node(RosbotSimNode, __doc__, args)
 
 
 if __name__ == "__main__":

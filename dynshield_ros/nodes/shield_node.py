@@ -33,22 +33,23 @@ from sensor_msgs.msg import LaserScan
 from std_msgs.msg import ColorRGBA, Float32MultiArray, String
 from visualization_msgs.msg import Marker, MarkerArray
 
-from .. import ros_io
 from ..core import safety
 from ..core.pipeline import make_shield
 from ..core.scan import scan_points
+from ..ros import convert, diagnostics, parameters, qos
+from ..ros.run import run_node
 
 
 class ShieldNode(Node):
     def __init__(self, **kwargs):
         super().__init__("shield", **kwargs)
-        self.cfg = ros_io.declare_config(self, ("robot", "lidar", "shield"))
-        ros_io.warn_if_smoothing_set(self, self.cfg)
+        self.cfg = parameters.declare_config(self, ("robot", "lidar", "shield"))
+        parameters.warn_if_smoothing_set(self, self.cfg)
         self.params = self._declare_safety_params()
-        d = ros_io.describe
+        d = parameters.describe
         p = lambda n, v, text, *r: self._declare(n, v, d(n, text, *r))
         self.stamped = bool(p("cmd_vel_stamped", False, "publish /cmd_vel as TwistStamped"))
-        self.mount = ros_io.declare_lidar_mount(self)
+        self.mount = parameters.declare_lidar_mount(self)
         self.base_frame = p("frames.base", "base_link", "frame of /cmd_vel, /shield/plan and /shield/obstacles")
         self.publish_viz = bool(p("publish_plan", True, "publish /shield/plan and /shield/obstacles"))
         topic = lambda name, default: p(f"topics.{name}", default, f"topic of {default}")
@@ -59,18 +60,18 @@ class ShieldNode(Node):
         tuned = primary if mode == "tuned" else (make_shield("tuned", self.cfg) if needs_tuned else None)
         self.layer = safety.SafetyLayer(self.cfg, self.params, primary, tuned)
 
-        self.pub_cmd = self.create_publisher(ros_io.twist_type(self.stamped), topic("cmd_vel", "/cmd_vel"), ros_io.CMD_QOS)
+        self.pub_cmd = self.create_publisher(convert.twist_type(self.stamped), topic("cmd_vel", "/cmd_vel"), qos.CMD_QOS)
         self.pub_plan = self.create_publisher(Path, topic("plan", "/shield/plan"), 10)
         self.pub_obstacles = self.create_publisher(MarkerArray, topic("obstacles", "/shield/obstacles"), 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         # events first: a reset is handled before the reset observation's scan in the same batch
-        self.create_subscription(String, topic("events", "/episode/events"), self._on_event, ros_io.EVENTS_QOS)
-        self.create_subscription(LaserScan, topic("scan", "/scan"), self._on_scan, ros_io.SENSOR_QOS)
-        self.create_subscription(Odometry, topic("odom", "/odom"), self._on_odom, ros_io.ODOM_QOS)
-        self.create_subscription(ros_io.twist_type(False), topic("task_cmd_vel", "/task/cmd_vel"), self._on_task,
-                                 ros_io.CMD_QOS)
+        self.create_subscription(String, topic("events", "/episode/events"), self._on_event, qos.EVENTS_QOS)
+        self.create_subscription(LaserScan, topic("scan", "/scan"), self._on_scan, qos.SENSOR_QOS)
+        self.create_subscription(Odometry, topic("odom", "/odom"), self._on_odom, qos.ODOM_QOS)
+        self.create_subscription(convert.twist_type(False), topic("task_cmd_vel", "/task/cmd_vel"), self._on_task,
+                                 qos.CMD_QOS)
         self.create_subscription(Float32MultiArray, topic("weights", "/shield/weights"), self._on_weights,
-                                 ros_io.CMD_QOS)
+                                 qos.CMD_QOS)
         steady = Clock(clock_type=ClockType.STEADY_TIME)  # sim time may stand still; the watchdog must not
         self.create_timer(1.0 / self.params.watchdog_rate_hz, self._on_watchdog, clock=steady)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
@@ -93,21 +94,21 @@ class ShieldNode(Node):
             raise ValueError(f"parameter {name}: {exc}") from exc
 
     def _declare_safety_params(self) -> safety.SafetyParams:
-        docs = ros_io.field_docs(safety.SafetyParams)
+        docs = parameters.field_docs(safety.SafetyParams)
         values = {}
         for f in dataclasses.fields(safety.SafetyParams):
             lo, hi = safety.RANGES.get(f.name, (None, None))
             text = docs.get(f.name, "")
             if f.name in safety.CHOICES:
                 text += f" (one of {', '.join(safety.CHOICES[f.name])})"
-            values[f.name] = self._declare(f.name, f.default, ros_io.describe(f.name, text, lo, hi))
+            values[f.name] = self._declare(f.name, f.default, parameters.describe(f.name, text, lo, hi))
         return safety.validate_params(safety.SafetyParams(**values))
 
     # ----- inputs → layer -----------------------------------------------------------------------
     def _on_scan(self, msg: LaserScan) -> None:
         t0 = time.perf_counter()
         try:
-            scan01, sectors = ros_io.scan_msg_to_arrays(msg, self.cfg, self.mount)
+            scan01, sectors = convert.scan_msg_to_arrays(msg, self.cfg, self.mount)
             problem = "" if np.all(np.isfinite(sectors)) else "non-finite sector points"
             # the same adapted scan as the sectors: finite with them
             points = scan_points(scan01, self.cfg) if self.cfg.shield.check_scan_returns else None
@@ -115,8 +116,8 @@ class ShieldNode(Node):
             sectors, points, problem = None, None, f"malformed: {exc}"
         if problem:
             sectors = points = None
-        stamp_ns = ros_io.stamp_to_ns(msg.header.stamp)
-        age_s, unset = ros_io.stamp_age_s(self.get_clock(), stamp_ns)
+        stamp_ns = convert.stamp_to_ns(msg.header.stamp)
+        age_s, unset = convert.stamp_age_s(self.get_clock(), stamp_ns)
         scan = safety.ScanInput(sectors, problem, stamp_ns, age_s, unset, points)
         self._publish(self.layer.put_scan(time.monotonic(), scan), t0)
 
@@ -127,14 +128,14 @@ class ShieldNode(Node):
 
     def _on_task(self, msg) -> None:
         t0 = time.perf_counter()
-        self._publish(self.layer.put_task(time.monotonic(), ros_io.twist_to_vel(msg)), t0)
+        self._publish(self.layer.put_task(time.monotonic(), convert.twist_to_vel(msg)), t0)
 
     def _on_weights(self, msg: Float32MultiArray) -> None:
         t0 = time.perf_counter()
         self._publish(self.layer.put_weights(time.monotonic(), np.asarray(msg.data, dtype=np.float64)), t0)
 
     def _on_event(self, msg: String) -> None:
-        ev = ros_io.parse_event(msg)
+        ev = convert.parse_event(msg)
         if ev is None:
             return
         kind, sim_time = str(ev.get("event", "")), ev.get("sim_time_s")
@@ -154,13 +155,13 @@ class ShieldNode(Node):
             return
         v, w = float(cmd.action[0]), float(cmd.action[1])
         stamp = self.get_clock().now().to_msg()
-        self.pub_cmd.publish(ros_io.make_twist(v, w, self.stamped, stamp, self.base_frame))
+        self.pub_cmd.publish(convert.make_twist(v, w, self.stamped, stamp, self.base_frame))
         self.layer.record_latency(cmd, time.perf_counter() - t0, time.monotonic())
         if cmd.level >= safety.WARN:
             self.get_logger().warn(f"{cmd.decision}: {', '.join(cmd.reasons)} {cmd.detail}".strip(),
                                    throttle_duration_sec=1.0)
         if self.publish_viz and cmd.obstacles is not None:
-            viz_stamp = ros_io.ns_to_stamp(cmd.scan_stamp_ns) if cmd.scan_stamp_ns else stamp
+            viz_stamp = convert.ns_to_stamp(cmd.scan_stamp_ns) if cmd.scan_stamp_ns else stamp
             self.pub_obstacles.publish(self._markers(cmd.obstacles, viz_stamp))
             traj = getattr(cmd.result, "trajectory", None)
             if traj is not None:
@@ -190,8 +191,8 @@ class ShieldNode(Node):
     def _publish_diagnostics(self) -> None:
         level, message, values = self.layer.diagnostics(time.monotonic())
         values.update({f"backend_{k}": b for k, b in self.backends.items()})
-        st = ros_io.diagnostic(self.get_fully_qualified_name().lstrip("/"), level, message, values)
-        self.pub_diag.publish(ros_io.diagnostic_array(self.get_clock().now().to_msg(), [st]))
+        st = diagnostics.diagnostic(self.get_fully_qualified_name().lstrip("/"), level, message, values)
+        self.pub_diag.publish(diagnostics.diagnostic_array(self.get_clock().now().to_msg(), [st]))
 
 
 # ----------------------------------------------------------------------------- latency bench
@@ -229,11 +230,11 @@ def measure_node_latency(n: int = 500, mode: str = "dynamic", seed: int = 0, dom
     node = ShieldNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
     driver = Node("shield_latency_driver", context=ctx)
     got: list[float] = []
-    driver.create_subscription(Twist, topics["cmd_vel"], lambda _m: got.append(time.perf_counter()), ros_io.CMD_QOS)
-    pubs = {"scan": driver.create_publisher(LaserScan, topics["scan"], ros_io.SENSOR_QOS),
-            "odom": driver.create_publisher(Odometry, topics["odom"], ros_io.ODOM_QOS),
-            "task": driver.create_publisher(Twist, topics["task_cmd_vel"], ros_io.CMD_QOS),
-            "weights": driver.create_publisher(Float32MultiArray, topics["weights"], ros_io.CMD_QOS)}
+    driver.create_subscription(Twist, topics["cmd_vel"], lambda _m: got.append(time.perf_counter()), qos.CMD_QOS)
+    pubs = {"scan": driver.create_publisher(LaserScan, topics["scan"], qos.SENSOR_QOS),
+            "odom": driver.create_publisher(Odometry, topics["odom"], qos.ODOM_QOS),
+            "task": driver.create_publisher(Twist, topics["task_cmd_vel"], qos.CMD_QOS),
+            "weights": driver.create_publisher(Float32MultiArray, topics["weights"], qos.CMD_QOS)}
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     ex.add_node(driver)
@@ -260,12 +261,12 @@ def measure_node_latency(n: int = 500, mode: str = "dynamic", seed: int = 0, dom
             for _ in range(rng.integers(1, 6)):  # obstacles as bumps of a few beams
                 c, width = rng.integers(n_beams), rng.integers(2, 8)
                 ranges[np.arange(c, c + width) % n_beams] = rng.uniform(0.3 + r.radius_m, 5.0)
-            stamp = ros_io.ns_to_stamp((i + 1) * 200_000_000)
+            stamp = convert.ns_to_stamp((i + 1) * 200_000_000)
             k = len(got)
-            pubs["odom"].publish(ros_io.make_odom_msg(np.zeros(3), np.zeros(2), stamp))
+            pubs["odom"].publish(convert.make_odom_msg(np.zeros(3), np.zeros(2), stamp))
             t_send = time.perf_counter()
-            pubs["scan"].publish(ros_io.make_scan_msg(ranges, stamp, "laser", cfg))
-            pubs["task"].publish(ros_io.make_twist(rng.uniform(r.v_min_mps, r.v_max_mps),
+            pubs["scan"].publish(convert.make_scan_msg(ranges, stamp, "laser", cfg))
+            pubs["task"].publish(convert.make_twist(rng.uniform(r.v_min_mps, r.v_max_mps),
                                                    rng.uniform(-r.omega_max_radps, r.omega_max_radps)))
             if mode == "dynamic":
                 s = cfg.shield
@@ -291,7 +292,7 @@ def measure_node_latency(n: int = 500, mode: str = "dynamic", seed: int = 0, dom
 
 
 def main(args=None) -> int:
-    return ros_io.run_node(ShieldNode, __doc__, args)
+    return run_node(ShieldNode, __doc__, args)
 
 
 if __name__ == "__main__":

@@ -20,11 +20,12 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from .. import ros_io
 from ..core.config import ENVIRONMENTS
 from ..core.pipeline import METHODS
 from ..core.train import make_trainer
-from ..train_record import TrainingRecorder
+from ..ros import convert, diagnostics, parameters, qos
+from ..ros.run import run_node
+from ..ros.train_record import TrainingRecorder
 
 
 class EventSink:
@@ -37,14 +38,14 @@ class EventSink:
 
     def begin_episode(self, episode: int, step: int) -> None:
         if self.live:
-            self.pub.publish(ros_io.event_msg("reset", episode=int(episode), step=int(step),
+            self.pub.publish(convert.event_msg("reset", episode=int(episode), step=int(step),
                                               sim_time_s=float(self.sim_time_s())))
         if self.then is not None:
             self.then.begin_episode(episode, step)
 
     def tick(self, record: dict) -> None:
         for e in record.get("events", []):
-            self.pub.publish(ros_io.event_msg(e, step=int(record["step"]),
+            self.pub.publish(convert.event_msg(e, step=int(record["step"]),
                                               sim_time_s=int(record.get("events_t_ns", record["t_ns"])) * 1e-9))
         if self.then is not None:
             self.then.tick(record)
@@ -57,7 +58,7 @@ class EventSink:
 class TrainerNode(Node):
     def __init__(self, **kwargs):
         super().__init__("trainer", **kwargs)
-        d = ros_io.describe
+        d = parameters.describe
         p = lambda n, v, text, *r: self.declare_parameter(n, v, d(n, text, *r)).value  # noqa: E731
         method = p("method", "ours", f"one of {', '.join(METHODS)}")
         env = p("env", "env1", f"one of {', '.join(ENVIRONMENTS)}")
@@ -73,7 +74,7 @@ class TrainerNode(Node):
         self.chunk = int(p("steps_per_callback", 50, "env steps per timer callback", 1, 100_000))
         events = p("topics.events", "/episode/events", "topic of the episodes' events")
         self.recorder = TrainingRecorder(f"{out}/recordings", every_k=record_every) if record_every > 0 else None
-        self.pub_events = self.create_publisher(String, events, ros_io.EVENTS_QOS)
+        self.pub_events = self.create_publisher(String, events, qos.EVENTS_QOS)
         self.events = EventSink(self.pub_events, lambda: self.trainer.world.sim_time_s, self.recorder)
         self.trainer = make_trainer(method, env, seed, steps, out, sink=self.events)
         if self.recorder is not None:
@@ -100,8 +101,8 @@ class TrainerNode(Node):
         t = self.trainer
         row = dict(self.last_row)
         row.update(step=t.step, total_steps=t.tcfg.total_steps, method=t.tcfg.method, env=t.cfg.world.env)
-        st = ros_io.diagnostic("trainer", ros_io.OK, f"step {t.step}/{t.tcfg.total_steps}", row)
-        self.pub_diag.publish(ros_io.diagnostic_array(self.get_clock().now().to_msg(), [st]))
+        st = diagnostics.diagnostic("trainer", diagnostics.OK, f"step {t.step}/{t.tcfg.total_steps}", row)
+        self.pub_diag.publish(diagnostics.diagnostic_array(self.get_clock().now().to_msg(), [st]))
 
     def close(self) -> None:
         self.trainer.close()
@@ -109,7 +110,7 @@ class TrainerNode(Node):
 
 def main(args=None) -> int:
     try:
-        return ros_io.run_node(TrainerNode, __doc__, args)
+        return run_node(TrainerNode, __doc__, args)
     except SystemExit as exc:
         rclpy.try_shutdown()
         return int(exc.code or 0)

@@ -13,16 +13,16 @@ import sys
 
 # subcommand -> (module, help). Each module has main(argv: list[str]) -> int.
 COMMANDS = {
-    "demo": ("dynshield_ros.demo", "run the simulated ROSbot with the shielded policies"),
-    "train": ("dynshield_ros.train_cli", "train one method on one environment"),
-    "experiment": ("dynshield_ros.experiment", "run a sweep of training runs"),
-    "evaluate": ("dynshield_ros.evaluate", "evaluate a policy deterministically"),
-    "replay": ("dynshield_ros.replay", "replay / inspect / re-shield an MCAP recording"),
-    "plot": ("dynshield_ros.plot", "plot training metrics like the paper's figure"),
-    "preflight": ("dynshield_ros.preflight", "check topics and policy files before the robot moves"),
-    "report": ("dynshield_ros.report", "generate docs/results.md from the committed runs"),
-    "params": ("dynshield_ros.params", "the nodes' parameter reference (docs/parameters.md)"),
-    "manifest": ("dynshield_ros.manifest_cli", "write or check a policy folder's manifest.json (SHA-256 of its files)"),
+    "demo": ("dynshield_ros.cli.demo", "run the simulated ROSbot with the shielded policies"),
+    "train": ("dynshield_ros.cli.train", "train one method on one environment"),
+    "experiment": ("dynshield_ros.cli.experiment", "run a sweep of training runs"),
+    "evaluate": ("dynshield_ros.cli.evaluate", "evaluate a policy deterministically"),
+    "replay": ("dynshield_ros.cli.replay", "replay / inspect / re-shield an MCAP recording"),
+    "plot": ("dynshield_ros.cli.plot", "plot training metrics like the paper's figure"),
+    "preflight": ("dynshield_ros.cli.preflight", "check topics and policy files before the robot moves"),
+    "report": ("dynshield_ros.cli.report", "generate docs/results.md from the committed runs"),
+    "params": ("dynshield_ros.cli.params", "the nodes' parameter reference (docs/parameters.md)"),
+    "manifest": ("dynshield_ros.cli.manifest", "write or check a policy folder's manifest.json (SHA-256 of its files)"),
 }
 BENCHES = ("sim", "shield", "sac", "pendulum", "train", "loop")
 
@@ -99,7 +99,7 @@ def _bench(argv: list[str]) -> int:
     # only the name is ours (none: argparse's usage error, exit code 2); the rest, --help included,
     # belongs to the benchmark
     args = p.parse_args(argv[:1])
-    return int(importlib.import_module(f"dynshield_ros.bench.{args.name}").main(argv[1:]) or 0)
+    return int(importlib.import_module(f"dynshield_ros.cli.bench.{args.name}").main(argv[1:]) or 0)
 
 
 def main(argv: list[str] | None = None) -> int:

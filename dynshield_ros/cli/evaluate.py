@@ -16,10 +16,9 @@ import json
 import os
 import sys
 
-from .cli import json_line, parse_sets, positive_int
-from .core import config as core_config
-from .core import spaces
-
+from ..core import config as core_config
+from ..core import spaces
+from . import json_line, parse_sets, positive_int
 
 
 def trained_config(policy_dir: str):
@@ -48,8 +47,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="override a robot/lidar/world/shield setting, e.g. shield.n_starts=2")
     p.add_argument("--out", default=None, metavar="FILE", help="also write the table and JSON line to FILE")
     args = p.parse_args(argv)
-    from .core.evaluate import evaluate, method_shield  # noqa: PLC0415
-    from .core.sac import check_policy_layout, load_policy  # noqa: PLC0415
+    from ..core.evaluate import evaluate, method_shield  # noqa: PLC0415
+    from ..core.sac import check_policy_layout, load_policy  # noqa: PLC0415
 
     task_path = os.path.join(args.policy, "task.pt")
     if not os.path.exists(task_path):
@@ -86,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     r = evaluate(cfg, task, sup, mode, args.episodes, args.seed, sup_sees_goal=sup_goal,
                  deterministic=not args.stochastic)
-    from .core.config import code_version  # noqa: PLC0415
+    from ..core.config import code_version  # noqa: PLC0415
 
     r.update(policy=args.policy, method=method, env=env, overrides=args.set, supervisor="policy" if sup else
              ("default weights" if mode == "dynamic" else "none"), trained_steps=task.metadata.get("steps"),
@@ -99,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     text = "\n".join([*lines, json_line(r)]) + "\n"
     print(text, end="")
     if args.out:
-        from .core.train import atomic_write_text  # noqa: PLC0415
+        from ..core.train import atomic_write_text  # noqa: PLC0415
 
         atomic_write_text(args.out, text)
     return 0

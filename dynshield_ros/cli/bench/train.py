@@ -10,8 +10,8 @@ import argparse
 import time
 from collections import defaultdict
 
-from ..cli import json_line
-from ..core.pipeline import METHODS
+from ...core.pipeline import METHODS
+from .. import json_line
 
 
 def _timed(obj, name: str, acc: dict, key: str) -> None:
@@ -28,7 +28,7 @@ def _timed(obj, name: str, acc: dict, key: str) -> None:
 
 
 def bench_method(method: str, env: str, warmup: int, steps: int, threads: int) -> dict:
-    from ..core import train as train_mod  # noqa: PLC0415
+    from ...core import train as train_mod  # noqa: PLC0415
 
     t = train_mod.make_trainer(method, env, seed=0, steps=10**9, out_dir=None, start_steps=warmup // 2,
                                update_after=warmup // 2, torch_threads=threads)

@@ -14,7 +14,7 @@ from glob import glob
 
 import numpy as np
 
-from .cli import json_line
+from . import json_line
 
 COLORS = {"ours": "tab:purple", "sac": "tab:blue", "sac_lag": "tab:green", "sac_pid": "tab:orange",
           "mpc_tuned": "tab:red", "ours_goal": "tab:brown"}

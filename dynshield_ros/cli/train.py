@@ -9,9 +9,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .cli import json_line, parse_sets, positive_int
-from .core.config import ENVIRONMENTS
-from .core.pipeline import METHODS
+from ..core.config import ENVIRONMENTS
+from ..core.pipeline import METHODS
+from . import json_line, parse_sets, positive_int
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,14 +47,14 @@ def main(argv: list[str] | None = None) -> int:
         overrides = parse_sets(args.set)
     except ValueError as e:
         parser.error(str(e))
-    from .core.train import make_trainer  # noqa: PLC0415 (torch import only when training)
+    from ..core.train import make_trainer  # noqa: PLC0415 (torch import only when training)
 
     sink = trainer = bar = None
     started = False
     try:
         try:  # bad settings, config files or run folders are usage errors, before any training
             if args.record:
-                from .train_record import TrainingRecorder  # noqa: PLC0415
+                from ..ros.train_record import TrainingRecorder  # noqa: PLC0415
 
                 sink = TrainingRecorder(f"{args.out}/recordings", every_k=args.record_every)
             trainer = make_trainer(args.method, args.env, args.seed, args.steps, args.out, args.config, sink,

@@ -16,7 +16,7 @@ import argparse
 import os
 import sys
 
-from .core import config as core_config
+from ..core import config as core_config
 
 # executable → (module, class) of the nodes whose defaults construct without touching files
 NODES = {
@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     text = reference()
     if args.write:
-        from .core.train import atomic_write_text  # noqa: PLC0415
+        from ..core.train import atomic_write_text  # noqa: PLC0415
 
         atomic_write_text(args.write, text)
         print(f"wrote {args.write}")

@@ -11,7 +11,11 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, Twist
 from nav_msgs.msg import Odometry
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.executors import (
+    ExternalShutdownException,
+    MultiThreadedExecutor,
+    SingleThreadedExecutor,
+)
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile
@@ -20,9 +24,8 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Float32MultiArray, String
 
-from . import ros_io
-from .recording import EpisodeRecorder
-
+from ..ros import convert, qos
+from ..ros.recording import EpisodeRecorder
 
 GRAPH_SETTLE_S = 1.0
 
@@ -57,13 +60,13 @@ class Monitor(Node):
         self.events: list[dict] = []
         self.alive = True
         sub = self.create_subscription
-        sub(Clock, "/clock", self._on_clock, _deep(ros_io.CMD_QOS))
-        sub(Odometry, "/odom", self._on_odom, _deep(ros_io.ODOM_QOS))
-        sub(PoseStamped, "/goal_pose", self._on_goal, _deep(ros_io.GOAL_QOS))
-        sub(Twist, "/task/cmd_vel", lambda m: self._write("/task/cmd_vel", m, self.clock_ns), _deep(ros_io.CMD_QOS))
-        sub(Float32MultiArray, "/shield/weights", self._on_weights, _deep(ros_io.CMD_QOS))
-        sub(Twist, "/cmd_vel", self._on_cmd, _deep(ros_io.CMD_QOS))
-        sub(String, "/episode/events", self._on_event, _deep(ros_io.EVENTS_QOS))
+        sub(Clock, "/clock", self._on_clock, _deep(qos.CMD_QOS))
+        sub(Odometry, "/odom", self._on_odom, _deep(qos.ODOM_QOS))
+        sub(PoseStamped, "/goal_pose", self._on_goal, _deep(qos.GOAL_QOS))
+        sub(Twist, "/task/cmd_vel", lambda m: self._write("/task/cmd_vel", m, self.clock_ns), _deep(qos.CMD_QOS))
+        sub(Float32MultiArray, "/shield/weights", self._on_weights, _deep(qos.CMD_QOS))
+        sub(Twist, "/cmd_vel", self._on_cmd, _deep(qos.CMD_QOS))
+        sub(String, "/episode/events", self._on_event, _deep(qos.EVENTS_QOS))
         sub(DiagnosticArray, "/diagnostics", self._on_diag, 10)
         # The simulator starts once /scan has all its subscribers, this monitor included: subscribe
         # /scan only when every other topic has its publisher, so the recording misses nothing.
@@ -87,8 +90,8 @@ class Monitor(Node):
         if now - self._graph[1] < GRAPH_SETTLE_S:
             return
         self._scan_timer.cancel()
-        self.create_subscription(LaserScan, "/scan", lambda m: self._write("/scan", m, ros_io.stamp_to_ns(m.header.stamp)),
-                                 _deep(ros_io.SENSOR_QOS))
+        self.create_subscription(LaserScan, "/scan", lambda m: self._write("/scan", m, convert.stamp_to_ns(m.header.stamp)),
+                                 _deep(qos.SENSOR_QOS))
 
     @property
     def end_ns(self) -> int:
@@ -119,16 +122,16 @@ class Monitor(Node):
             self.rec.write(topic, msg, max(int(t_ns), 0))
 
     def _on_clock(self, m: Clock) -> None:
-        self.clock_ns = max(self.clock_ns, ros_io.stamp_to_ns(m.clock))
+        self.clock_ns = max(self.clock_ns, convert.stamp_to_ns(m.clock))
         self._write("/clock", m, self.clock_ns)
 
     def _on_odom(self, m: Odometry) -> None:
-        self._write("/odom", m, ros_io.stamp_to_ns(m.header.stamp))
+        self._write("/odom", m, convert.stamp_to_ns(m.header.stamp))
         p = m.pose.pose.position
         self.poses.append((self.episodes, p.x, p.y))
 
     def _on_goal(self, m: PoseStamped) -> None:
-        self._write("/goal_pose", m, ros_io.stamp_to_ns(m.header.stamp))
+        self._write("/goal_pose", m, convert.stamp_to_ns(m.header.stamp))
         g = (self.episodes, m.pose.position.x, m.pose.position.y, False)
         if not self.goal_points or self.goal_points[-1][:3] != g[:3]:
             self.goal_points.append(g)
@@ -142,7 +145,7 @@ class Monitor(Node):
         self.cmd.append((self.clock_ns * 1e-9, m.linear.x, m.angular.z))
 
     def _on_event(self, m: String) -> None:
-        ev = ros_io.parse_event(m)
+        ev = convert.parse_event(m)
         if ev is None:  # not an episode event: ignored, the demo goes on
             return
         self._write("/episode/events", m, _event_ns(ev))
@@ -265,16 +268,15 @@ def draw(mon: Monitor, path: str, env: str) -> str:
     return path
 
 
-def _in_process_nodes(args, context):
-    from .demo import graph_nodes, node_params  # noqa: PLC0415
-    from .nodes.policy_nodes import SupervisorNode, TaskPolicyNode  # noqa: PLC0415
-    from .nodes.rosbot_sim_node import RosbotSimNode  # noqa: PLC0415
-    from .nodes.shield_node import ShieldNode  # noqa: PLC0415
+def _in_process_nodes(node_params: dict[str, dict], context):
+    from ..nodes.policy_nodes import SupervisorNode, TaskPolicyNode  # noqa: PLC0415
+    from ..nodes.rosbot_sim_node import RosbotSimNode  # noqa: PLC0415
+    from ..nodes.shield_node import ShieldNode  # noqa: PLC0415
 
     classes = {"rosbot_sim_node": RosbotSimNode, "task_policy_node": TaskPolicyNode,
                "supervisor_node": SupervisorNode, "shield_node": ShieldNode}
-    return [classes[n](context=context, parameter_overrides=[Parameter(k, value=v) for k, v in node_params(args, n).items()])
-            for n in graph_nodes(args)]
+    return [classes[n](context=context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+            for n, params in node_params.items()]
 
 
 class _StopSignals:
@@ -299,24 +301,23 @@ class _StopSignals:
             signal.signal(s, h)
 
 
-def run_graph(args, start_processes, stop_processes) -> dict:
+def run_graph(args, meta: dict, node_params: dict[str, dict], start_processes, stop_processes) -> dict:
+    """Run the demo's graph (`node_params`: each node's parameters, in start order; `meta`: the run's
+    metadata with its resolved config) until a limit or a signal, recording and drawing it."""
     with _StopSignals() as stop:
-        return _run_graph(args, start_processes, stop_processes, stop)
+        return _run_graph(args, meta, node_params, start_processes, stop_processes, stop)
 
 
-def _run_graph(args, start_processes, stop_processes, stop: _StopSignals) -> dict:
+def _run_graph(args, meta: dict, node_params: dict[str, dict], start_processes, stop_processes,
+               stop: _StopSignals) -> dict:
     os.makedirs(args.out, exist_ok=True)
     ctx = rclpy.Context()
     rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
-    # the step length the simulator node uses: defaults and the same config files
-    from .demo import run_metadata  # noqa: PLC0415
-
-    meta = run_metadata(args, ros_io.default_config_files())
     dt_s = meta["config"]["robot"]["dt_s"]
     mon = Monitor(os.path.join(args.out, "demo.mcap"), dt_s, meta, need_weights=args.supervisor, context=ctx)
     procs, nodes = [], []
     if args.in_process:
-        nodes = _in_process_nodes(args, ctx)
+        nodes = _in_process_nodes(node_params, ctx)
         ex = MultiThreadedExecutor(num_threads=4, context=ctx)
         for n in nodes:
             ex.add_node(n)

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from ..cli import json_line
+from .. import json_line
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -28,24 +28,27 @@ def main(argv: list[str] | None = None) -> int:
     os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
+    import subprocess  # noqa: PLC0415
+
     import rclpy  # noqa: PLC0415
-    from geometry_msgs.msg import Twist  # noqa: PLC0415
+    from geometry_msgs.msg import (
+        PoseStamped,  # noqa: PLC0415
+        Twist,  # noqa: PLC0415
+    )
     from nav_msgs.msg import Odometry  # noqa: PLC0415
-    from geometry_msgs.msg import PoseStamped  # noqa: PLC0415
     from sensor_msgs.msg import LaserScan  # noqa: PLC0415
 
-    from .. import ros_io  # noqa: PLC0415
-    from ..core import config as core_config  # noqa: PLC0415
-    from ..core.world import World  # noqa: PLC0415
+    from ...core import config as core_config  # noqa: PLC0415
+    from ...core.world import World  # noqa: PLC0415
+    from ...ros import convert, qos  # noqa: PLC0415
     from ..demo import node_command, stop_processes  # noqa: PLC0415
-    import subprocess  # noqa: PLC0415
 
     cfg = core_config.default_config(args.env)
     policy = args.policy or os.path.join(core_config.share_dir(), "policies", args.env, "ours")
     fresh = not os.path.exists(os.path.join(policy, "task.pt"))
     if fresh:  # no shipped policy yet: freshly initialised files (timing does not depend on training)
-        from ..core import spaces  # noqa: PLC0415
-        from ..core.sac import Agent  # noqa: PLC0415
+        from ...core import spaces  # noqa: PLC0415
+        from ...core.sac import Agent  # noqa: PLC0415
 
         policy = tempfile.mkdtemp(prefix="dynshield-bench-")
         for agent, dim, act in (("task", spaces.task_obs_dim(cfg), 2),
@@ -66,16 +69,16 @@ def main(argv: list[str] | None = None) -> int:
     rclpy.init()
     node = rclpy.create_node("bench_loop")
     got: list[tuple[float, np.ndarray]] = []  # (receipt time, (v, ω))
-    node.create_subscription(Twist, "/cmd_vel", lambda m: got.append((time.perf_counter(), ros_io.twist_to_vel(m))),
-                             ros_io.CMD_QOS)
+    node.create_subscription(Twist, "/cmd_vel", lambda m: got.append((time.perf_counter(), convert.twist_to_vel(m))),
+                             qos.CMD_QOS)
     from diagnostic_msgs.msg import DiagnosticArray  # noqa: PLC0415
 
     diags: dict[str, dict[str, str]] = {}
     node.create_subscription(DiagnosticArray, "/diagnostics",
                              lambda m: diags.update({s.name: {kv.key: kv.value for kv in s.values} for s in m.status}), 10)
-    pub_scan = node.create_publisher(LaserScan, "/scan", ros_io.SENSOR_QOS)
-    pub_odom = node.create_publisher(Odometry, "/odom", ros_io.ODOM_QOS)
-    pub_goal = node.create_publisher(PoseStamped, "/goal_pose", ros_io.GOAL_QOS)
+    pub_scan = node.create_publisher(LaserScan, "/scan", qos.SENSOR_QOS)
+    pub_odom = node.create_publisher(Odometry, "/odom", qos.ODOM_QOS)
+    pub_goal = node.create_publisher(PoseStamped, "/goal_pose", qos.GOAL_QOS)
     world = World(cfg)
     res = world.reset(0)
     lat, lost = [], 0
@@ -87,12 +90,12 @@ def main(argv: list[str] | None = None) -> int:
                 raise RuntimeError("the nodes did not come up")
         time.sleep(1.0)
         for k in range(args.ticks + 20):
-            stamp = ros_io.ns_to_stamp((k + 1) * 200_000_000)
-            pub_goal.publish(ros_io.make_goal_msg(res.goal, stamp))
-            pub_odom.publish(ros_io.make_odom_msg(res.pose, res.velocity, stamp))
+            stamp = convert.ns_to_stamp((k + 1) * 200_000_000)
+            pub_goal.publish(convert.make_goal_msg(res.goal, stamp))
+            pub_odom.publish(convert.make_odom_msg(res.pose, res.velocity, stamp))
             n = len(got)
             t0 = time.perf_counter()
-            pub_scan.publish(ros_io.make_scan_msg(res.ranges, stamp, "laser", cfg))
+            pub_scan.publish(convert.make_scan_msg(res.ranges, stamp, "laser", cfg))
             end = t0 + 0.5
             while len(got) == n and time.perf_counter() < end:
                 rclpy.spin_once(node, timeout_sec=0.05)  # returns as soon as a message is in

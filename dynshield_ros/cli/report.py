@@ -14,9 +14,9 @@ from glob import glob
 
 import numpy as np
 
-from .cli import json_line
-from .core.config import ENVIRONMENTS
-from .core.pipeline import METHODS
+from ..core.config import ENVIRONMENTS
+from ..core.pipeline import METHODS
+from . import json_line
 from .experiment import common_steps, final_rows, summary_markdown
 
 PAPER_STEPS = 1_000_000

@@ -17,9 +17,8 @@ import subprocess
 import sys
 import time
 
-
-from .cli import json_line, positive_int
-from .core import config as core_config
+from ..core import config as core_config
+from . import json_line, positive_int
 
 NODES = {  # executable module -> node-specific parameters
     "rosbot_sim_node": {"mode": "lockstep", "goal_every_tick": True, "min_scan_subscribers": 4},
@@ -160,9 +159,13 @@ def main(argv: list[str] | None = None) -> int:
               f"(the dynamic shield and {os.path.join(args.policy, 'supervisor.pt')})", file=sys.stderr)
         return 2
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    from .demo_monitor import run_graph  # noqa: PLC0415 (rclpy only when running)
+    from ..ros.parameters import default_config_files  # noqa: PLC0415 (rclpy only when running)
+    from .demo_monitor import run_graph  # noqa: PLC0415
 
-    summary = run_graph(args, start_processes, stop_processes)
+    # the config the nodes resolve (the simulator's step length among it): the same files
+    meta = run_metadata(args, default_config_files())
+    params = {name: node_params(args, name) for name in graph_nodes(args)}
+    summary = run_graph(args, meta, params, start_processes, stop_processes)
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "summary.json"), "w", encoding="utf-8") as f:
         json.dump(summary, f, indent=2)

@@ -13,33 +13,33 @@ from typing import Any
 
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
-from . import ros_io
-from .core.config import Config
+from ..core.config import Config
+from . import convert
 from .recording import EpisodeRecorder
 
 
 def tick_messages(record: dict, cfg: Config, prev_goal: Any = None):
     """(topic, msg, t_ns) of one tick record of core.train / the demo, in publish order."""
     t = int(record["t_ns"])
-    stamp = ros_io.ns_to_stamp(t)
+    stamp = convert.ns_to_stamp(t)
     out = []
     goal = tuple(round(float(x), 9) for x in record["goal"])
     if goal != prev_goal:
-        out.append(("/goal_pose", ros_io.make_goal_msg(record["goal"], stamp), t))
-    out.append(("/odom", ros_io.make_odom_msg(record["pose"], record["velocity"], stamp), t))
-    out.append(("/scan", ros_io.make_scan_msg(record["ranges"], stamp, "laser", cfg), t))
+        out.append(("/goal_pose", convert.make_goal_msg(record["goal"], stamp), t))
+    out.append(("/odom", convert.make_odom_msg(record["pose"], record["velocity"], stamp), t))
+    out.append(("/scan", convert.make_scan_msg(record["ranges"], stamp, "laser", cfg), t))
     a = record["a_rl_vel"]
-    out.append(("/task/cmd_vel", ros_io.make_twist(float(a[0]), float(a[1])), t))
+    out.append(("/task/cmd_vel", convert.make_twist(float(a[0]), float(a[1])), t))
     if record.get("weights") is not None:
         w = [float(x) for x in record["weights"]]
         msg = Float32MultiArray(data=w)
         msg.layout.dim = [MultiArrayDimension(label="r_v,r_w,w_1..w_M", size=len(w), stride=len(w))]
         out.append(("/shield/weights", msg, t))
     u = record["applied"]
-    out.append(("/cmd_vel", ros_io.make_twist(float(u[0]), float(u[1])), t))
+    out.append(("/cmd_vel", convert.make_twist(float(u[0]), float(u[1])), t))
     te = int(record.get("events_t_ns", t))
     for e in record.get("events", []):
-        out.append(("/episode/events", ros_io.event_msg(e, step=int(record["step"]), sim_time_s=te * 1e-9), te))
+        out.append(("/episode/events", convert.event_msg(e, step=int(record["step"]), sim_time_s=te * 1e-9), te))
     return out, goal
 
 
@@ -57,7 +57,7 @@ class TrainingRecorder:
         self.written: list[str] = []
 
     def set_run_metadata(self, info: dict) -> None:
-        from .core.config import from_dict, typed_sections  # noqa: PLC0415
+        from ..core.config import from_dict, typed_sections  # noqa: PLC0415
 
         self.run_metadata = info
         self.cfg = from_dict(typed_sections(info["config"]))

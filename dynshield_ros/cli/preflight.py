@@ -15,12 +15,12 @@ import time
 
 import yaml
 
-from .cli import json_line
-from .core import config as core_config
-from .core import spaces
-from .core.safety import stamp_age_problem
-from .core.scan import beam_angles
-from .core.sync import ScanDecimator, tick_min_interval_ns
+from ..core import config as core_config
+from ..core import spaces
+from ..core.safety import stamp_age_problem
+from ..core.scan import beam_angles
+from ..core.sync import ScanDecimator, tick_min_interval_ns
+from . import json_line
 
 
 def load_profile(path: str, node_name: str = "") -> dict:
@@ -53,7 +53,7 @@ def profile_config(params: dict) -> core_config.Config:
 
 
 def check_policies(policy_dir: str, cfg: core_config.Config) -> list[tuple[str, bool, str]]:
-    from .core.sac import load_policy  # noqa: PLC0415
+    from ..core.sac import load_policy  # noqa: PLC0415
 
     out = []
     for agent in ("task", "supervisor"):
@@ -72,7 +72,7 @@ def check_policies(policy_dir: str, cfg: core_config.Config) -> list[tuple[str, 
 def check_solver(params: dict, cfg: core_config.Config) -> list[tuple[str, bool, str]]:
     """The shield's solvers as the node will build them: compiled (gcc or $CC), or the far slower
     fallback without a C compiler, which would miss shield.time_budget_s on the robot."""
-    from .core.pipeline import make_shield  # noqa: PLC0415
+    from ..core.pipeline import make_shield  # noqa: PLC0415
 
     mode = str(params.get("mode", "dynamic"))
     modes = [mode] + (["tuned"] if mode == "dynamic" else [])
@@ -93,12 +93,12 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float,
     import rclpy  # noqa: PLC0415
     from rclpy.node import Node  # noqa: PLC0415
 
-    from . import ros_io  # noqa: PLC0415
+    from ..ros import convert, parameters, qos  # noqa: PLC0415
 
     topics = {k.split(".", 1)[1]: v for k, v in params.items() if k.startswith("topics.")}
     scan_t, odom_t, cmd_t = topics.get("scan", "/scan"), topics.get("odom", "/odom"), topics.get("cmd_vel", "/cmd_vel")
     stamped = bool(params.get("cmd_vel_stamped", False))
-    mount = ros_io.lidar_mount(params)
+    mount = parameters.lidar_mount(params)
     rclpy.init()
     node = Node("dynshield_preflight")
     got: dict = {"scan": [], "odom": []}
@@ -107,8 +107,8 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float,
 
     clock = node.get_clock()
     node.create_subscription(LaserScan, scan_t, lambda m: got["scan"].append(
-        (time.monotonic(), m, ros_io.stamp_age_s(clock, ros_io.stamp_to_ns(m.header.stamp))[0])), ros_io.SENSOR_QOS)
-    node.create_subscription(Odometry, odom_t, lambda m: got["odom"].append((time.monotonic(), m)), ros_io.ODOM_QOS)
+        (time.monotonic(), m, convert.stamp_age_s(clock, convert.stamp_to_ns(m.header.stamp))[0])), qos.SENSOR_QOS)
+    node.create_subscription(Odometry, odom_t, lambda m: got["odom"].append((time.monotonic(), m)), qos.ODOM_QOS)
     end = time.monotonic() + timeout_s
     while time.monotonic() < end and (len(got["scan"]) < 12 or len(got["odom"]) < 5):
         rclpy.spin_once(node, timeout_sec=0.05)
@@ -116,11 +116,11 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float,
     if got["scan"]:
         m = got["scan"][-1][1]
         try:
-            scan01, sectors = ros_io.scan_msg_to_arrays(m, cfg, mount)
+            scan01, sectors = convert.scan_msg_to_arrays(m, cfg, mount)
             rate = (len(got["scan"]) - 1) / max(got["scan"][-1][0] - got["scan"][0][0], 1e-9)
             near = float(scan01.min() * cfg.lidar.range_max_m)
             bearing = math.degrees(float(beam_angles(len(scan01))[int(np.argmin(scan01))]))
-            loop, why = loop_rate([ros_io.stamp_to_ns(s.header.stamp) for _, s, _ in got["scan"]], cfg.robot.dt_s,
+            loop, why = loop_rate([convert.stamp_to_ns(s.header.stamp) for _, s, _ in got["scan"]], cfg.robot.dt_s,
                                   tick_at_dt)
             need = 0.9 / cfg.robot.dt_s
             ages = [a for _, _, a in got["scan"]]
@@ -141,7 +141,7 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float,
         results.append((f"scan {scan_t}", False, f"no LaserScan within {timeout_s:.0f} s"))
     if got["odom"]:
         try:
-            pose = ros_io.odom_to_pose(got["odom"][-1][1])
+            pose = convert.odom_to_pose(got["odom"][-1][1])
             results.append((f"odom {odom_t}", True, f"pose {np.round(pose, 3).tolist()}"))
         except ValueError as exc:
             results.append((f"odom {odom_t}", False, str(exc)))
@@ -185,9 +185,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         params = load_profile(args.profile, "shield")
         cfg = profile_config(params)
-        from . import ros_io  # noqa: PLC0415
+        from ..ros import parameters  # noqa: PLC0415
 
-        ros_io.lidar_mount(params)  # the mounting values, refused by name as the nodes would
+        parameters.lidar_mount(params)  # the mounting values, refused by name as the nodes would
         for node in ("task_policy", "supervisor"):  # their sections are checked the same way
             try:
                 profile_config(load_profile(args.profile, node))

@@ -45,7 +45,7 @@ from rclpy.qos import (
 )
 from rclpy.serialization import deserialize_message, serialize_message
 
-from . import ros_io
+from . import qos
 
 ROS_DISTRO = "jazzy"
 ROSBAG2_METADATA_VERSION = 9
@@ -61,13 +61,13 @@ _DEFAULT_QOS = QoSProfile(depth=10)
 # DESIGN §3: the QoS each topic is offered with. Types are not fixed here: a recording takes the type
 # of whatever message is written (e.g. /cmd_vel may be TwistStamped by parameter).
 TOPIC_QOS: dict[str, QoSProfile] = {
-    "/scan": ros_io.SENSOR_QOS,
-    "/odom": ros_io.ODOM_QOS,
-    "/goal_pose": ros_io.GOAL_QOS,
-    "/task/cmd_vel": ros_io.CMD_QOS,
-    "/shield/weights": ros_io.CMD_QOS,
-    "/cmd_vel": ros_io.CMD_QOS,
-    EVENTS_TOPIC: ros_io.EVENTS_QOS,
+    "/scan": qos.SENSOR_QOS,
+    "/odom": qos.ODOM_QOS,
+    "/goal_pose": qos.GOAL_QOS,
+    "/task/cmd_vel": qos.CMD_QOS,
+    "/shield/weights": qos.CMD_QOS,
+    "/cmd_vel": qos.CMD_QOS,
+    EVENTS_TOPIC: qos.EVENTS_QOS,
 }
 
 

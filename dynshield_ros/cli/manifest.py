@@ -16,7 +16,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("folders", nargs="+", help="policy folders (task.pt, supervisor.pt, config.json)")
     p.add_argument("--check", action="store_true", help="verify instead of writing")
     args = p.parse_args(argv)
-    from .core.manifest import LISTED, PolicyFileError, verify, write_manifest  # noqa: PLC0415
+    from ..core.manifest import LISTED, PolicyFileError, verify, write_manifest  # noqa: PLC0415
 
     for folder in args.folders:
         if not os.path.isfile(os.path.join(folder, "task.pt")):

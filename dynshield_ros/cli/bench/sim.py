@@ -6,9 +6,9 @@ import time
 
 import numpy as np
 
-from ..cli import json_line
-from ..core.config import ENVIRONMENTS, default_config
-from ..core.world import World
+from ...core.config import ENVIRONMENTS, default_config
+from ...core.world import World
+from .. import json_line
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -23,9 +23,9 @@ import time
 
 import numpy as np
 
-from ..cli import json_line
-from ..core.config import default_config, from_dict
-from ..core.spaces import action_to_velocity, supervisor_action_to_weights
+from ...core.config import default_config, from_dict
+from ...core.spaces import action_to_velocity, supervisor_action_to_weights
+from .. import json_line
 
 
 def _progress(what: str, i: int, n: int, t0: float) -> None:
@@ -139,7 +139,7 @@ def _tuned_agreement(shield, ref, cfg, n: int, seed: int, d_range=(0.3, 5.0)) ->
     """Cold tuned shield vs the multi-start hard-constraint IPOPT reference on random problems."""
     rng = np.random.default_rng(seed)
     r, M = cfg.robot, cfg.lidar.n_sectors
-    from ..core.shield import tuned_violation  # noqa: PLC0415
+    from ...core.shield import tuned_violation  # noqa: PLC0415
     feasible = within = worse1 = viol_1e3 = not_optimal = infeasible_fallback = 0
     worst, worst_viol, misses = 0.0, 0.0, []
     rescues0 = getattr(shield, "rescues", 0)
@@ -189,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--node-ticks", type=int, default=1000, help="ticks of the in-node latency measurement (0: skip)")
     args = p.parse_args(argv)
-    from ..core.shield import DynamicShield, IpoptReference, TunedShield  # noqa: PLC0415
+    from ...core.shield import DynamicShield, IpoptReference, TunedShield  # noqa: PLC0415
 
     base = default_config()
     out = {"bench": "shield", "machine": platform.node(), "cpus": os.cpu_count(),
@@ -232,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"T={T}: {json.dumps(entry)}", flush=True)
     out["load_avg_1m_end"] = round(os.getloadavg()[0], 2)
     if args.node_ticks > 0:  # issue 3 item 7: scan callback → /cmd_vel publish inside shield_node
-        from ..nodes.shield_node import measure_node_latency  # noqa: PLC0415
+        from ...nodes.shield_node import measure_node_latency  # noqa: PLC0415
 
         out["in_node_latency"] = measure_node_latency(n=args.node_ticks, mode="dynamic", seed=args.seed)
         print(f"in-node latency: {json.dumps(out['in_node_latency'])}", flush=True)

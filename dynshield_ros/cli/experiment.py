@@ -21,9 +21,9 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
 
-from .cli import json_line, parse_sets, positive_int
-from .core.config import ENVIRONMENTS
-from .core.pipeline import METHODS
+from ..core.config import ENVIRONMENTS
+from ..core.pipeline import METHODS
+from . import json_line, parse_sets, positive_int
 
 
 def run_dir(runs: str, env: str, method: str, seed: int) -> str:
@@ -34,7 +34,7 @@ def run_one(spec: dict) -> dict:
     """Train (or resume, or skip) one run; returns its final metrics. Used locally and by Ray."""
     import torch  # noqa: PLC0415
 
-    from .core.train import make_trainer  # noqa: PLC0415
+    from ..core.train import make_trainer  # noqa: PLC0415
 
     out = run_dir(spec["runs"], spec["env"], spec["method"], spec["seed"])
     ck = os.path.join(out, "checkpoint.pt")

@@ -1,0 +1,141 @@
+"""Node parameters: descriptors with ranges, the config sections declared as `section.key`
+parameters, and the lidar mounting parameters."""
+from __future__ import annotations
+
+import ast
+import dataclasses
+import functools
+import inspect
+import math
+import os
+from typing import Any, Iterable
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+from ..core import config as core_config
+from ..core.config import Config
+from .convert import LidarMount
+
+# parameter → (default, description, range)
+MOUNT_PARAMS = {
+    "lidar_yaw_offset_rad": (0.0, "lidar mounting yaw in base_link", -3.1416, 3.1416),
+    "lidar_offset_xy_m": ([0.0, 0.0], "lidar position [x, y] in base_link [m], each within ±2 m (the laser joint's "
+                          "origin in the URDF); returns are re-centred on base_link"),
+    "frames.scan": ("", "required frame_id of /scan (the frame the mounting values describe); empty: any"),
+}
+
+
+def _is_float(v: Any) -> bool:
+    """A ROS double: a parameter declared 0.0 refuses 0 (an integer) at start-up."""
+    return isinstance(v, float) and math.isfinite(v)
+
+
+def lidar_mount(values: dict) -> LidarMount:
+    """A LidarMount from parameter values (missing ones: the defaults), checked as strictly as the
+    nodes declare them; ValueError names a bad one."""
+    v = {n: values.get(n, d[0]) for n, d in MOUNT_PARAMS.items()}
+    xy, yaw, frame = v["lidar_offset_xy_m"], v["lidar_yaw_offset_rad"], v["frames.scan"]
+    if not isinstance(xy, (str, bytes, dict)) and hasattr(xy, "__len__"):
+        xy = list(xy)  # a list, or array.array('d') from a parameters file
+    if not (isinstance(xy, list) and len(xy) == 2 and all(_is_float(c) and abs(c) <= 2.0 for c in xy)):
+        raise ValueError(f"parameter lidar_offset_xy_m={xy!r}: expected [x, y] in metres as floats, each within "
+                         "±2 m (write 0.0, not 0)")
+    if not (_is_float(yaw) and abs(yaw) <= 3.1416):
+        raise ValueError(f"parameter lidar_yaw_offset_rad={yaw!r}: expected radians as a float within ±3.1416 "
+                         "(write 0.0, not 0)")
+    if not isinstance(frame, str):
+        raise ValueError(f"parameter frames.scan={frame!r}: expected a frame id (a string; empty: any)")
+    return LidarMount(float(yaw), (float(xy[0]), float(xy[1])), frame)
+
+
+def declare_lidar_mount(node) -> LidarMount:
+    """Declare the mounting parameters on `node` and return them."""
+    return lidar_mount({n: node.declare_parameter(n, d[0], describe(n, d[1], *d[2:])).value
+                        for n, d in MOUNT_PARAMS.items()})
+
+
+
+
+# ----- parameters --------------------------------------------------------------------------------
+@functools.lru_cache(maxsize=None)
+def field_docs(cls: type) -> dict[str, str]:
+    """The one-line docstrings written under dataclass fields (used as parameter descriptions)."""
+    tree = ast.parse(inspect.getsource(cls))
+    body = tree.body[0].body
+    docs = {}
+    for a, b in zip(body, body[1:]):
+        if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr) \
+                and isinstance(getattr(b, "value", None), ast.Constant) and isinstance(b.value.value, str):
+            docs[a.target.id] = b.value.value.strip()
+    return docs
+
+
+# Ranges for the ROS parameter descriptors (cross-field checks live in core.config.validate).
+_RANGES = {
+    "robot.radius_m": (0.01, 2.0), "robot.v_min_mps": (-2.0, 2.0), "robot.v_max_mps": (0.0, 5.0),
+    "robot.omega_max_radps": (0.01, 10.0), "robot.dt_s": (0.01, 2.0),
+    "lidar.n_beams": (4, 4000), "lidar.range_min_m": (0.0, 10.0), "lidar.range_max_m": (0.1, 100.0),
+    "lidar.n_sectors": (1, 100), "lidar.noise_std_m": (0.0, 1.0), "lidar.dropout_prob": (0.0, 0.99),
+    "world.max_steps": (1, 1_000_000), "world.stuck_steps": (1, 10_000),
+    "world.goal_tolerance_m": (0.01, 5.0), "world.arena_size_m": (2.5, 100.0),
+    "world.stuck_motion_m": (0.0, 1.0), "world.wall_thickness_m": (0.01, 2.0),
+    "world.obstacle_height_m": (0.01, 10.0), "world.clearance_m": (0.0, 10.0),
+    "world.min_goal_distance_m": (0.0, 100.0), "lidar.height_m": (0.01, 5.0),
+    "shield.horizon": (2, 100), "shield.dist_eps_m": (1e-4, 1.0), "shield.w_max": (0.0, 1e4),
+    "shield.w_min": (0.0, 1e4), "shield.min_clearance_m": (0.0, 1.0),
+    "shield.time_budget_s": (1e-4, 1.0), "shield.tuned_clearance_m": (0.0, 2.0),
+    "shield.weight_smoothing": (0.0, 0.99),
+}
+
+
+def describe(name: str, description: str, lo=None, hi=None, read_only: bool = False) -> ParameterDescriptor:
+    d = ParameterDescriptor(name=name, description=description, read_only=read_only)
+    if isinstance(lo, float) or isinstance(hi, float):
+        d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+    elif lo is not None:
+        d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+    return d
+
+
+def warn_if_smoothing_set(node, cfg: Config) -> None:
+    """shield.weight_smoothing is declared with every shield setting but only supervisor_node
+    applies it: a node that ignores it says so rather than seem to smooth."""
+    if cfg.shield.weight_smoothing:
+        node.get_logger().warn(f"shield.weight_smoothing={cfg.shield.weight_smoothing}: applied by supervisor_node, "
+                               f"not by {node.get_name()}; set it there")
+
+
+def default_config_files() -> list[str]:
+    return [core_config.config_path(n) for n in ("sim.yaml", "shield.yaml")]
+
+
+def declare_config(node, sections: Iterable[str] = core_config.SECTIONS) -> Config:
+    """Declare `config_file` and every `section.key` parameter (with description and range),
+    then build the validated Config: defaults ← config files ← parameters.
+
+    Raises ValueError with the offending parameter named; the node should log it and exit.
+    """
+    files_param = node.declare_parameter(
+        "config_files", [p for p in default_config_files() if os.path.exists(p)],
+        describe("config_files", "YAML files overlaid on the built-in defaults, in order")).value
+    cfg = core_config.load_config(*files_param)
+    overrides: dict[str, dict[str, Any]] = {}
+    for section in sections:
+        values = getattr(cfg, section)
+        cls = type(values)
+        docs = field_docs(cls)
+        for f in dataclasses.fields(cls):
+            name = f"{section}.{f.name}"
+            default = getattr(values, f.name)
+            if isinstance(default, tuple):
+                default = [float(x) for x in default]
+            lo_hi = _RANGES.get(name, (None, None))
+            desc = describe(name, docs.get(f.name, ""), *lo_hi)
+            try:
+                value = node.declare_parameter(name, default, desc).value
+            except Exception as exc:  # out of range or wrong type from --ros-args
+                raise ValueError(f"parameter {name}: {exc}") from exc
+            if isinstance(value, (list, tuple)) or hasattr(value, "tolist"):
+                value = list(value)
+            overrides.setdefault(section, {})[f.name] = value
+    return core_config.from_dict(overrides, cfg)

@@ -1,0 +1,46 @@
+"""The `main()` every node shares."""
+from __future__ import annotations
+
+
+def run_node(node_factory, doc: str, args: list[str] | None = None, executor=None) -> int:
+    """The whole `main()` of a node: --help, init, construct (ValueError → clear error, exit 2),
+    spin until Ctrl-C or shutdown, clean up."""
+    import sys  # noqa: PLC0415
+
+    import rclpy  # noqa: PLC0415
+    from rclpy.exceptions import ParameterException  # noqa: PLC0415
+    from rclpy.executors import ExternalShutdownException  # noqa: PLC0415
+
+    argv = list(sys.argv if args is None else args)
+    if "-h" in argv or "--help" in argv:
+        print(doc.strip())
+        print("\nParameters are set with --ros-args -p name:=value or --params-file FILE; all of them, with\n"
+              "defaults and ranges: `dynshield params` (docs/parameters.md).")
+        return 0
+    try:
+        rclpy.init(args=argv)
+    except Exception as exc:  # noqa: BLE001 — e.g. a parameters file rcl cannot parse ([0.1, 0]: mixed types)
+        print(f"error: the ROS arguments or parameters file could not be read: {exc}", file=sys.stderr)
+        return 2
+    node = None
+    try:
+        node = node_factory()
+    except (ValueError, ParameterException, FileExistsError) as exc:  # a bad parameter or an occupied run folder
+        print(f"error: {exc}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    try:
+        if executor is None:
+            rclpy.spin(node)
+        else:
+            executor.add_node(node)
+            executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        close = getattr(node, "close", None)
+        if callable(close):
+            close()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
