@@ -5,7 +5,7 @@ import os
 import numpy as np
 import pytest
 
-from dynshield_ros.cli import experiment, parse_sets
+from dynshield_ros.cli import experiment, parse_sets, summary
 from dynshield_ros.cli import train as train_cli
 
 TINY = ["--set", "start_steps=40", "--set", "update_after=40", "--set", "metrics_every=40",
@@ -75,18 +75,18 @@ def test_methods_are_compared_at_the_step_every_run_reached(tmp_path):
     write("sac", 0, 9000)
     write("sac", 0, 700, env="env2")
     write("ours", 0, 500, env="env2")
-    assert experiment.common_steps(str(tmp_path)) == {"env1": 3000, "env2": None}
-    rows = experiment.final_rows(str(tmp_path))
+    assert summary.common_steps(str(tmp_path)) == {"env1": 3000, "env2": None}
+    rows = summary.final_rows(str(tmp_path))
     assert {r["step"] for v in rows.values() for r in v} == {"3000"} and ("env2", "sac") not in rows
     assert [r["goals"] for r in rows[("env1", "sac")]] == ["30"]
-    last = experiment.final_rows(str(tmp_path), common_step=False)
+    last = summary.final_rows(str(tmp_path), common_step=False)
     assert sorted(r["step"] for v in last.values() for r in v) == ["4500", "500", "5000", "700", "9000"]
-    assert "| sac | 1 | 3000 | 30.0 | 3.0 | 10.00 |" in experiment.summary_markdown(str(tmp_path))  # one seed: no spread
+    assert "| sac | 1 | 3000 | 30.0 | 3.0 | 10.00 |" in summary.summary_markdown(str(tmp_path))  # one seed: no spread
 
 
 def test_mean_std_is_the_sample_std_and_absent_for_one_seed():
-    assert experiment.mean_std(np.array([4.0]), 1) == "4.0"
-    assert experiment.mean_std(np.array([1.0, 2.0, 3.0]), 2) == "2.00 ± 1.00"
+    assert summary.mean_std(np.array([4.0]), 1) == "4.0"
+    assert summary.mean_std(np.array([1.0, 2.0, 3.0]), 2) == "2.00 ± 1.00"
 
 
 @pytest.mark.parametrize("flag", ["--steps", "--workers"])

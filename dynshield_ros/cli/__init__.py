@@ -22,6 +22,7 @@ COMMANDS = {
     "preflight": ("dynshield_ros.cli.preflight", "check topics and policy files before the robot moves"),
     "report": ("dynshield_ros.cli.report", "generate docs/results.md from the committed runs"),
     "params": ("dynshield_ros.cli.params", "the nodes' parameter reference (docs/parameters.md)"),
+    "ship": ("dynshield_ros.cli.ship", "put a finished run's policy in policies/ and evaluate it"),
     "manifest": ("dynshield_ros.cli.manifest", "write or check a policy folder's manifest.json (SHA-256 of its files)"),
 }
 BENCHES = ("sim", "shield", "sac", "pendulum", "train", "loop")

@@ -3,27 +3,33 @@
     dynshield experiment --envs env1,env2,env3 --methods ours,sac,sac_lag,sac_pid,mpc_tuned,ours_goal \\
         --seeds 0,1,2 --steps 100000 --runs runs --workers 2
     dynshield experiment ... --ray-address auto      # the same runs as Ray tasks on a cluster
+    dynshield experiment --items env2:ours:0,env2:mpc_tuned:0,env3:ours:0 --workers 2 \
+        --export results/runs --ship                # these runs in this order; ship each seed 0
 
 Each run lives in <runs>/<env>/<method>/<seed>: finished runs are skipped, interrupted ones resume
-from their last checkpoint, so an interrupted sweep continues where it stopped. At the end the
-paper-layout figure goes to <results>/figure.png (and the ablation to ablation.png) and the table
-of final goals, collisions and ratio (mean ± std over seeds) to <results>/summary.md.
+from their last checkpoint, so an interrupted sweep continues where it stopped (run the same
+command again). --workers runs that many at once (one torch thread each by default); a free
+worker takes the next run in order. --export copies each finished run's metrics.csv and
+config.json to DIR/<env>/<method>/<seed>; --ship puts each finished seed-0 run's policy in
+policies/ and evaluates it (`dynshield ship`; --variants adds the ours evaluation variants). At the
+end the paper-layout figure goes to <results>/figure.png (and the ablation to ablation.png) and the
+table of final goals, collisions and ratio (mean ± std over seeds) to <results>/summary.md
+(<results> defaults to <runs>/results). `dynshield report` then regenerates docs/results.md.
 """
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import shutil
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
-import numpy as np
 
 from ..core.config import ENVIRONMENTS
 from ..core.pipeline import METHODS
 from . import json_line, parse_sets, positive_int
+from .summary import write_summary
 
 
 def run_dir(runs: str, env: str, method: str, seed: int) -> str:
@@ -51,87 +57,38 @@ def run_one(spec: dict) -> dict:
         row = t.run(resume=True)
     finally:
         t.close()
-    return {**spec, "status": "trained", "step": row["step"], "goals": row["goals"], "collisions": row["collisions"]}
+    return {**spec, "status": "trained", "step": row["step"], "goals": row["goals"], "collisions": row["collisions"],
+            "start_steps": t.tcfg.start_steps}
 
 
-def _run_rows(runs: str) -> dict[tuple[str, str], list[tuple[str, list[dict]]]]:
-    from .plot import iter_runs  # noqa: PLC0415
-
-    out: dict[tuple[str, str], list[tuple[str, list[dict]]]] = {}
-    for env, method, seed, path in iter_runs(runs):
-        with open(path, newline="", encoding="utf-8") as f:
-            rows = list(csv.DictReader(f))
-        if rows:
-            out.setdefault((env, method), []).append((seed, rows))
-    return out
-
-
-def common_steps(runs: str) -> dict[str, int | None]:
-    """Per environment, the largest step at which every run of it logged metrics (None: none)."""
-    return _common_steps(_run_rows(runs))
-
-
-def _common_steps(run_rows: dict) -> dict[str, int | None]:
-    shared: dict[str, set[int]] = {}
-    for (env, _m), seeds in run_rows.items():
-        for _seed, rows in seeds:
-            steps = {int(float(r["step"])) for r in rows}
-            shared[env] = shared[env] & steps if env in shared else steps
-    return {env: max(steps) if steps else None for env, steps in shared.items()}
+def parse_items(text: str) -> list[tuple[str, str, int]]:
+    """`env2:ours:0,env2:mpc_tuned:0` -> [(env, method, seed), ...]; ValueError names a bad item."""
+    items = []
+    for item in filter(None, (i.strip() for i in text.replace(" ", ",").split(","))):
+        parts = item.split(":")
+        if len(parts) != 3:
+            raise ValueError(f"--items: {item!r} is not ENV:METHOD:SEED (e.g. env2:ours:0)")
+        env, method, seed = parts
+        if env not in ENVIRONMENTS:
+            raise ValueError(f"--items {item!r}: unknown environment {env!r}; valid: {', '.join(ENVIRONMENTS)}")
+        if method not in METHODS:
+            raise ValueError(f"--items {item!r}: unknown method {method!r}; valid: {', '.join(METHODS)}")
+        try:
+            items.append((env, method, int(seed)))
+        except ValueError:
+            raise ValueError(f"--items {item!r}: seed {seed!r} is not a whole number") from None
+    if not items:
+        raise ValueError("--items: expected at least one ENV:METHOD:SEED")
+    return items
 
 
-def final_rows(runs: str, common_step: bool = True) -> dict[tuple[str, str], list[dict]]:
-    """{(env, method): [one metrics row per seed]}.
-
-    common_step: each run's row at common_steps(runs)[env], the last step at which every run of
-    the environment logged, so that methods are compared after the same number of env steps while
-    some runs are still going (an environment whose runs share no step is left out); otherwise
-    each run's last row.
-    """
-    run_rows = _run_rows(runs)  # every metrics.csv read once
-    limit = _common_steps(run_rows) if common_step else {}
-    out: dict[tuple[str, str], list[dict]] = {}
-    for (env, method), seeds in run_rows.items():
-        for seed, rows in seeds:
-            if common_step:
-                rows = [r for r in rows if limit[env] is not None and int(float(r["step"])) == limit[env]]
-                if not rows:
-                    continue
-            out.setdefault((env, method), []).append({"seed": seed, **rows[-1]})
-    return out
-
-
-def mean_std(a: np.ndarray, digits: int) -> str:
-    """'mean ± std' over seeds (sample std, ddof = 1); one seed has no spread: 'mean' alone."""
-    if len(a) < 2:
-        return f"{a.mean():.{digits}f}"
-    return f"{a.mean():.{digits}f} ± {a.std(ddof=1):.{digits}f}"
-
-
-def summary_markdown(runs: str) -> str:
-    """Per environment: final accumulated goals, collisions and ratio, mean ± std over seeds
-    (sample std; a single seed is shown without one)."""
-    data = final_rows(runs)
-    lines = []
-    for env in sorted({e for e, _ in data}):
-        lines += [f"### {env}", "", "| method | seeds | steps | goals | collisions | goals / collisions |",
-                  "|---|---|---|---|---|---|"]
-        order = [m for m in METHODS if (env, m) in data]
-        for m in order:
-            rows = data[(env, m)]
-            stat = lambda k: np.array([float(r[k]) for r in rows])  # noqa: E731
-            steps = sorted({int(r["step"]) for r in rows})
-            lines.append(f"| {m} | {len(rows)} | {'/'.join(map(str, steps))} | {mean_std(stat('goals'), 1)} | "
-                         f"{mean_std(stat('collisions'), 1)} | {mean_std(stat('goals_to_collisions'), 2)} |")
-        lines.append("")
-    return "\n".join(lines)
-
-
-def write_summary(path: str, runs: str) -> None:
-    """<results>/summary.md: the final-rows table of every environment in `runs`."""
-    with open(path, "w", encoding="utf-8") as f:
-        f.write(f"# Sweep summary\n\nGenerated by `dynshield experiment` from `{runs}`.\n\n")
-        f.write(summary_markdown(runs))
+def describe_result(r: dict) -> str:
+    """One line for a finished (or skipped) run; a run that never left its random warm-up says so."""
+    line = f"{r['env']}/{r['method']}/{r['seed']}: {r['status']} at step {r['step']}"
+    if r["status"] == "trained" and r["step"] <= r.get("start_steps", 0):
+        line += (f" (still in its random warm-up: start_steps {r['start_steps']}; its policy has not acted "
+                 "yet, train longer)")
+    return line
 
 
 def _ray_map(specs: list[dict], address: str) -> list[dict]:
@@ -154,13 +111,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--steps", type=positive_int, default=100_000)
     p.add_argument("--runs", default="runs")
-    p.add_argument("--results", default="results")
+    p.add_argument("--results", default=None, help="figure and summary folder (default <runs>/results)")
+    p.add_argument("--items", default=None, metavar="ENV:METHOD:SEED,...",
+                   help="these runs in this order (instead of --envs x --methods x --seeds)")
     p.add_argument("--workers", type=positive_int, default=max(1, (os.cpu_count() or 2)), help="local parallel runs")
     p.add_argument("--ray-address", default=None, help="run on Ray: 'auto', 'ray://host:10001' or 'local'")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="train.* override for every run")
     p.add_argument("--export", default=None, metavar="DIR",
                    help="copy each run's metrics.csv and config.json to DIR/<env>/<method>/<seed> (e.g. results/runs)")
+    p.add_argument("--ship", action="store_true",
+                   help="ship each finished seed-0 run to policies/ and evaluate it (dynshield ship)")
+    p.add_argument("--variants", action="store_true", help="with --ship: the ours evaluation variants too")
+    p.add_argument("--episodes", type=positive_int, default=100, help="with --ship: evaluation episodes")
     args = p.parse_args(argv)
+    args.results = args.results or os.path.join(args.runs, "results")
+    if args.variants and not args.ship:
+        p.error("--variants: expected with --ship")
     envs, methods = args.envs.split(","), args.methods.split(",")
     for e in envs:
         if e not in ENVIRONMENTS:
@@ -178,8 +144,14 @@ def main(argv: list[str] | None = None) -> int:
             seeds.append(int(s))
         except ValueError:
             p.error(f"--seeds {args.seeds!r}: {s!r} is not a whole number (expected e.g. 0,1,2)")
+    runs = [(e, m, s) for e in envs for m in methods for s in seeds]
+    if args.items:
+        try:
+            runs = parse_items(args.items)
+        except ValueError as e:
+            p.error(str(e))
     specs = [{"env": e, "method": m, "seed": s, "steps": args.steps, "runs": args.runs, "overrides": overrides}
-             for e in envs for m in methods for s in seeds]
+             for e, m, s in runs]
     def export(s: dict) -> None:
         """Copy a finished run's metrics and config to --export (locally as soon as it finishes;
         on Ray once all have)."""
@@ -191,11 +163,22 @@ def main(argv: list[str] | None = None) -> int:
             if os.path.exists(os.path.join(src, name)):
                 shutil.copy2(os.path.join(src, name), os.path.join(dst, name))
 
+    def ship_run(s: dict) -> None:
+        from .ship import ShipError, ship  # noqa: PLC0415
+
+        try:
+            ship(run_dir(args.runs, s["env"], s["method"], s["seed"]), episodes=args.episodes,
+                 variants=args.variants, log=lambda m: print(m, file=sys.stderr))
+        except ShipError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+
     results = []
     if args.ray_address:
         results = _ray_map(specs, args.ray_address)
         for s in specs:
             export(s)
+            if args.ship and s["seed"] == 0:
+                ship_run(s)
     else:
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
             futures = {pool.submit(run_one, s): s for s in specs}
@@ -203,7 +186,9 @@ def main(argv: list[str] | None = None) -> int:
                 r = fut.result()
                 results.append(r)
                 export(futures[fut])
-                print(f"{r['env']}/{r['method']}/{r['seed']}: {r['status']} at step {r['step']}", file=sys.stderr)
+                print(describe_result(r), file=sys.stderr)
+                if args.ship and r["seed"] == 0 and r["step"] >= r["steps"]:
+                    ship_run(futures[fut])
     os.makedirs(args.results, exist_ok=True)
     from .plot import collect, plot_ablation, plot_main  # noqa: PLC0415
 

@@ -17,7 +17,7 @@ import numpy as np
 from ..core.config import ENVIRONMENTS
 from ..core.pipeline import METHODS
 from . import json_line
-from .experiment import common_steps, final_rows, summary_markdown
+from .summary import common_steps, final_rows, summary_markdown
 
 PAPER_STEPS = 1_000_000
 PLANNED_SEEDS = ("0", "1", "2")
@@ -351,7 +351,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="docs/results.md")
     p.add_argument("--discussion", default="docs/results_discussion.md",
                    help="hand-written discussion appended verbatim (no numbers in it)")
+    p.add_argument("--no-figures", action="store_true",
+                   help="keep <results>/figure.png and ablation.png (default: redraw them from --runs)")
     args = p.parse_args(argv)
+    if not args.no_figures:
+        from .plot import collect, plot_ablation, plot_main  # noqa: PLC0415
+
+        data = collect(args.runs)
+        if data:
+            plot_main(data, os.path.join(args.results, "figure.png"))
+            if any(m == "ours_goal" for _, m in data):
+                plot_ablation(data, os.path.join(args.results, "ablation.png"))
     text = build(args.runs, args.results, os.path.dirname(os.path.abspath(args.out)))
     if os.path.exists(args.discussion):
         with open(args.discussion, encoding="utf-8") as f:
