@@ -84,3 +84,12 @@ def test_ship_refuses_an_unfinished_run_with_one_line(tmp_path, capsys, what):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and run in err[0]
     assert not (tmp_path / "p").exists()
+
+
+def test_a_toy_sweep_writes_its_figure_and_summary_in_its_own_folder(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)  # a committed results/ here would be overwritten by the old default
+    runs = tmp_path / "sweep"
+    assert experiment.main(["--items", "env1:sac:0", "--steps", "60", "--runs", str(runs), "--workers", "1"]) == 0
+    assert (runs / "results" / "figure.png").exists() and (runs / "results" / "summary.md").exists()
+    assert not (tmp_path / "results").exists()
+    assert "random warm-up" in capsys.readouterr().err
