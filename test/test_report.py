@@ -1,6 +1,8 @@
 """docs/results.md is what `dynshield report` makes of the committed runs: nothing in it is typed by hand."""
 import os
 
+import pytest
+
 from dynshield_ros.cli import report
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -134,3 +136,36 @@ def test_pilot_rows_show_each_variant_beside_its_comparison_run_at_10k_20k_30k(t
         "| env2 | ours | 0 | comparison | 20000 | 12 | 45 | 1 | 20 | 0.5 | – | 0.1 |",
         "| env2 | ours | 0 | gen2 | 20000 | 9 | 2 | 1 | 20 | 0.5 | 6 | 0.1 |",
     ]  # 30,000 steps: the variant has not reached it
+
+
+def _fake_run(root, env, method, seed, gen, steps=1000):
+    import json as _json
+    d = root / env / method / str(seed)
+    d.mkdir(parents=True)
+    (d / "metrics.csv").write_text("step,episodes,goals,collisions,stuck,goals_to_collisions,wall_s\n"
+                                   f"{steps},3,5,1,0,5.0,10\n")
+    shield = {"horizon": 10, **({"w_min": 0.1} if gen == 2 else {})}
+    (d / "config.json").write_text(_json.dumps({"env": env, "method": method, "seed": seed,
+                                                "code_version": f"v{gen}", "config": {"shield": shield}}))
+
+
+def test_a_method_mixing_shield_generations_is_refused_and_generations_are_shown_apart(tmp_path):
+    runs, gen1 = tmp_path / "runs", tmp_path / "runs_gen1"
+    _fake_run(runs, "env1", "ours", 0, 2)
+    _fake_run(runs, "env1", "sac", 0, 1)  # no shield: no generation
+    _fake_run(gen1, "env1", "ours", 0, 1)
+    page = report.build(str(runs), str(tmp_path), str(tmp_path), str(gen1))
+    assert "| env1 | ours | 2 | 0 | v2 |" in page and "| env1 | sac |" not in page.split("### Shield generation")[1]
+    first = page.split("## First shield generation")[1]
+    assert "| ours | 1 | 1000 |" in first
+    _fake_run(runs, "env1", "ours", 1, 1)
+    with pytest.raises(ValueError, match=r"env1/ours mixes shield generations \(generation 1: seeds 1; "
+                                         r"generation 2: seeds 0\)"):
+        report.build(str(runs), str(tmp_path), str(tmp_path), str(gen1))
+    assert report.main(["--runs", str(runs), "--results", str(tmp_path), "--out", str(tmp_path / "r.md"),
+                        "--no-figures"]) == 2
+
+
+def test_shield_generation_is_read_from_the_resolved_config():
+    assert report.shield_generation({"shield": {"w_min": 0.1}}) == 2
+    assert report.shield_generation({"shield": {"horizon": 10}}) == 1 and report.shield_generation({}) == 1

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from glob import glob
 
 import numpy as np
@@ -143,6 +144,55 @@ def claims(data: dict) -> list[tuple[str, str, bool | None, str, str]]:
     return out
 
 
+SHIELD_METHODS = ("ours", "ours_goal", "mpc_tuned")
+GEN1_RUNS = "results/runs_gen1"
+"""Where the comparison runs of the shield methods made with the first shield generation are kept."""
+
+
+def shield_generation(config: dict) -> int:
+    """The shield generation a resolved config (a run's or an evaluation's "config") describes: 2 has
+    the barrier without a plateau and the weight floor (shield.w_min, docs/shield.md), 1 does not."""
+    return 2 if "w_min" in (config.get("shield") or {}) else 1
+
+
+def run_generations(runs: str) -> dict[tuple[str, str], dict[int, list[tuple[str, str]]]]:
+    """{(env, shield method): {generation: [(seed, code version), ...]}} of the runs under `runs`."""
+    from .plot import iter_runs  # noqa: PLC0415
+
+    out: dict[tuple[str, str], dict[int, list[tuple[str, str]]]] = {}
+    for env, method, seed, path in iter_runs(runs):
+        if method not in SHIELD_METHODS:
+            continue
+        cfg_path = os.path.join(os.path.dirname(path), "config.json")
+        with open(cfg_path, encoding="utf-8") as f:
+            info = json.load(f)
+        gen = shield_generation(info.get("config", {}))
+        out.setdefault((env, method), {}).setdefault(gen, []).append((seed, str(info.get("code_version", "?"))))
+    return out
+
+
+def check_generations(runs: str) -> dict[tuple[str, str], dict[int, list[tuple[str, str]]]]:
+    """run_generations, refusing (ValueError naming them) a method whose seeds in one environment
+    were made with different shield generations: their mean would mix two shields."""
+    gens = run_generations(runs)
+    for (env, method), by_gen in sorted(gens.items()):
+        if len(by_gen) > 1:
+            seeds = "; ".join(f"generation {g}: seeds {', '.join(s for s, _ in v)}" for g, v in sorted(by_gen.items()))
+            raise ValueError(f"{runs}/{env}/{method} mixes shield generations ({seeds}); keep one generation "
+                             f"there and move the others' runs to {GEN1_RUNS}")
+    return gens
+
+
+def generation_lines(gens: dict) -> list[str]:
+    """Table rows: each shield method's generation per environment, with the code versions."""
+    rows = []
+    for (env, method), by_gen in sorted(gens.items()):
+        for g, seeds in sorted(by_gen.items()):
+            versions = ", ".join(sorted({v for _, v in seeds}))
+            rows.append(f"| {env} | {method} | {g} | {', '.join(s for s, _ in sorted(seeds))} | {versions} |")
+    return rows
+
+
 def coverage(runs: str) -> list[str]:
     """Per environment: how many of the planned runs are committed, and which are still missing."""
     from .plot import iter_runs  # noqa: PLC0415
@@ -263,7 +313,8 @@ def _run_time(runs: str) -> list[str]:
     return lines
 
 
-def build(runs: str, results: str, out_dir: str = "docs") -> str:
+def build(runs: str, results: str, out_dir: str = "docs", gen1_runs: str = GEN1_RUNS) -> str:
+    gens = check_generations(runs)
     data = final_rows(runs)
     compared = {env: "no common step" if n is None else f"{n:,}" for env, n in sorted(common_steps(runs).items())}
     parts = ["# Results", "",
@@ -278,8 +329,26 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
              "| env | runs committed | still missing |", "|---|---|---|", *coverage(runs),
              "", "## Final accumulated goals, collisions and their ratio (mean ± std over seeds)", "",
              "The std is the sample standard deviation over seeds; a method with one seed so far is shown "
-             "without one (one seed has no spread to show).", "",
+             "without one (one seed has no spread to show). `sac`, `sac_lag` and `sac_pid` use no shield.", "",
              summary_markdown(runs)]
+    if gens:
+        parts += ["", "### Shield generation of each run", "",
+                  "Generation 2: the dynamic shield's barrier without a plateau, the weight floor w_min and the "
+                  "contact check (docs/shield.md); generation 1: before them. A method's mean above is over "
+                  "runs of one generation only (the page refuses a mix).", "",
+                  "| env | method | shield generation | seeds | code version |", "|---|---|---|---|---|",
+                  *generation_lines(gens)]
+    gen1 = os.path.isdir(gen1_runs) and final_rows(gen1_runs)
+    if gen1:
+        parts += ["", "## First shield generation (superseded)", "",
+                  f"The comparison runs of the shield methods made with the first generation (`{gen1_runs}`), "
+                  "for comparison; not part of the table above or the claims.", "",
+                  summary_markdown(gen1_runs)]
+        for name, title in (("figure_gen1.png", "First generation: training curves"),
+                            ("ablation_gen1.png", "First generation: ablation")):
+            if os.path.exists(os.path.join(results, name)):
+                rel = os.path.relpath(os.path.abspath(os.path.join(results, name)), os.path.abspath(out_dir))
+                parts += ["", f"![{title}]({rel})"]
     for name, title in (("figure.png", "Training curves (paper layout)"), ("ablation.png", "Ablation: goal information for the supervisor")):
         if os.path.exists(os.path.join(results, name)):
             parts += [f"## {title}", "", f"![{title}]({os.path.relpath(os.path.abspath(os.path.join(results, name)), os.path.abspath(out_dir))})", ""]
@@ -289,23 +358,25 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
                   "`dynshield evaluate` on new episode seeds; policy: the folder evaluated ('(replaced since)': it now holds "
                   "a policy trained for other steps, the row is kept for comparison); actions: the policies' mean (deterministic) or "
                   "sampled; shield: 'dynamic (default weights)' is the dynamic shield with the fixed shield.default_weights "
-                  "in place of the supervisor; settings: `--set` overrides of the trained config; ± is the standard error of the "
+                  "in place of the supervisor; shield gen.: the shield generation the evaluation ran with (its code's, "
+                  "whatever the policy was trained with); settings: `--set` overrides of the trained config; ± is the standard error of the "
                   "mean over episodes; turn reversals: steps per 1,000 whose applied ω reverses a strong turn of the step "
                   "before, and the same of the task agent's own ω (a_RL); R0 jumps: steps per 1,000 at which the "
                   "supervisor's r_v or r_ω changes by more than a factor of 10; interventions: steps per 1,000 at which the "
                   "applied (v, ω) differs from the task agent's by more than 10% of the range of v or of ω; "
                   "supervisor at bounds: % of the learned supervisor's action components within 0.01 of ±1 "
                   "(the ends of its squashed range; blank where no evaluation measured it).", "",
-                  "| policy | trained steps | shield | settings | actions | episodes | goals/ep | collisions/ep | success | stuck "
+                  "| policy | trained steps | shield | shield gen. | settings | actions | episodes | goals/ep | collisions/ep | success | stuck "
                   "| fallbacks | mean speed | turn reversals | task turn reversals | R0 jumps | interventions "
                   "| supervisor at bounds |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for path in evals:
             e = read_evaluation(path)
             sem = e.get("goals_per_episode_sem")
             goals = f"{e['goals_per_episode']:.2f}" + (f" ± {sem:.2f}" if sem is not None and np.isfinite(sem) else "")
             shield = e["shield"] + (" (default weights)" if e.get("supervisor") == "default weights" else "")
-            parts.append(f"| {policy_label(e)} | {e.get('trained_steps', '')} | {shield} | "
+            gen = shield_generation(e.get("config", {})) if e["shield"] != "passthrough" else "—"
+            parts.append(f"| {policy_label(e)} | {e.get('trained_steps', '')} | {shield} | {gen} | "
                          f"{' '.join(e.get('overrides') or []) or 'as trained'} | {e.get('actions', 'mean')} | "
                          f"{e['episodes']} | {goals} | {e['collisions_per_episode']:.2f} | {e['success_rate']:.2f} | "
                          f"{e['stuck_rate']:.2f} | {e['shield_fallbacks']} | {e['mean_speed_mps']:.2f} | "
@@ -313,7 +384,8 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
                                                                     "r0_jump_rate", "intervention_rate"))
                          + f" | {_percent(e.get('supervisor_bound_rate'))} |")
         parts.append("")
-    var = variants(runs, os.path.join(results, "variants"))
+    base = gen1_runs if gen1 else runs  # the settings experiments were made beside the first generation's runs
+    var = variants(base, os.path.join(results, "variants"))
     if var:
         parts += ["## Setting experiments", "",
                   "Training runs with one setting changed (under `results/variants/<env>/<name>/<seed>`), each "
@@ -321,7 +393,7 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
                   "reached. Accumulated counts; the last column is what the variant changed.", "",
                   "| env | method | seed | run | step | goals | collisions | stuck | episodes | goals / collisions "
                   "| changed |", "|---|---|---|---|---|---|---|---|---|---|---|", *var, ""]
-    pil = pilot_rows(runs, os.path.join(results, "variants"))
+    pil = pilot_rows(base, os.path.join(results, "variants"))
     if pil:
         parts += ["## Setting experiments over training", "",
                   "The same runs at 10,000, 20,000 and 30,000 steps (the comparison run first at each step): "
@@ -340,7 +412,26 @@ def build(runs: str, results: str, out_dir: str = "docs") -> str:
         parts += [f"| {e} | {c} | {'agrees' if ok else 'differs'} | {n} | {sp} |" for e, c, ok, n, sp in cl]
         parts.append("")
     parts += ["## Runs and their wall time", "", "| run | steps | wall time |", "|---|---|---|", *_run_time(runs), ""]
+    if gen1:
+        parts += [f"First generation (`{gen1_runs}`):", "", "| run | steps | wall time |", "|---|---|---|",
+                  *_run_time(gen1_runs), ""]
     return "\n".join(parts)
+
+
+def draw_figures(runs: str, results: str, suffix: str = "") -> None:
+    """<results>/figure<suffix>.png from `runs`, and ablation<suffix>.png where `runs` has ours_goal
+    runs (else a stale one is removed: the page links what exists)."""
+    from .plot import collect, plot_ablation, plot_main  # noqa: PLC0415
+
+    data = collect(runs)
+    if not data:
+        return
+    plot_main(data, os.path.join(results, f"figure{suffix}.png"))
+    ablation = os.path.join(results, f"ablation{suffix}.png")
+    if any(m == "ours_goal" for _, m in data):
+        plot_ablation(data, ablation)
+    elif os.path.exists(ablation):
+        os.remove(ablation)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -351,18 +442,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="docs/results.md")
     p.add_argument("--discussion", default="docs/results_discussion.md",
                    help="hand-written discussion appended verbatim (no numbers in it)")
+    p.add_argument("--gen1-runs", default=GEN1_RUNS,
+                   help="the shield methods' first-generation runs, shown apart (default results/runs_gen1)")
     p.add_argument("--no-figures", action="store_true",
                    help="keep <results>/figure.png and ablation.png (default: redraw them from --runs)")
     args = p.parse_args(argv)
     if not args.no_figures:
-        from .plot import collect, plot_ablation, plot_main  # noqa: PLC0415
-
-        data = collect(args.runs)
-        if data:
-            plot_main(data, os.path.join(args.results, "figure.png"))
-            if any(m == "ours_goal" for _, m in data):
-                plot_ablation(data, os.path.join(args.results, "ablation.png"))
-    text = build(args.runs, args.results, os.path.dirname(os.path.abspath(args.out)))
+        draw_figures(args.runs, args.results)
+        if os.path.isdir(args.gen1_runs):
+            draw_figures(args.gen1_runs, args.results, suffix="_gen1")
+    try:
+        text = build(args.runs, args.results, os.path.dirname(os.path.abspath(args.out)), args.gen1_runs)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if os.path.exists(args.discussion):
         with open(args.discussion, encoding="utf-8") as f:
             text += "\n" + f.read()
