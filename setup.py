@@ -37,6 +37,7 @@ if __name__ == "__main__":  # importable by the layout test without building
             ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
             ("share/" + PACKAGE, ["package.xml"]),
             *_tree("config"),
+            *_tree("launch"),
             *_tree("policies"),
         ],
         install_requires=["setuptools"],

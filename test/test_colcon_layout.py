@@ -46,6 +46,33 @@ def test_ament_index_and_share_files(workspace):
     assert (workspace / "share" / "dynshield_ros" / "policies").is_dir()
 
 
+def test_launch_file_installed_and_names_installed_executables(workspace):
+    """launch/rosbot_xl.launch.py is in share/dynshield_ros/launch and starts the three control-loop
+    executables with the profile (read from its source: `launch` is not installed here; where it is,
+    its description is built and checked too)."""
+    import ast  # noqa: PLC0415
+
+    path = workspace / "share" / "dynshield_ros" / "launch" / "rosbot_xl.launch.py"
+    assert path.is_file()
+    tree = ast.parse(path.read_text())
+    nodes = next(ast.literal_eval(n.value) for n in ast.walk(tree)
+                 if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", "") == "NODES")
+    assert list(nodes) == ["task_policy_node", "supervisor_node", "shield_node"]
+    for exe in nodes:
+        assert (workspace / "lib" / "dynshield_ros" / exe).is_file(), exe
+    assert (workspace / "share" / "dynshield_ros" / "config" / "rosbot_xl.yaml").is_file()
+    if importlib.util.find_spec("launch") is None or importlib.util.find_spec("launch_ros") is None:
+        return
+    spec = importlib.util.spec_from_file_location("rosbot_xl_launch", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    from launch_ros.actions import Node  # noqa: PLC0415
+
+    os.environ["AMENT_PREFIX_PATH"] = f"{workspace}:{os.environ.get('AMENT_PREFIX_PATH', sys.prefix)}"
+    desc = mod.generate_launch_description()
+    assert [a.node_executable for a in desc.entities if isinstance(a, Node)] == list(nodes)
+
+
 @pytest.mark.parametrize("exe", sorted(EXECUTABLES))
 def test_executable_installed_and_starts(workspace, exe):
     if not _module_exists(EXECUTABLES[exe]):

@@ -13,6 +13,7 @@ import sys
 
 # subcommand -> (module, help). Each module has main(argv: list[str]) -> int.
 COMMANDS = {
+    "bringup": ("dynshield_ros.cli.bringup", "start the control loop's nodes with a robot profile (--sim: rehearse it)"),
     "demo": ("dynshield_ros.cli.demo", "run the simulated ROSbot with the shielded policies"),
     "train": ("dynshield_ros.cli.train", "train one method on one environment"),
     "experiment": ("dynshield_ros.cli.experiment", "run a sweep of training runs"),

@@ -12,13 +12,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 
 from ..core import config as core_config
 from . import json_line, positive_int
+from .graph import node_command, start, stop_processes
 
 NODES = {  # executable module -> node-specific parameters
     "rosbot_sim_node": {"mode": "lockstep", "goal_every_tick": True, "min_scan_subscribers": 4},
@@ -26,21 +25,6 @@ NODES = {  # executable module -> node-specific parameters
     "supervisor_node": {},
     "shield_node": {},
 }
-MODULES = {"rosbot_sim_node": "dynshield_ros.nodes.rosbot_sim_node",
-           "task_policy_node": "dynshield_ros.nodes.policy_nodes:task_main",
-           "supervisor_node": "dynshield_ros.nodes.policy_nodes:supervisor_main",
-           "shield_node": "dynshield_ros.nodes.shield_node"}
-
-
-def _ros_args(params: dict) -> list[str]:
-    out = ["--ros-args"]
-    for k, v in params.items():
-        if isinstance(v, bool):
-            v = "true" if v else "false"
-        out += ["-p", f"{k}:={v}"]
-    return out
-
-
 # Lockstep: the simulator waits for the loop, so the nodes' wall-clock deadlines (made for a robot
 # at 5 Hz) would only let a loaded machine change the run, a late tick becoming a fallback. They are
 # widened here, to well above the simulator's start-up repeat (lockstep_timeout_s, 2 s), so that no
@@ -98,34 +82,13 @@ def graph_nodes(args) -> list[str]:
     return names
 
 
-def node_command(name: str, params: dict) -> list[str]:
-    """The command line that runs executable `name` (MODULES) with ROS parameters, in this Python."""
-    mod, _, fn = MODULES[name].partition(":")
-    code = f"import sys; from {mod} import {fn or 'main'} as m; sys.exit(m())"
-    return [sys.executable, "-c", code, *_ros_args(params)]
-
-
 def start_processes(args, env: dict) -> list[subprocess.Popen]:
     procs = []
     for name in graph_nodes(args):
         cmd = node_command(name, node_params(args, name))
-        procs.append(subprocess.Popen(cmd, env=env, start_new_session=True,
-                                      stdout=subprocess.DEVNULL if not args.verbose else None,
-                                      stderr=None if args.verbose else subprocess.PIPE))
+        procs.append(start(cmd, env, stdout=subprocess.DEVNULL if not args.verbose else None,
+                           stderr=None if args.verbose else subprocess.PIPE))
     return procs
-
-
-def stop_processes(procs: list[subprocess.Popen], timeout_s: float = 5.0) -> None:
-    for p in procs:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGINT)
-    end = time.monotonic() + timeout_s
-    for p in procs:
-        try:
-            p.wait(max(0.1, end - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -272,11 +272,16 @@ class World:
                           events, terminated, truncated, self.steps, clearance)
 
     # ----- sensing --------------------------------------------------------------------------
-    def lidar(self) -> np.ndarray:
-        """(N,) ranges [m] at beam_angles(N) relative to the robot heading; inf = no return."""
+    def lidar(self, mount: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+        """(N,) ranges [m] at beam_angles(N) relative to the robot heading; inf = no return.
+        `mount` (x [m], y [m], yaw [rad]) in base_link puts the lidar elsewhere on the robot (as a
+        real one is mounted): the beams are then cast from there, at angles relative to its yaw."""
         l = self.cfg.lidar
         x, y, th = self.pose
-        a = self._angles + th
+        mx, my, myaw = mount
+        if mx or my:
+            x, y = x + math.cos(th) * mx - math.sin(th) * my, y + math.sin(th) * mx + math.cos(th) * my
+        a = self._angles + th + myaw
         z = l.height_m
         ends = np.empty((len(a), 3))
         ends[:, 0] = x + l.range_max_m * np.cos(a)

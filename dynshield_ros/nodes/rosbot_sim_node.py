@@ -13,6 +13,14 @@ Modes:
   missed it (a first tick slower than that would be answered twice: keep it well above the
   loop's start-up latency). After that the simulator waits for the loop as long as it takes (and
   says so): stepping on its own would let a late answer drive the next state.
+
+`robot_profile:=true` (realtime only; with the robot's parameters file, config/rosbot_xl.yaml)
+publishes what the ROSbot XL's drivers do instead: odometry on the profile's `topics.odom`, scans
+from a lidar mounted as the profile says (`lidar_yaw_offset_rad`, `lidar_offset_xy_m`, frame
+`frames.scan` or `frames.laser`), stamped with the wall clock, no /clock and no goals of its own
+(goals come from the user on /goal_pose). There are no episodes: no reset on a goal, when stuck
+or at a time limit; a step that would collide is not taken (the robot stops at the obstacle, the
+collision is counted, logged and an ERROR on /diagnostics).
 """
 from __future__ import annotations
 
@@ -52,14 +60,21 @@ class RosbotSimNode(Node):
         self.min_scan_subscribers = int(self.declare_parameter("min_scan_subscribers", 0, d("min_scan_subscribers", "publish the first observation only once /scan has this many subscribers and /cmd_vel a publisher", 0, 100)).value)
         self.reset_settle_s = float(self.declare_parameter("reset_settle_s", 0.01, d("reset_settle_s", "wall time between the 'reset' event and the new episode's first observation", 0.0, 1.0)).value)
         self.max_episodes = int(self.declare_parameter("max_episodes", 0, d("max_episodes", "stop stepping after this many episodes; 0 = never", 0, 10**9)).value)
+        self.robot_profile = bool(self.declare_parameter("robot_profile", False, d(
+            "robot_profile", "publish as the real robot's drivers do (wall-clock stamps, the profile's odometry topic "
+            "and lidar mounting, no own goals, no episodes); realtime only")).value)
+        if self.robot_profile and self.mode != "realtime":
+            raise ValueError(f"parameter mode={self.mode!r}: robot_profile:=true runs in realtime only")
+        self.mount = parameters.declare_lidar_mount(self) if self.robot_profile else None
         topic = lambda name, default: self.declare_parameter(f"topics.{name}", default, d(f"topics.{name}", f"topic for {name}")).value  # noqa: E731
         frame = lambda name, default: self.declare_parameter(f"frames.{name}", default, d(f"frames.{name}", f"frame id of {name}")).value  # noqa: E731
         self.frames = {k: frame(k, v) for k, v in (("odom", "odom"), ("base", "base_link"), ("laser", "laser"))}
 
         self.pub_scan = self.create_publisher(LaserScan, topic("scan", "/scan"), qos.SENSOR_QOS)
         self.pub_odom = self.create_publisher(Odometry, topic("odom", "/odom"), qos.ODOM_QOS)
-        self.pub_goal = self.create_publisher(PoseStamped, topic("goal", "/goal_pose"), qos.GOAL_QOS)
-        self.pub_clock = self.create_publisher(Clock, topic("clock", "/clock"), 10)
+        goal_topic, clock_topic = topic("goal", "/goal_pose"), topic("clock", "/clock")
+        self.pub_goal = None if self.robot_profile else self.create_publisher(PoseStamped, goal_topic, qos.GOAL_QOS)
+        self.pub_clock = None if self.robot_profile else self.create_publisher(Clock, clock_topic, 10)
         self.pub_events = self.create_publisher(String, topic("events", "/episode/events"), qos.EVENTS_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(convert.twist_type(self.stamped), topic("cmd_vel", "/cmd_vel"), self._on_cmd, qos.CMD_QOS)
@@ -70,6 +85,7 @@ class RosbotSimNode(Node):
         self.episodes = 0
         self.counts = {"goal_reached": 0, "collision": 0, "stuck": 0, "time_limit": 0, "rejected_cmd": 0,
                        "republished": 0}
+        self.blocked = False  # robot profile: the last step was refused (it would have collided)
         self.cmd = np.zeros(2)
         self.cmd_wall = -math.inf
         self.waiting_since = None  # lockstep: wall time the latest scan was published
@@ -99,6 +115,9 @@ class RosbotSimNode(Node):
         if self._started_at is not None and now - self._started_at < 0.5:
             return
         self._start_timer.cancel()
+        if self.robot_profile:
+            self._publish_robot(self.world.pose, np.zeros(2))
+            return
         self._publish(self._first)
 
     # ----- time ---------------------------------------------------------------------------------
@@ -146,6 +165,9 @@ class RosbotSimNode(Node):
         if self.max_episodes and self.episodes > self.max_episodes:
             return
         self.waiting_since = None
+        if self.robot_profile:
+            self._advance_robot(cmd)
+            return
         res = self.world.step(float(cmd[0]), float(cmd[1]))
         self.sim_steps += 1
         for e in res.events:
@@ -165,6 +187,33 @@ class RosbotSimNode(Node):
             self._reset_timer = self.create_timer(self.reset_settle_s, self._publish_reset_observation)
         else:
             self._publish(res)
+
+    def _advance_robot(self, cmd: np.ndarray) -> None:
+        """One step as the robot: the world's episode bookkeeping (goals, stuck, time limit) is not
+        used; a step that would collide is undone, so the robot stands at the obstacle."""
+        before = (self.world.pose.copy(), self.world.still_steps, self.world.steps)
+        res = self.world.step(float(cmd[0]), float(cmd[1]))
+        self.sim_steps += 1
+        self.world.still_steps, self.world.steps = 0, 0  # no stuck or time-limit end on a robot
+        self.blocked = "collision" in res.events
+        if self.blocked:
+            self.world.pose = before[0]
+            self.counts["collision"] += 1
+            self.get_logger().error(f"collision: the command (v={cmd[0]:.2f} m/s, ω={cmd[1]:.2f} rad/s) would hit an "
+                                    f"obstacle at pose {np.round(before[0], 3).tolist()}; the robot stops there",
+                                    throttle_duration_sec=1.0)
+            self.pub_events.publish(convert.event_msg("collision", step=self.sim_steps,
+                                                     pose=[round(float(x), 4) for x in before[0]]))
+        vel = np.zeros(2) if self.blocked else res.velocity
+        self._publish_robot(self.world.pose, vel)
+
+    def _publish_robot(self, pose: np.ndarray, vel: np.ndarray) -> None:
+        """Odometry and the mounted lidar's scan, stamped with the wall clock."""
+        stamp = self.get_clock().now().to_msg()
+        m = self.mount
+        ranges = self.world.lidar((m.xy_m[0], m.xy_m[1], m.yaw_rad))
+        self.pub_odom.publish(convert.make_odom_msg(pose, vel, stamp, self.frames["odom"], self.frames["base"]))
+        self.pub_scan.publish(convert.make_scan_msg(ranges, stamp, m.frame or self.frames["laser"], self.cfg))
 
     def _publish_reset_observation(self) -> None:
         """Nodes drop per-episode state (the shield's warm start) on "reset"; giving the event a
@@ -195,7 +244,12 @@ class RosbotSimNode(Node):
             self.waiting_since = time.monotonic()
 
     def _publish_diagnostics(self) -> None:
-        st = diagnostics.diagnostic("rosbot_sim", diagnostics.OK, f"{self.mode}, episode {self.world.episode}",
+        if self.robot_profile:
+            level, text = ((diagnostics.ERROR, "collision: the last command would have hit an obstacle; stopped")
+                           if self.blocked else (diagnostics.OK, "robot profile, realtime"))
+        else:
+            level, text = diagnostics.OK, f"{self.mode}, episode {self.world.episode}"
+        st = diagnostics.diagnostic("rosbot_sim", level, text,
                                {"sim_time_s": self.sim_time_ns() * 1e-9, "steps": self.sim_steps,
                                 "env": self.cfg.world.env, **self.counts})
         self.pub_diag.publish(diagnostics.diagnostic_array(self.get_clock().now().to_msg(), [st]))

@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     from ...core import config as core_config  # noqa: PLC0415
     from ...core.world import World  # noqa: PLC0415
     from ...ros import convert, qos  # noqa: PLC0415
-    from ..demo import node_command, stop_processes  # noqa: PLC0415
+    from ..graph import node_command, stop_processes  # noqa: PLC0415
 
     cfg = core_config.default_config(args.env)
     policy = args.policy or os.path.join(core_config.share_dir(), "policies", args.env, "ours")
