@@ -32,10 +32,26 @@ def workspace(tmp_path_factory):
             shutil.copy2(ROOT / f, src / f)
     env = dict(os.environ, AMENT_PREFIX_PATH=sys.prefix)
     colcon = str(Path(sys.prefix) / "bin" / "colcon")
-    r = subprocess.run([colcon, "build", "--base-paths", "src"], cwd=ws, env=env, capture_output=True,
-                       text=True, timeout=300)
+    # the README's line (colcon-package-selection gives --packages-select, colcon-bash setup.bash)
+    r = subprocess.run([colcon, "build", "--packages-select", "dynshield_ros"], cwd=ws, env=env,
+                       capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     return ws / "install" / "dynshield_ros"
+
+
+def test_install_setup_bash_puts_the_package_on_the_paths(workspace):
+    """`source install/setup.bash` (the README's next step) finds the installed package, not the source."""
+    setup = workspace.parent / "setup.bash"
+    assert setup.is_file()
+    code = "import dynshield_ros, sys; print(dynshield_ros.__file__)"
+    r = subprocess.run(["bash", "-c", f"source {setup} && echo $AMENT_PREFIX_PATH && python3 -c '{code}'"],
+                       cwd=workspace, capture_output=True, text=True, timeout=60,
+                       env={k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "AMENT_PREFIX_PATH")}
+                       | {"PATH": f"{Path(sys.prefix) / 'bin'}:{os.environ['PATH']}"})
+    assert r.returncode == 0, r.stdout + r.stderr
+    prefix, module = r.stdout.split()[-2:]
+    assert str(workspace) in prefix.split(":")
+    assert module.startswith(str(workspace)), module
 
 
 def test_ament_index_and_share_files(workspace):
