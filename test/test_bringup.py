@@ -175,3 +175,19 @@ def test_bringup_graph_and_bad_arguments(tmp_path, capsys):
     assert "none.yaml does not exist" in capsys.readouterr().err
     assert bringup.main(["--duration", "0"]) == 2
     assert "--duration 0.0: expected seconds > 0" in capsys.readouterr().err
+
+
+def test_ctrl_c_stops_every_node():
+    env = _env(unique_domain_id())
+    up = _cli("bringup", "--sim", env=env)
+    out = _Lines(up)
+    line = out.wait_for(r"^bringup: started ", 30)
+    assert line, out.lines
+    pids = [int(p) for p in re.findall(r"\(pid (\d+)\)", line)]
+    time.sleep(2)
+    os.killpg(up.pid, signal.SIGINT)
+    assert up.wait(timeout=30) == 0, "\n".join(out.lines[-20:])
+    assert out.wait_for(r"^bringup: SIGINT: stopped rosbot_sim_node, task_policy_node, supervisor_node, shield_node", 5)
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):
+            os.killpg(pid, 0)
