@@ -16,7 +16,9 @@ train:
   supervisor_goal_reward: 10.0  # ours_goal ablation only: supervisor reward for a reached goal
   cost_collision: 1.0           # constrained baselines: cost of a collision
   metrics_every: 1000
-  checkpoint_every: 10000
+  checkpoint_every: 10000       # env steps between checkpoints (a fresh run also checkpoints at step 0)
+  checkpoint_every_s: 600       # and whenever this many wall seconds passed since the last one (0: never);
+                                # `dynshield train` also checkpoints on Ctrl-C (SIGINT) and SIGTERM
   torch_threads: 1              # per run; two runs share a 2-core machine
 sac:
   common:                       # every agent

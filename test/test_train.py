@@ -155,3 +155,94 @@ def test_code_version_is_dirty_for_code_edits_not_for_results_or_policies(tmp_pa
     assert core_config.code_version.__wrapped__(where) == clean
     (tmp_path / "pkg/core/a.py").write_text("1\n")
     assert core_config.code_version.__wrapped__(where) == clean + "-dirty"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_checkpoints_where_it_stopped_and_resume_continues(tmp_path, sig, capsys):
+    """Issue 27 item 1: stopped by Ctrl-C (or SIGTERM) long before checkpoint_every, resumable."""
+    from dynshield_ros.cli import train as train_cli
+
+    out = tmp_path / "run"
+    sets = [f"--set={k}={v}" for k, v in dict(SMALL, checkpoint_every=0, metrics_every=25).items()
+            if k != "sac_common"] + ["--set=sac_common={hidden: [32, 32], batch_size: 32}"]
+    cmd = [sys.executable, "-m", "dynshield_ros.cli", "train", "--method", "sac", "--env", "env1",
+           "--steps", "100000", "--out", str(out), "--no-progress", *sets]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None and \
+                not ((out / "metrics.csv").exists() and _rows(out / "metrics.csv")):
+            time.sleep(0.05)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+        proc.wait()
+    err = err.decode()
+    assert proc.returncode == 128 + sig, err[-2000:]
+    step = torch.load(out / "checkpoint.pt", weights_only=True)["step"]
+    assert step >= 25 and f"{sig.name}: stopped at step {step} and checkpointed; resume with --resume" in err
+    capsys.readouterr()
+    assert train_cli.main(["--method", "sac", "--env", "env1", "--steps", str(step + 30), "--out", str(out),
+                           "--resume", "--no-progress", *sets]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["step"] == step + 30
+    steps = [int(r["step"]) for r in _rows(out / "metrics.csv")]
+    assert steps == sorted(set(steps)) and steps[-1] == step + 30
+
+
+def test_a_run_stopped_at_any_step_resumes_as_if_uninterrupted(tmp_path):
+    """A fresh run checkpoints at step 0; request_stop() checkpoints between metrics rows; either
+    resumes to the same run (the same rows) as one never stopped."""
+    a = make_trainer("ours", "env1", seed=4, steps=220, out_dir=str(tmp_path / "a"), **SMALL)
+    a.run()
+    a.close()
+    c = make_trainer("ours", "env1", seed=4, steps=220, out_dir=str(tmp_path / "c"), **SMALL)
+    c.start()
+    assert torch.load(tmp_path / "c" / "checkpoint.pt", weights_only=True)["step"] == 0
+    c.close()  # killed in its first second: nothing trained, yet resumable
+    c = make_trainer("ours", "env1", seed=4, steps=220, out_dir=str(tmp_path / "c"), **SMALL)
+    c.start(resume=True)
+    c.train_to(on_step=lambda step: c.request_stop("SIGINT") if step == 137 else None)
+    c.close()
+    assert c.step == 137 and torch.load(tmp_path / "c" / "checkpoint.pt", weights_only=True)["step"] == 137
+    assert [int(r["step"]) for r in _rows(tmp_path / "c" / "metrics.csv")] == [50, 100]
+    c = make_trainer("ours", "env1", seed=4, steps=220, out_dir=str(tmp_path / "c"), **SMALL)
+    c.run(resume=True)
+    c.close()
+    ra_rows, rc_rows = _rows(tmp_path / "a" / "metrics.csv"), _rows(tmp_path / "c" / "metrics.csv")
+    assert [r["step"] for r in rc_rows] == [r["step"] for r in ra_rows]
+    for x, y in zip(ra_rows, rc_rows):
+        for key in ("episodes", "goals", "collisions", "task_return", "supervisor_return", "task_alpha",
+                    "supervisor_alpha", "task_critic_loss"):
+            assert x[key] == y[key], (x["step"], key)
+
+
+def test_a_checkpoint_follows_when_the_wall_time_bound_passes(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    from dynshield_ros.core import train as train_mod
+
+    clock = iter(range(0, 10**6, 100))  # each reading of the clock 100 s after the one before
+    monkeypatch.setattr(train_mod, "time", SimpleNamespace(monotonic=lambda: float(next(clock))))
+    t = make_trainer("sac", "env1", seed=0, steps=1000, out_dir=str(tmp_path),
+                     **dict(SMALL, checkpoint_every=0, checkpoint_every_s=250))
+    t.start()
+    t.advance(7)
+    t.close()
+    step = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["step"]
+    assert 0 < step < 7  # by the time bound alone: checkpoint_every is 0, and the run is not over
+    with pytest.raises(ValueError, match="train.checkpoint_every_s=-1: expected >= 0"):
+        make_trainer("sac", "env1", checkpoint_every_s=-1)
+
+
+def test_resume_without_a_checkpoint_names_the_problem_not_the_flag(tmp_path, capsys):
+    from dynshield_ros.cli import train as train_cli
+
+    (tmp_path / "metrics.csv").write_text("step\n1000\n")  # a run of older code, killed before its first checkpoint
+    args = ["--method", "sac", "--env", "env1", "--steps", "10", "--out", str(tmp_path), "--no-progress"]
+    assert train_cli.main([*args, "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "without checkpoint.pt" in err and "nothing to resume" in err and "pass" not in err
+    assert len(err.strip().splitlines()) == 1
+    assert train_cli.main(args) == 2
+    assert "already holds a run; pass --resume to continue it" in capsys.readouterr().err

@@ -3,10 +3,16 @@
     dynshield train --method ours --env env1 --seed 0 --steps 200000 --out runs/env1/ours/0
     dynshield train ... --resume          # continue a killed run from its last checkpoint
     dynshield train ... --record          # also write MCAP episodes to <out>/recordings
+
+A run checkpoints at its start, every train.checkpoint_every steps, after train.checkpoint_every_s
+of wall time and when Ctrl-C (SIGINT) or SIGTERM stops it (after the step in progress; a second
+signal stops it at once): an interrupted run resumes with --resume.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
 
 from ..core.config import ENVIRONMENTS
@@ -37,6 +43,28 @@ def validate_names(parser: argparse.ArgumentParser, method: str, env: str) -> No
         parser.error(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
     if env not in ENVIRONMENTS:
         parser.error(f"unknown environment {env!r}; valid environments: {', '.join(ENVIRONMENTS)}")
+
+
+@contextlib.contextmanager
+def stop_on_signals(trainer):
+    """While inside: SIGINT and SIGTERM ask `trainer` to stop after its current env step (it then
+    checkpoints) instead of killing it mid-step; the signal after that acts as it did before. A
+    handler installed outside Python (rclpy's, in a process that initialised ROS) is left alone."""
+    previous = {}
+
+    def handler(signum, _frame):
+        trainer.request_stop(signal.Signals(signum).name)
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        if signal.getsignal(sig) is not None:
+            previous[sig] = signal.signal(sig, handler)
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -78,8 +106,15 @@ def main(argv: list[str] | None = None) -> int:
                                 ratio=f"{row['goals_to_collisions']:.2f}", refresh=False)
                 bar.refresh()
 
-        row = trainer.train_to(progress=progress)
-    except KeyboardInterrupt:
+        with stop_on_signals(trainer):
+            row = trainer.train_to(progress=progress)
+        if trainer.stop_requested is not None:
+            if bar is not None:
+                bar.close()
+            print(f"\n{trainer.stop_requested}: stopped at step {trainer.step} and checkpointed; "
+                  "resume with --resume", file=sys.stderr)
+            return 128 + signal.Signals[trainer.stop_requested].value
+    except KeyboardInterrupt:  # before training started, or a second Ctrl-C
         print("\ninterrupted: resume with --resume (continues from the last checkpoint)" if started
               else "\ninterrupted before training started", file=sys.stderr)
         return 130

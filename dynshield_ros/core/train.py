@@ -66,7 +66,10 @@ class TrainConfig:
     metrics_every: int = 1000
     """Env steps between metric rows."""
     checkpoint_every: int = 10_000
-    """Env steps between checkpoints (0: only at the end)."""
+    """Env steps between checkpoints (0: only at the start, the end and by checkpoint_every_s)."""
+    checkpoint_every_s: float = 600.0
+    """Wall-clock seconds after which the next env step also checkpoints (0: no time bound): a kill
+    loses at most this much training, however slow the steps are."""
     torch_threads: int = 1
     """torch intra-op threads of this run (0: leave torch's default)."""
     sac_common: dict = field(default_factory=dict)
@@ -84,7 +87,7 @@ class TrainConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name}={getattr(self, name)}: expected >= 1")
         for name in ("start_steps", "update_after", "task_updates_per_step", "supervisor_updates_per_step",
-                     "checkpoint_every", "torch_threads"):
+                     "checkpoint_every", "checkpoint_every_s", "torch_threads"):
             if getattr(self, name) < 0:
                 raise ValueError(f"train.{name}={getattr(self, name)}: expected >= 0")
 
@@ -173,6 +176,8 @@ class Trainer:
         self._wall0 = time.monotonic()
         self._wall_prev = (self._wall0, 0)
         self._wall_before = 0.0  # wall time of earlier sessions of a resumed run
+        self._wall_checkpoint = self._wall0  # monotonic time of the last checkpoint
+        self.stop_requested: str | None = None  # why advance() should stop after the current step
 
     # ----- episode state ------------------------------------------------------------------------
     def _observe(self, res) -> tuple[np.ndarray, np.ndarray]:
@@ -359,15 +364,17 @@ class Trainer:
             "step": self.step, "episodes": self.episodes, "totals": dict(self.totals),
             "recent": {k: list(v) for k, v in self.recent.items()},
             "task": self.task.state_dict(), "task_buf": self.task_buf.state_dict(),
-            "sup": self.sup.state_dict() if self.sup else None,
-            "sup_buf": self.sup_buf.state_dict() if self.sup_buf else None,
+            "sup": self.sup.state_dict() if self.sup is not None else None,
+            "sup_buf": self.sup_buf.state_dict() if self.sup_buf is not None else None,  # an empty buffer is falsy
             "world": self.world.state_dict(), "rng": self.rng.bit_generator.state, "loop": loop,
             "wall_s": self._wall_before + time.monotonic() - self._wall0,
         }
 
     def save_checkpoint(self) -> None:
+        """checkpoint.pt and the policy files, each written atomically (a kill leaves the old or the new)."""
         atomic_torch_save(self.checkpoint_state(), self._path("checkpoint.pt"))
         self.save_policies()
+        self._wall_checkpoint = time.monotonic()
 
     def load_checkpoint(self, path: str) -> None:
         ck = torch.load(path, weights_only=True)
@@ -417,32 +424,53 @@ class Trainer:
 
     # ----- the run ------------------------------------------------------------------------------
     def start(self, resume: bool = False) -> None:
-        """Open the run folder: fresh, or (with `resume`) continue from its checkpoint.pt."""
+        """Open the run folder: fresh, or (with `resume`) continue from its checkpoint.pt. A fresh run
+        checkpoints at step 0, so that it can be resumed from its first second on."""
         if self.out_dir is None:
             raise ValueError("Trainer needs out_dir to run")
         os.makedirs(self.out_dir, exist_ok=True)
         ck = self._path("checkpoint.pt")
-        if resume and os.path.exists(ck):
+        fresh = not (resume and os.path.exists(ck))
+        if not fresh:
             self.load_checkpoint(ck)
             self._truncate_metrics(self.step)
         elif os.path.exists(self._path("metrics.csv")):
-            raise FileExistsError(f"{self.out_dir} already holds a run; pass resume=True (--resume) or use a new folder")
+            if resume:
+                raise FileExistsError(f"{self.out_dir} holds a run without checkpoint.pt (it stopped before its first "
+                                      "checkpoint): nothing to resume; use a new folder or delete this one")
+            raise FileExistsError(f"{self.out_dir} already holds a run; pass --resume to continue it or use a new folder")
         self.sessions.append({"code_version": self.code_version, "from_step": self.step})
         atomic_write_text(self._path("config.json"), json.dumps(self.run_info(), indent=2, default=str))
+        if fresh:
+            self.save_checkpoint()
+        self._wall_checkpoint = time.monotonic()
 
-    def advance(self, n: int, progress: Callable[[dict], None] | None = None) -> dict | None:
-        """Up to `n` env steps (never past total_steps) with metrics rows and checkpoints."""
-        end = min(self.tcfg.total_steps, self.step + n)
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """Make advance() return after the env step in progress; train_to() then checkpoints. Safe to
+        call from a signal handler (it only sets a flag)."""
+        self.stop_requested = reason
+
+    def advance(self, n: int, progress: Callable[[dict], None] | None = None,
+                on_step: Callable[[int], None] | None = None) -> dict | None:
+        """Up to `n` env steps (never past total_steps, none after request_stop()) with metrics rows
+        and checkpoints: every checkpoint_every steps, and at the first step that ends
+        checkpoint_every_s of wall time after the last checkpoint. `progress(row)` gets each metrics
+        row, `on_step(step)` is called after every env step."""
+        t = self.tcfg
+        end = min(t.total_steps, self.step + n)
         row = None
-        while self.step < end:
+        while self.step < end and self.stop_requested is None:
             self.train_step()
-            if self.step % self.tcfg.metrics_every == 0 or self.step == self.tcfg.total_steps:
+            if self.step % t.metrics_every == 0 or self.step == t.total_steps:
                 row = self.metrics()
                 self._append_metrics(row)
                 if progress:
                     progress(row)
-            if self.tcfg.checkpoint_every and self.step % self.tcfg.checkpoint_every == 0:
+            if (t.checkpoint_every and self.step % t.checkpoint_every == 0) or \
+                    (t.checkpoint_every_s and time.monotonic() - self._wall_checkpoint >= t.checkpoint_every_s):
                 self.save_checkpoint()
+            if on_step:
+                on_step(self.step)
         return row
 
     @property
@@ -450,14 +478,20 @@ class Trainer:
         return self.step >= self.tcfg.total_steps
 
     def run(self, resume: bool = False, progress: Callable[[dict], None] | None = None,
-            stop_at: int | None = None) -> dict:
+            stop_at: int | None = None) -> dict | None:
         """Train until total_steps (or `stop_at`), then checkpoint. With `resume`, continue."""
         self.start(resume)
         return self.train_to(stop_at, progress)
 
-    def train_to(self, stop_at: int | None = None, progress: Callable[[dict], None] | None = None) -> dict:
-        """After start(): train until total_steps (or `stop_at`), then checkpoint."""
-        row = self.advance((stop_at or self.tcfg.total_steps) - self.step, progress)
+    def train_to(self, stop_at: int | None = None, progress: Callable[[dict], None] | None = None,
+                 on_step: Callable[[int], None] | None = None) -> dict | None:
+        """After start(): train until total_steps (or `stop_at`), then checkpoint and return the last
+        metrics row. After request_stop(): checkpoint where it stopped, write no extra metrics row (a
+        resumed run writes the rows an uninterrupted one would) and return the last row written, if any."""
+        row = self.advance((stop_at or self.tcfg.total_steps) - self.step, progress, on_step)
+        if self.stop_requested is not None:
+            self.save_checkpoint()
+            return row
         if row is None or row["step"] != self.step:
             row = self.metrics()
             self._append_metrics(row)

@@ -175,6 +175,8 @@ class World:
         for x, y, r in self.circles:
             shape = pb.createCollisionShape(pb.GEOM_CAPSULE, radius=r, height=hgt, physicsClientId=cid)
             pb.createMultiBody(0, shape, basePosition=[x, y, hgt / 2.0], physicsClientId=cid)
+        if not self.boxes:  # a world before its first reset (as checkpointed at step 0) has no walls yet
+            return
         # All walls (arena and L legs) form one static triangle mesh: Bullet ray-tests a mesh
         # through its BVH, ~2x cheaper than the same boxes as separate convex bodies.
         verts, idx = [], []
