@@ -76,3 +76,26 @@ def test_killed_trainer_keeps_complete_episodes(tmp_path):
             with pytest.warns(Warning):
                 list(read_messages(tmp))
     assert all(os.path.getsize(p) > 0 for p in done)
+
+
+def test_record_says_what_it_records_and_records_the_first_episode(tmp_path, capsys):
+    """Issue 27 item 2: with the default --record-every 50 a short run used to write nothing."""
+    from dynshield_ros.cli import train as train_cli
+    from dynshield_ros.core.config import config_path
+
+    (tmp_path / "short.yaml").write_text("world:\n  max_steps: 30\n")  # seed 0: episode 1 ends at its time limit
+    files = [config_path(n) for n in ("sim.yaml", "shield.yaml", "train.yaml")] + [str(tmp_path / "short.yaml")]
+    out = tmp_path / "run"
+    assert train_cli.main(["--method", "sac", "--env", "env1", "--steps", "40", "--out", str(out), "--record",
+                           "--no-progress", *[f"--config={f}" for f in files],
+                           "--set", "start_steps=1000", "--set", "buffer_size=500"]) == 0
+    err = capsys.readouterr().err
+    assert (f"recording episodes 1, 51, 101, … (every 50) and every episode that ends in a collision to "
+            f"{out}/recordings/episode_<n>.mcap") in err
+    info = read_info(out / "recordings" / "episode_000001.mcap")
+    kinds = {e.get("event") for e in info.events}
+    assert info.complete and "time_limit" in kinds and "collision" not in kinds
+    rec = TrainingRecorder(str(tmp_path), every_k=50)
+    assert [n for n in range(1, 200) if rec.selects(n, ["time_limit"])] == [1, 51, 101, 151]
+    assert rec.selects(7, ["collision"]) and not rec.selects(7, ["stuck"])
+    assert TrainingRecorder(str(tmp_path), every_k=1).plan().startswith("recording every episode to ")

@@ -31,7 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
     p.add_argument("--config", action="append", default=None, help="YAML config file(s) instead of config/*.yaml")
     p.add_argument("--record", action="store_true", help="record MCAP episodes to <out>/recordings")
-    p.add_argument("--record-every", type=positive_int, default=50, help="record every k-th episode (plus every collision)")
+    p.add_argument("--record-every", type=positive_int, default=50,
+                   help="with --record: the first episode and every k-th after it (plus every collision; default 50)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a train.* value, e.g. --set start_steps=500")
     p.add_argument("--no-progress", action="store_true")
@@ -90,6 +91,8 @@ def main(argv: list[str] | None = None) -> int:
             if sink is not None:
                 sink.set_run_metadata(trainer.run_info())
             trainer.start(resume=args.resume)
+            if sink is not None:
+                print(sink.plan(), file=sys.stderr)
         except (ValueError, OSError) as exc:  # FileExistsError (an occupied run folder) is an OSError
             print(f"error: {exc}", file=sys.stderr)
             return 2

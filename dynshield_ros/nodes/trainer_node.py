@@ -6,8 +6,8 @@
 
 Training runs in-process, faster than real time (not through topics), a chunk of steps per timer
 callback; progress goes to /diagnostics, the episodes' events (reset, goal_reached, collision,
-stuck, time_limit; JSON with step and sim_time_s) to /episode/events, and every k-th episode plus
-every episode that ends in a collision is recorded as MCAP under <out>/recordings. The node shuts
+stuck, time_limit; JSON with step and sim_time_s) to /episode/events, and the first episode, every
+k-th after it and every episode that ends in a collision are recorded as MCAP under <out>/recordings. The node shuts
 down when training ends. The events reset a running shield's warm start and supervisor's smoother:
 train on another ROS_DOMAIN_ID than a robot's, or move topics.events.
 """
@@ -70,7 +70,7 @@ class TrainerNode(Node):
         steps = int(p("steps", 200_000, "total env steps", 1, 10**9))
         out = p("out", "", "run folder (default runs/<env>/<method>/<seed>)") or f"runs/{env}/{method}/{seed}"
         resume = bool(p("resume", False, "continue from <out>/checkpoint.pt"))
-        record_every = int(p("record_every", 50, "record every k-th episode (0: none; collisions always when > 0)", 0, 10**9))
+        record_every = int(p("record_every", 50, "record the first episode and every k-th after it (0: none; collisions always when > 0)", 0, 10**9))
         self.chunk = int(p("steps_per_callback", 50, "env steps per timer callback", 1, 100_000))
         events = p("topics.events", "/episode/events", "topic of the episodes' events")
         self.recorder = TrainingRecorder(f"{out}/recordings", every_k=record_every) if record_every > 0 else None
@@ -86,6 +86,8 @@ class TrainerNode(Node):
         self.create_timer(0.0, self._train_chunk)
         self.create_timer(1.0, self._publish_diagnostics)
         self.get_logger().info(f"training {method} on {env}, seed {seed}, {steps} steps → {out}")
+        if self.recorder is not None:
+            self.get_logger().info(self.recorder.plan())
 
     def _train_chunk(self) -> None:
         if self.trainer.done:

@@ -1,7 +1,8 @@
 """MCAP recording of training episodes: the trainer's EpisodeSink in ROS messages.
 
 Ticks are kept in memory during an episode; when it ends, the episode is written (to a .tmp file,
-renamed when complete) if it is every k-th episode or ended in a collision. A crash therefore loses
+renamed when complete) if it is every k-th episode counting from the first (1, 1 + k, 1 + 2k, …)
+or ended in a collision. A crash therefore loses
 at most the episode in progress. Topics and types are those of the node graph (DESIGN §3), at sim
 time, so a training episode replays and re-shields like a demo recording.
 """
@@ -44,7 +45,7 @@ def tick_messages(record: dict, cfg: Config, prev_goal: Any = None):
 
 
 class TrainingRecorder:
-    """EpisodeSink that writes selected episodes to `folder/episode_<n>.mcap`."""
+    """EpisodeSink that writes selected episodes (`selects`) to `folder/episode_<n>.mcap`."""
 
     def __init__(self, folder: str, every_k: int = 50, record_collisions: bool = True):
         if every_k < 1:
@@ -55,6 +56,19 @@ class TrainingRecorder:
         self._ticks: list[dict] = []
         self._start_step = 0
         self.written: list[str] = []
+
+    def selects(self, episode: int, events: list[str]) -> bool:
+        """Whether episode `episode` (the world's count, from 1) with end `events` is recorded: the
+        first, every every_k-th after it, and (record_collisions) every one ending in a collision."""
+        return (episode - 1) % self.every_k == 0 or (self.record_collisions and "collision" in events)
+
+    def plan(self) -> str:
+        """What will be recorded, in one sentence (said when training starts)."""
+        k = self.every_k
+        which = "every episode" if k == 1 else f"episodes 1, {1 + k}, {1 + 2 * k}, … (every {k})"
+        if self.record_collisions and k > 1:
+            which += " and every episode that ends in a collision"
+        return f"recording {which} to {self.folder}/episode_<n>.mcap, each written when it ends"
 
     def set_run_metadata(self, info: dict) -> None:
         from ..core.config import from_dict, typed_sections  # noqa: PLC0415
@@ -73,7 +87,7 @@ class TrainingRecorder:
         ticks, self._ticks = self._ticks, []
         if not ticks or self.cfg is None:
             return
-        if not (episode % self.every_k == 0 or (self.record_collisions and "collision" in events)):
+        if not self.selects(episode, events):
             return
         path = os.path.join(self.folder, f"episode_{episode:06d}.mcap")
         meta = {k: self.run_metadata.get(k) for k in ("method", "env", "seed", "code_version")}
