@@ -117,8 +117,9 @@ def test_cli_prints_one_json_object_last_and_refuses_a_folder_without_policy(tmp
     out = tmp_path / "eval.json"
     assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", "--shield", "none", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert out.read_text(encoding="utf-8") == printed and [p.name for p in tmp_path.iterdir()] == ["eval.json"]
+    assert [p.name for p in tmp_path.iterdir()] == ["eval.json"]
     r = json.loads(printed.strip().splitlines()[-1])
+    assert json.loads(out.read_text(encoding="utf-8")) == r  # the file is the JSON object alone
     assert r["method"] == "ours" and r["env"] == "env1" and r["shield"] == "passthrough"
     with open(os.path.join(OURS, "metrics.csv"), encoding="utf-8") as f:
         last_step = int(f.read().strip().splitlines()[-1].split(",")[0])
@@ -172,3 +173,24 @@ def test_cli_refuses_zero_episodes(capsys):
     with pytest.raises(SystemExit) as e:
         evaluate_cli.main(["--policy", OURS, "--episodes", "0"])
     assert e.value.code == 2 and "0: expected 1 or more" in capsys.readouterr().err
+
+
+def test_out_json_is_strict_json_and_out_md_the_table_and_the_report_reads_old_and_new(tmp_path, capsys):
+    """Issue 27 item 5: a .json --out held the table and the JSON line, so it was not JSON."""
+    from dynshield_ros.cli import report
+
+    out = tmp_path / "x.json"
+    assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", "--shield", "none", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out.strip().splitlines()
+    r = json.loads(out.read_text(encoding="utf-8"), parse_constant=lambda c: pytest.fail(f"not strict JSON: {c}"))
+    assert r == json.loads(printed[-1]) and r["r0_jump_rate"] is None and len(printed) > 1  # the table on stdout
+    assert report.read_evaluation(str(out)) == r
+    committed = sorted(os.listdir(os.path.join(ROOT, "results", "eval")))  # the files of the old format
+    assert committed and report.read_evaluation(os.path.join(ROOT, "results", "eval", committed[0]))["episodes"] > 0
+    md = tmp_path / "x.md"
+    assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", "--shield", "none", "--out", str(md)]) == 0
+    table = md.read_text(encoding="utf-8")
+    assert "| metric | value |" in table and "| goals_per_episode |" in table and "{" not in table
+    assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", "--out", str(tmp_path / "x.txt")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err == f"error: --out {tmp_path / 'x.txt'}: expected a path ending in .json (the JSON object) or .md (the table)"

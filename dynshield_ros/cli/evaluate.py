@@ -6,8 +6,9 @@ the dynamic shield, `--supervisor default` replaces the supervisor by the fixed 
 (shield.default_weights), to see what the learned weights change.
 The robot, lidar, world and shield settings are the ones the policy was trained with (its
 config.json), then --env and --set SECTION.KEY=VALUE (e.g. --set shield.n_starts=2).
-Prints a table and, last, one JSON object; `--out FILE` also writes them to FILE (via a temporary
-file and a rename: an interrupted evaluation leaves the old FILE, never half of one).
+Prints a table and, last, one JSON object; `--out FILE.json` also writes that object to FILE.json
+(strict JSON, on one line), `--out FILE.md` the table as Markdown (each via a temporary file and a
+rename: an interrupted evaluation leaves the old FILE, never half of one).
 """
 from __future__ import annotations
 
@@ -45,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a robot/lidar/world/shield setting, e.g. shield.n_starts=2")
-    p.add_argument("--out", default=None, metavar="FILE", help="also write the table and JSON line to FILE")
+    p.add_argument("--out", default=None, metavar="FILE",
+                   help="also write the result to FILE: .json the JSON object, .md the table")
     args = p.parse_args(argv)
     from ..core.evaluate import evaluate, method_shield  # noqa: PLC0415
     from ..core.sac import check_policy_layout, load_policy  # noqa: PLC0415
@@ -80,6 +82,9 @@ def main(argv: list[str] | None = None) -> int:
             folder = os.path.dirname(os.path.abspath(args.out))
             if os.path.isdir(args.out) or (os.path.isdir(folder) and not os.access(folder, os.W_OK)):
                 raise ValueError(f"--out {args.out}: cannot write a file there; expected a file path in a writable folder")
+            if os.path.splitext(args.out)[1] not in (".json", ".md"):
+                raise ValueError(f"--out {args.out}: expected a path ending in .json (the JSON object) "
+                                 "or .md (the table)")
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -92,13 +97,18 @@ def main(argv: list[str] | None = None) -> int:
              seed=args.seed, code_version=code_version(), config=cfg.to_dict(),
              weight_map=None if sup is None else ("first generation: [0, w_max], raised to w_min"
                                                   if spaces.is_first_weight_map(sup.layout) else cfg.shield.w_scale))
-    lines = [f"{k:>24}: {r[k]:.4g}" for k in (
-        "goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "shield_fallbacks",
-        "mean_speed_mps", "turn_reversal_rate", "task_turn_reversal_rate", "r0_jump_rate", "intervention_rate")]
-    text = "\n".join([*lines, json_line(r)]) + "\n"
-    print(text, end="")
+    keys = ("goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "shield_fallbacks",
+            "mean_speed_mps", "turn_reversal_rate", "task_turn_reversal_rate", "r0_jump_rate", "intervention_rate")
+    obj = json_line(r)
+    print("\n".join([*(f"{k:>24}: {r[k]:.4g}" for k in keys), obj]))
     if args.out:
         from ..core.train import atomic_write_text  # noqa: PLC0415
 
+        if args.out.endswith(".json"):
+            text = obj + "\n"
+        else:
+            text = "\n".join([f"Evaluation of `{args.policy}` ({method}, {env}, shield {mode}, {args.episodes} "
+                              f"episodes, seed {args.seed})", "", "| metric | value |", "|---|---|",
+                              *(f"| {k} | {r[k]:.4g} |" for k in keys)]) + "\n"
         atomic_write_text(args.out, text)
     return 0
