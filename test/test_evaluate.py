@@ -194,3 +194,13 @@ def test_out_json_is_strict_json_and_out_md_the_table_and_the_report_reads_old_a
     assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", "--out", str(tmp_path / "x.txt")]) == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err == f"error: --out {tmp_path / 'x.txt'}: expected a path ending in .json (the JSON object) or .md (the table)"
+
+
+def test_cli_shows_its_progress_on_stderr(capsys):
+    """Issue 27 item 14: a 100-episode evaluation ran for minutes without a sign of life."""
+    assert evaluate_cli.main(["--policy", OURS, "--episodes", "2", "--shield", "none"]) == 0
+    captured = capsys.readouterr()
+    assert "evaluate: 100%" in captured.err and "2/2" in captured.err
+    json.loads(captured.out.strip().splitlines()[-1])  # stdout: the table, then the JSON line
+    assert evaluate_cli.main(["--policy", OURS, "--episodes", "1", "--shield", "none", "--no-progress"]) == 0
+    assert "evaluate:" not in capsys.readouterr().err

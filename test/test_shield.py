@@ -321,3 +321,26 @@ def test_warm_start_is_the_shifted_plan_and_reset_drops_it(dyn):
 def test_invalid_inputs_are_clear_errors(dyn, args):
     with pytest.raises(ValueError, match="expected"):
         dyn.solve(*args)
+
+
+def test_bench_shield_shows_a_progress_bar_per_phase(capsys):
+    """Issue 27 item 14: `dynshield bench shield` runs for many minutes; each phase is a tqdm bar on stderr."""
+    from types import SimpleNamespace
+
+    from dynshield_ros.cli.bench import shield as bench
+
+    class Instant:  # a shield that answers at once with a_RL
+        def solve(self, a, o, w=None):
+            return SimpleNamespace(solve_time_s=1e-4, info={}, iterations=1, status="optimal", action=a)
+
+    class Reference:
+        def solve_dynamic_once(self, a, o, w):
+            pass
+
+        solve_dynamic = solve_dynamic_once
+
+    stats, once, _ = bench._run_closed_loop(Instant(), default_config(), 20, 0, True, Reference(), 5, "T=10 dynamic")
+    err = capsys.readouterr().err
+    assert stats["n"] == 20 and len(once) == 4
+    assert "T=10 dynamic closed loop: 100%" in err and "20/20" in err and "problem/s" in err
+    assert "T=10 dynamic IPOPT timing: 100%" in err and "4/4" in err

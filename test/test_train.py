@@ -246,3 +246,30 @@ def test_resume_without_a_checkpoint_names_the_problem_not_the_flag(tmp_path, ca
     assert len(err.strip().splitlines()) == 1
     assert train_cli.main(args) == 2
     assert "already holds a run; pass --resume to continue it" in capsys.readouterr().err
+
+
+def test_the_training_bar_rates_warm_up_and_learning_apart(tmp_path, capsys):
+    """Issue 27 item 14: one bar's rate over the quick warm-up promised the end far too early."""
+    from dynshield_ros.cli import train as train_cli
+
+    bar = train_cli.TrainingProgress(total=300, learning_from=100)
+    for step in range(1, 151):
+        bar.step(step)
+    # the learning phase's rate (and so its ETA) counts only its own steps: tqdm excludes `initial`
+    assert bar.bar.desc == "learning" and (bar.bar.initial, bar.bar.n, bar.bar.total) == (100, 150, 300)
+    bar.close()
+    resumed = train_cli.TrainingProgress(total=300, learning_from=100, step=120)
+    assert resumed.bar.desc == "learning" and (resumed.bar.initial, resumed.bar.n) == (120, 120)
+    resumed.close()
+    early = train_cli.TrainingProgress(total=300, learning_from=100, step=40)
+    assert early.bar.desc.startswith("warm-up") and (early.bar.n, early.bar.total) == (40, 100)
+    early.close()
+    capsys.readouterr()
+    assert train_cli.main(["--method", "sac", "--env", "env1", "--steps", "80", "--out", str(tmp_path / "run"),
+                           "--set=start_steps=40", "--set=update_after=40", "--set=buffer_size=500",
+                           "--set=sac_common={hidden: [16, 16], batch_size: 16}"]) == 0
+    captured = capsys.readouterr()
+    err = captured.err.replace("\r", "\n")
+    assert "warm-up (no learning): 100%" in err and " 40/40 " in err
+    assert "learning: 100%" in err and " 80/80 " in err
+    assert json.loads(captured.out.strip().splitlines()[-1])["step"] == 80  # stdout: the JSON line last

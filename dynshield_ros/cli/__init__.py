@@ -38,6 +38,18 @@ def positive_int(text: str) -> int:
     return value
 
 
+def progress_bar(total: int | None, desc: str, unit: str = "it", initial: int = 0, disable: bool = False,
+                 iterable=None, mininterval_s: float = 0.1):
+    """A tqdm bar on stderr, so that stdout keeps a command's output and its last JSON line; over
+    `iterable` if given (it then closes itself at the end), redrawn at most every `mininterval_s`.
+
+    `initial` counts as done but not towards the rate, so a resumed bar's ETA is that of this run."""
+    from tqdm import tqdm  # noqa: PLC0415
+
+    return tqdm(iterable, total=total, desc=desc, unit=unit, initial=initial, file=sys.stderr,
+                dynamic_ncols=True, disable=disable, mininterval=mininterval_s)
+
+
 def _strict(obj):
     """`obj` with every non-finite float (NaN, ±inf) as None, which strict JSON readers accept."""
     if isinstance(obj, float):

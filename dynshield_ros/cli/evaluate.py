@@ -19,7 +19,7 @@ import sys
 
 from ..core import config as core_config
 from ..core import spaces
-from . import json_line, parse_sets, positive_int
+from . import json_line, parse_sets, positive_int, progress_bar
 
 
 def trained_config(policy_dir: str):
@@ -46,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a robot/lidar/world/shield setting, e.g. shield.n_starts=2")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--out", default=None, metavar="FILE",
                    help="also write the result to FILE: .json the JSON object, .md the table")
     args = p.parse_args(argv)
@@ -88,8 +89,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    r = evaluate(cfg, task, sup, mode, args.episodes, args.seed, sup_sees_goal=sup_goal,
-                 deterministic=not args.stochastic)
+    with progress_bar(args.episodes, "evaluate", "episode", disable=args.no_progress) as bar:
+        r = evaluate(cfg, task, sup, mode, args.episodes, args.seed, sup_sees_goal=sup_goal,
+                     deterministic=not args.stochastic, on_episode=lambda n: bar.update(n - bar.n))
     from ..core.config import code_version  # noqa: PLC0415
 
     r.update(policy=args.policy, method=method, env=env, overrides=args.set, supervisor="policy" if sup else

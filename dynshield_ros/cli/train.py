@@ -17,7 +17,7 @@ import sys
 
 from ..core.config import ENVIRONMENTS
 from ..core.pipeline import METHODS
-from . import json_line, parse_sets, positive_int
+from . import json_line, parse_sets, positive_int, progress_bar
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,6 +44,38 @@ def validate_names(parser: argparse.ArgumentParser, method: str, env: str) -> No
         parser.error(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
     if env not in ENVIRONMENTS:
         parser.error(f"unknown environment {env!r}; valid environments: {', '.join(ENVIRONMENTS)}")
+
+
+class TrainingProgress:
+    """The training bar, in two phases with a rate and an ETA each: the warm-up (the steps before
+    `learning_from`, train.update_after: random actions, no gradient steps), then learning up to
+    `total` steps. A learning step costs many warm-up steps, so one rate over both would promise an
+    end far too early. `step`: where the run starts (a resumed run's checkpoint)."""
+
+    def __init__(self, total: int, learning_from: int, step: int = 0, disable: bool = False):
+        self.total, self.learning_from, self.disable = total, min(learning_from, total), disable
+        self.bar = None
+        self._open(step)
+
+    def _open(self, step: int) -> None:
+        if step < self.learning_from:
+            self.bar = progress_bar(self.learning_from, "warm-up (no learning)", "step", step, self.disable)
+        else:
+            self.bar = progress_bar(self.total, "learning", "step", step, self.disable)
+
+    def step(self, step: int) -> None:
+        """After env step `step`."""
+        self.bar.update(step - self.bar.n)
+        if step == self.learning_from and step < self.total:
+            self.bar.close()
+            self._open(step)
+
+    def metrics(self, row: dict) -> None:
+        self.bar.set_postfix(goals=row["goals"], collisions=row["collisions"],
+                             ratio=f"{row['goals_to_collisions']:.2f}")
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 @contextlib.contextmanager
@@ -97,23 +129,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         started = True
-        if not args.no_progress:
-            from tqdm import tqdm  # noqa: PLC0415
-
-            bar = tqdm(total=trainer.tcfg.total_steps, unit="step", dynamic_ncols=True, file=sys.stderr)
-
-        def progress(row: dict) -> None:
-            if bar is not None:
-                bar.n = row["step"]
-                bar.set_postfix(goals=row["goals"], collisions=row["collisions"],
-                                ratio=f"{row['goals_to_collisions']:.2f}", refresh=False)
-                bar.refresh()
-
+        t = trainer.tcfg
+        bar = TrainingProgress(t.total_steps, t.update_after, trainer.step, disable=args.no_progress)
         with stop_on_signals(trainer):
-            row = trainer.train_to(progress=progress)
+            row = trainer.train_to(progress=bar.metrics, on_step=bar.step)
         if trainer.stop_requested is not None:
-            if bar is not None:
-                bar.close()
+            bar.close()  # before the message, which the bar would otherwise overwrite
             print(f"\n{trainer.stop_requested}: stopped at step {trainer.step} and checkpointed; "
                   "resume with --resume", file=sys.stderr)
             return 128 + signal.Signals[trainer.stop_requested].value

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -59,7 +60,8 @@ def at_bounds(actions: np.ndarray, tol: float = 0.01) -> float:
 
 
 def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dynamic", episodes: int = 100,
-             seed: int = 0, sup_sees_goal: bool = False, deterministic: bool = True) -> dict:
+             seed: int = 0, sup_sees_goal: bool = False, deterministic: bool = True,
+             on_episode: Callable[[int], None] | None = None) -> dict:
     """Run `episodes` episodes; returns per-episode means and rates.
 
     success rate: episodes that reached ≥ 1 goal and did not collide; stuck rate: episodes ended
@@ -69,7 +71,7 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
     supervisor bound rate: at_bounds of the learned supervisor's actions (NaN without one). With shield_mode 'dynamic' and no
     supervisor policy the shield uses the default weights; with a supervisor, shield.weight_smoothing
     filters its weights (WeightSmoother). `deterministic` takes the policies' mean actions, else
-    it samples them.
+    it samples them. `on_episode(n)` is called after each episode with the number done.
     """
     if episodes < 1:
         raise ValueError(f"episodes={episodes}: expected >= 1")
@@ -118,6 +120,8 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
             cols.append(int(collided))
             stuck.append(int("stuck" in res.events))
             success.append(int(g > 0 and not collided))
+            if on_episode:
+                on_episode(ep + 1)
     finally:
         world.close()
     proposed = np.array(proposed).reshape(-1, 2)  # a_RL (v, ω) of every step

@@ -19,22 +19,14 @@ import json
 import math
 import os
 import platform
+import sys
 import time
 
 import numpy as np
 
 from ...core.config import default_config, from_dict
 from ...core.spaces import action_to_velocity, supervisor_action_to_weights
-from .. import json_line
-
-
-def _progress(what: str, i: int, n: int, t0: float) -> None:
-    """One line on stderr at every tenth of a phase (the whole bench takes minutes)."""
-    step = max(n // 10, 1)
-    if i == n or (i % step == 0 and i):
-        import sys  # noqa: PLC0415
-
-        print(f"bench shield: {what} {i}/{n} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+from .. import json_line, progress_bar
 
 
 def _closed_loop_problems(cfg, n: int, seed: int):
@@ -80,30 +72,32 @@ def _run_closed_loop(shield, cfg, n: int, seed: int, weights: bool, ref=None, re
     gen = _closed_loop_problems(cfg, n, seed)
     prob = next(gen)
     times, fallbacks, kept, iters = [], 0, [], []
-    t_start = time.perf_counter()
-    for i in range(n):
-        _progress(f"{what} closed loop", i, n, t_start)
-        a, o, w = prob
-        res = shield.solve(a, o, w) if weights else shield.solve(a, o)
-        times.append(res.solve_time_s)
-        iters.append(res.info.get("total_iterations", res.iterations))
-        fallbacks += res.status != "optimal"
-        if ref is not None and ref_every and i % ref_every == 0:
-            kept.append(prob)
-        try:
-            prob = gen.send(res.action)
-        except StopIteration:
-            break
+    # redrawn once a second: the loop times sub-millisecond solves
+    with progress_bar(n, f"{what} closed loop", "problem", mininterval_s=1.0) as bar:
+        for i in range(n):
+            a, o, w = prob
+            res = shield.solve(a, o, w) if weights else shield.solve(a, o)
+            times.append(res.solve_time_s)
+            iters.append(res.info.get("total_iterations", res.iterations))
+            fallbacks += res.status != "optimal"
+            if ref is not None and ref_every and i % ref_every == 0:
+                kept.append(prob)
+            bar.update()
+            try:
+                prob = gen.send(res.action)
+            except StopIteration:
+                break
     ref_once, ref_multi = [], []
-    t_start = time.perf_counter()
-    for k, (a, o, w) in enumerate(kept):
-        _progress(f"{what} IPOPT timing", k, len(kept), t_start)
-        t0 = time.perf_counter()
-        ref.solve_dynamic_once(a, o, w)
-        ref_once.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        ref.solve_dynamic(a, o, w)
-        ref_multi.append(time.perf_counter() - t0)
+    if kept:
+        with progress_bar(len(kept), f"{what} IPOPT timing", "problem") as bar:
+            for a, o, w in kept:
+                t0 = time.perf_counter()
+                ref.solve_dynamic_once(a, o, w)
+                ref_once.append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                ref.solve_dynamic(a, o, w)
+                ref_multi.append(time.perf_counter() - t0)
+                bar.update()
     out = {**_stats(times), "fallbacks": fallbacks, "iterations_median": float(np.median(iters)),
            "refused_plans": getattr(shield, "refused", 0)}
     return out, ref_once, ref_multi
@@ -113,9 +107,7 @@ def _agreement(shield, ref, cfg, n: int, seed: int) -> dict:
     rng = np.random.default_rng(seed)
     s, r, M = cfg.shield, cfg.robot, cfg.lidar.n_sectors
     within, worse1, worst, misses = 0, 0, 0.0, []
-    t_start = time.perf_counter()
-    for i in range(n):
-        _progress("dynamic agreement with the IPOPT reference", i, n, t_start)
+    for i in progress_bar(n, "dynamic agreement with the IPOPT reference", "problem", iterable=range(n)):
         a = np.array([rng.uniform(r.v_min_mps, r.v_max_mps), rng.uniform(-r.omega_max_radps, r.omega_max_radps)])
         r0 = np.exp(rng.uniform(math.log(s.r0_min), math.log(s.r0_max), 2))
         d, b = rng.uniform(0.3, 5.0, M), rng.uniform(-math.pi, math.pi, M)
@@ -143,9 +135,7 @@ def _tuned_agreement(shield, ref, cfg, n: int, seed: int, d_range=(0.3, 5.0)) ->
     feasible = within = worse1 = viol_1e3 = not_optimal = infeasible_fallback = 0
     worst, worst_viol, misses = 0.0, 0.0, []
     rescues0 = getattr(shield, "rescues", 0)
-    t_start = time.perf_counter()
-    for i in range(n):
-        _progress(f"tuned agreement, obstacles {d_range[0]}-{d_range[1]} m", i, n, t_start)
+    for i in progress_bar(n, f"tuned agreement, obstacles {d_range[0]}-{d_range[1]} m", "problem", iterable=range(n)):
         a = np.array([rng.uniform(r.v_min_mps, r.v_max_mps), rng.uniform(-r.omega_max_radps, r.omega_max_radps)])
         d, b = rng.uniform(*d_range, M), rng.uniform(-math.pi, math.pi, M)
         o = np.stack([d * np.cos(b), d * np.sin(b)], axis=1)
@@ -201,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
                         "'ipopt_reference_multistart' = best of 16 arcs + 8 random starts (the agreement reference)"}
     for T in args.horizons:
         cfg = from_dict({"shield": {"horizon": T}}, base)
+        print(f"T={T}: building the shields and the IPOPT reference (the first build compiles C, minutes)",
+              file=sys.stderr, flush=True)
         t0 = time.perf_counter()
         dyn = DynamicShield(cfg)
         build_s = time.perf_counter() - t0
@@ -234,6 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.node_ticks > 0:  # issue 3 item 7: scan callback → /cmd_vel publish inside shield_node
         from ...nodes.shield_node import measure_node_latency  # noqa: PLC0415
 
+        print(f"in-node latency: {args.node_ticks} ticks through shield_node", file=sys.stderr, flush=True)
         out["in_node_latency"] = measure_node_latency(n=args.node_ticks, mode="dynamic", seed=args.seed)
         print(f"in-node latency: {json.dumps(out['in_node_latency'])}", flush=True)
     print(json_line(out))

@@ -11,7 +11,7 @@ import time
 from collections import defaultdict
 
 from ...core.pipeline import METHODS
-from .. import json_line
+from .. import json_line, progress_bar
 
 
 def _timed(obj, name: str, acc: dict, key: str) -> None:
@@ -32,8 +32,10 @@ def bench_method(method: str, env: str, warmup: int, steps: int, threads: int) -
 
     t = train_mod.make_trainer(method, env, seed=0, steps=10**9, out_dir=None, start_steps=warmup // 2,
                                update_after=warmup // 2, torch_threads=threads)
+    bar = progress_bar(warmup + steps, f"{method} (warm-up, then timed)", "step", mininterval_s=1.0)
     for _ in range(warmup):  # fills the buffers, compiles/warms solvers and kernels
         t.train_step()
+        bar.update()
     acc: dict = defaultdict(float)
     _timed(t.task, "update", acc, "update_task")
     if t.sup is not None:
@@ -46,7 +48,9 @@ def bench_method(method: str, env: str, warmup: int, steps: int, threads: int) -
     t0 = time.perf_counter()
     for _ in range(steps):
         t.train_step()
+        bar.update()
     wall = time.perf_counter() - t0
+    bar.close()
     t.close()
     parts = {k: round(v / steps * 1e3, 3) for k, v in acc.items()}
     parts["rest"] = round(wall / steps * 1e3 - sum(parts.values()), 3)
