@@ -20,6 +20,8 @@ train:
   checkpoint_every_s: 600       # and whenever this many wall seconds passed since the last one (0: never);
                                 # `dynshield train` also checkpoints on Ctrl-C (SIGINT) and SIGTERM
   torch_threads: 1              # per run; two runs share a 2-core machine
+  device: cpu                   # networks and replay buffers: cpu, cuda or auto (cuda if present); only cpu
+                                # reproduces the committed (CPU) runs bit for bit
 sac:
   common:                       # every agent
     hidden: [256, 256]

@@ -87,3 +87,23 @@ def test_ring_semantics(capacity, n, copies):
     assert len(buf) == min(len(written), capacity)
     assert buf.pos == len(written) % capacity
     assert sorted(_rewards(buf)) == sorted(written[-capacity:] if written else [])
+
+
+def test_the_device_storage_path_matches_the_numpy_one():
+    """The torch-tensor storage used on a GPU (issue 27 item 15), run here on the CPU (there is no
+    GPU on the test machines): the same rows, samples and checkpoints as the numpy storage."""
+    host = ReplayBuffer(16, 3, 2, seed=5)
+    dev = ReplayBuffer(16, 3, 2, seed=5)
+    dev._host, dev._data = False, torch.zeros(dev._data.shape)  # as ReplayBuffer(..., device="cuda") stores
+    for buf in (host, dev):
+        _fill(buf, 20)  # wraps around
+        buf.add(np.ones(3), np.zeros(2), 7.0, np.ones(3), True, False, copies=3)
+    assert np.array_equal(host._data, dev._data.numpy()) and (host.pos, host.size) == (dev.pos, dev.size)
+    a, b = host.sample(32), dev.sample(32)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    state = dev.state_dict()
+    assert state["data"].device.type == "cpu" and torch.equal(state["data"], host.state_dict()["data"])
+    again = ReplayBuffer(16, 3, 2, seed=0)
+    again._host, again._data = False, torch.zeros(again._data.shape)
+    again.load_state_dict(state)
+    assert torch.equal(again.sample(8)["obs"], host.sample(8)["obs"])

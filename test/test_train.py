@@ -273,3 +273,33 @@ def test_the_training_bar_rates_warm_up_and_learning_apart(tmp_path, capsys):
     assert "warm-up (no learning): 100%" in err and " 40/40 " in err
     assert "learning: 100%" in err and " 80/80 " in err
     assert json.loads(captured.out.strip().splitlines()[-1])["step"] == 80  # stdout: the JSON line last
+
+
+def test_the_device_is_chosen_by_name_and_cuda_without_a_gpu_is_one_clear_line(tmp_path, monkeypatch, capsys):
+    """Issue 27 item 15: `dynshield train --device auto|cpu|cuda` (train.device, default cpu)."""
+    from dynshield_ros.cli import train as train_cli
+    from dynshield_ros.cli.bench import train as bench_train
+    from dynshield_ros.core.sac import resolve_device
+
+    t = make_trainer("ours", "env1", seed=0, steps=10, out_dir=str(tmp_path / "run"), **SMALL)
+    assert t.tcfg.device == "cpu" and t.run_info()["device"] == "cpu"
+    assert {str(x.device) for x in (t.task, t.task_buf, t.sup, t.sup_buf)} == {"cpu"}
+    t.close()
+    assert resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match=r"train.device='tpu': expected one of \['auto', 'cpu', 'cuda'\]"):
+        resolve_device("tpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert resolve_device("auto") == torch.device("cuda") and resolve_device("cuda:1") == torch.device("cuda:1")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # as on this machine
+    assert resolve_device("auto") == torch.device("cpu")
+    line = (f"error: train.device='cuda': torch {torch.__version__} sees no CUDA GPU on this machine; "
+            "expected cpu or auto")
+    args = ["--method", "sac", "--env", "env1", "--out", str(tmp_path / "gpu"), "--no-progress", "--device", "cuda"]
+    assert train_cli.main(args) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == line and not (tmp_path / "gpu").exists()
+    assert bench_train.main(["--methods", "sac", "--device", "cuda"]) == 2
+    assert capsys.readouterr().err.strip() == line
+    assert bench_train.main(["--methods", "sac", "--warmup", "4", "--steps", "2", "--device", "auto"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out.strip().splitlines()[-1])["device"] == "cpu"
+    assert "sac (warm-up, then timed): 100%" in captured.err  # item 14: its progress, on stderr

@@ -30,6 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
     p.add_argument("--config", action="append", default=None, help="YAML config file(s) instead of config/*.yaml")
+    p.add_argument("--device", default=None, help="auto, cpu or cuda: where the networks and buffers live "
+                                                   "(default: train.device, cpu)")
     p.add_argument("--record", action="store_true", help="record MCAP episodes to <out>/recordings")
     p.add_argument("--record-every", type=positive_int, default=50,
                    help="with --record: the first episode and every k-th after it (plus every collision; default 50)")
@@ -108,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
         overrides = parse_sets(args.set)
     except ValueError as e:
         parser.error(str(e))
+    if args.device:
+        overrides["device"] = args.device
     from ..core.train import make_trainer  # noqa: PLC0415 (torch import only when training)
 
     sink = trainer = bar = None

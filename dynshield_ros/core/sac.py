@@ -33,6 +33,7 @@ from torch import nn
 from .spaces import check_layout
 
 VARIANTS = ("sac", "sac_lag", "sac_pid")
+DEVICES = ("auto", "cpu", "cuda")
 LR_SCHEDULES = ("constant", "linear", "cosine")
 POLICY_FORMAT = "dynshield_policy"
 POLICY_FORMAT_VERSION = 1
@@ -131,6 +132,20 @@ class SACConfig:
         return dataclasses.asdict(self)
 
 
+def resolve_device(name: str) -> torch.device:
+    """The torch device of a training run: 'cpu', 'cuda' (or 'cuda:N') or 'auto' (cuda when torch
+    sees a GPU, else cpu). Asking for cuda where there is none is a ValueError naming the value."""
+    kind = str(name).split(":")[0]
+    if kind not in DEVICES or (kind != "cuda" and ":" in str(name)):
+        raise ValueError(f"train.device={name!r}: expected one of {list(DEVICES)}")
+    if kind == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if kind == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"train.device={name!r}: torch {torch.__version__} sees no CUDA GPU on this machine; "
+                         "expected cpu or auto")
+    return torch.device(name)
+
+
 class Actor(nn.Module):
     """Tanh-squashed Gaussian policy: obs → hidden (ReLU) → (mean ‖ log std) → a = tanh(mean + std·ε)."""
 
@@ -141,15 +156,25 @@ class Actor(nn.Module):
         self.head = nn.Linear(sizes[-1], 2 * act_dim)
         self.act_dim = act_dim
         self.log_std_min, self.log_std_max = log_std_min, log_std_max
+        self._cache_layers()
+        # Constants as 0-dim float32 tensors: an operation with a Python number first converts it to
+        # a tensor, which here costs as much as the operation itself. Buffers, so that .to(device)
+        # moves them; not persistent, so that the state dict (and the policy file) is unchanged.
+        constants = {"_ls_mid": 0.5 * (log_std_max + log_std_min), "_ls_half": 0.5 * (log_std_max - log_std_min),
+                     "_lp_const": act_dim * (0.5 * math.log(2.0 * math.pi) + 2.0 * math.log(2.0)),
+                     "_two": 2.0, "_minus_two": -2.0, "_half": 0.5}
+        for name, value in constants.items():
+            self.register_buffer(name, torch.tensor(float(value)), persistent=False)
+
+    def _cache_layers(self) -> None:
         # (weight, bias) per layer, read directly in forward: cheaper than nn.Module calls, and the
         # same Parameter objects as in the state dict (load_state_dict copies into them).
         self._layers = [(m.weight, m.bias) for m in self.trunk if isinstance(m, nn.Linear)]
-        # Constants as 0-dim float32 tensors: an operation with a Python number first converts it to
-        # a tensor, which here costs as much as the operation itself.
-        c = lambda v: torch.tensor(float(v))  # noqa: E731
-        self._ls_mid, self._ls_half = c(0.5 * (log_std_max + log_std_min)), c(0.5 * (log_std_max - log_std_min))
-        self._lp_const = c(act_dim * (0.5 * math.log(2.0 * math.pi) + 2.0 * math.log(2.0)))
-        self._two, self._minus_two, self._half = c(2.0), c(-2.0), c(0.5)
+
+    def _apply(self, fn, recurse=True):  # .to(device) may give new Parameter objects: read them again
+        out = super()._apply(fn, recurse)
+        self._cache_layers()
+        return out
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = obs
@@ -198,8 +223,16 @@ class EnsembleCritic(nn.Module):
             bound = 1.0 / math.sqrt(i)
             self.weight.append(nn.Parameter(torch.empty(n, i, o).uniform_(-bound, bound)))
             self.bias.append(nn.Parameter(torch.empty(n, 1, o).uniform_(-bound, bound)))
+        self._cache_layers()
+
+    def _cache_layers(self) -> None:
         self._first = (self.w_obs, self.w_act, self.bias[0])  # plain references: no ParameterList lookups
         self._rest = list(zip(self.weight, self.bias[1:]))
+
+    def _apply(self, fn, recurse=True):  # .to(device) may give new Parameter objects: read them again
+        out = super()._apply(fn, recurse)
+        self._cache_layers()
+        return out
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """(B, obs_dim), (B, act_dim) → Q values (n, B)."""
@@ -251,8 +284,10 @@ class FusedAdam:
                               "params": list(range(len(self.params)))}]
         self.exp_avg = [torch.zeros_like(p) for p in self.params]
         self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
-        # One step count for all parameters (they always step together); float32, as torch keeps it.
-        self.step_count, self._one = torch.zeros(()), torch.ones(())
+        # One step count for all parameters (they always step together); float32 on the parameters'
+        # device, as torch keeps it for the fused kernel.
+        device = self.params[0].device if self.params else None
+        self.step_count, self._one = torch.zeros((), device=device), torch.ones((), device=device)
 
     def zero_grad(self) -> None:
         for p in self.params:
@@ -308,25 +343,32 @@ def _as_batch(obs) -> tuple[torch.Tensor, bool]:
 
 
 class Agent:
-    """A SAC-family agent: actor, ensemble critics with targets, α, and for the variants Q_c and λ."""
+    """A SAC-family agent: actor, ensemble critics with targets, α, and for the variants Q_c and λ.
 
-    def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig | None = None, seed: int = 0):
+    Networks, optimiser states and the update's tensors live on `device`; the random draws (the
+    initial weights, the update's noise, sampled actions) are made on the CPU and copied there, so
+    a seed draws the same numbers on every device. `act` takes and returns numpy arrays."""
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig | None = None, seed: int = 0,
+                 device: str | torch.device = "cpu"):
         self.cfg = cfg = cfg or SACConfig()
         self.obs_dim, self.act_dim, self.seed = int(obs_dim), int(act_dim), int(seed)
+        self.device = dev = torch.device(device)
         self.constrained = cfg.variant != "sac"
         n_critics = 3 if self.constrained else 2  # [variant] the cost critic Q_c is member 2
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            self.actor = Actor(obs_dim, act_dim, cfg.hidden, cfg.log_std_min, cfg.log_std_max)
-            self.critic = EnsembleCritic(n_critics, obs_dim, act_dim, cfg.hidden)
-        self.critic_target = EnsembleCritic(n_critics, obs_dim, act_dim, cfg.hidden)
+            self.actor = Actor(obs_dim, act_dim, cfg.hidden, cfg.log_std_min, cfg.log_std_max).to(dev)
+            self.critic = EnsembleCritic(n_critics, obs_dim, act_dim, cfg.hidden).to(dev)
+        self.critic_target = EnsembleCritic(n_critics, obs_dim, act_dim, cfg.hidden).to(dev)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.target_entropy = float(-act_dim if cfg.target_entropy is None else cfg.target_entropy)
         # constants of the update as 0-dim tensors (see Actor)
-        self._target_entropy, self._gamma = torch.tensor(self.target_entropy), torch.tensor(float(cfg.gamma))
-        self._one, self._batch = torch.tensor(1.0), torch.tensor(float(cfg.batch_size))
-        self.log_alpha = torch.tensor(math.log(cfg.init_alpha), requires_grad=cfg.autotune)
+        c = lambda v: torch.tensor(float(v), device=dev)  # noqa: E731
+        self._target_entropy, self._gamma = c(self.target_entropy), c(cfg.gamma)
+        self._one, self._batch = c(1.0), c(cfg.batch_size)
+        self.log_alpha = torch.tensor(math.log(cfg.init_alpha), requires_grad=cfg.autotune, device=dev)
         self.actor_params = list(self.actor.parameters())
         self.critic_params = list(self.critic.parameters())
         self.target_params = list(self.critic_target.parameters())
@@ -338,7 +380,7 @@ class Agent:
         self.actor_opt = FusedAdam(self.policy_params, lr=cfg.lr)
         self._base_lrs = [(self.critic_opt, critic_lr), (self.actor_opt, cfg.lr)]
         # λ: a tensor so the actor loss reads it without a host sync.
-        self.lagrange = torch.tensor(float(cfg.lambda_init), requires_grad=cfg.variant == "sac_lag")
+        self.lagrange = torch.tensor(float(cfg.lambda_init), requires_grad=cfg.variant == "sac_lag", device=dev)
         self.lambda_opt = torch.optim.Adam([self.lagrange], lr=cfg.lambda_lr) if cfg.variant == "sac_lag" else None
         self.pid = {"integral": float(cfg.lambda_init), "delta_p": 0.0, "cost_d": 0.0,
                     "cost_ds": [0.0]}  # cost_ds: the last pid_d_delay smoothed costs, oldest first
@@ -353,13 +395,14 @@ class Agent:
     def act(self, obs, deterministic: bool = False) -> np.ndarray:
         """obs (obs_dim,) or (B, obs_dim) → action in [-1, 1], (act_dim,) or (B, act_dim)."""
         x, single = _as_batch(obs)
+        x = x.to(self.device)
         with torch.inference_mode():
             if deterministic:
                 a = self.actor.deterministic(x)
             else:
-                eps = torch.randn(x.shape[0], self.act_dim, generator=self.gen)
+                eps = torch.randn(x.shape[0], self.act_dim, generator=self.gen).to(self.device)
                 a = self.actor.sample(x, eps)[0]
-        a = a.numpy()
+        a = a.cpu().numpy()
         return a[0] if single else a
 
     @property
@@ -442,7 +485,7 @@ class Agent:
         for _ in range(int(gradient_steps)):
             self.set_lr()
             batch = buffer.sample(self.cfg.batch_size)
-            eps = torch.randn(2, self.cfg.batch_size, self.act_dim, generator=self.gen)
+            eps = torch.randn(2, self.cfg.batch_size, self.act_dim, generator=self.gen).to(self.device)
             m = self._gradient_step(batch, eps)
             total = m if total is None else total + m
             self.updates += 1
@@ -537,7 +580,7 @@ def save_policy_file(path: str, actor: Actor, obs_dim: int, act_dim: int, cfg: S
     payload = {
         "format": POLICY_FORMAT, "format_version": POLICY_FORMAT_VERSION,
         "obs_dim": obs_dim, "act_dim": act_dim, "sac": cfg.to_dict(),
-        "actor": {k: v.detach().clone() for k, v in actor.state_dict().items()},
+        "actor": {k: v.detach().cpu().clone() for k, v in actor.state_dict().items()},  # loads anywhere
         "metadata": dict(metadata),
     }
     # a value weights_only cannot read fails here, not at load

@@ -29,7 +29,7 @@ from .manifest import write_manifest
 from .pipeline import (METHOD_SPEC, check_method, control_tick, make_shield, observe, supervisor_reward,
                        task_reward, task_step)
 from .replay import ReplayBuffer
-from .sac import Agent, SACConfig, atomic_write
+from .sac import Agent, SACConfig, atomic_write, resolve_device
 from .world import World
 
 
@@ -72,6 +72,10 @@ class TrainConfig:
     loses at most this much training, however slow the steps are."""
     torch_threads: int = 1
     """torch intra-op threads of this run (0: leave torch's default)."""
+    device: str = "cpu"
+    """Where the networks and replay buffers live: cpu, cuda (cuda:N) or auto (cuda if there is a
+    GPU, else cpu). The random draws are the same on every device; the arithmetic is not, so only
+    cpu reproduces cpu runs bit for bit."""
     sac_common: dict = field(default_factory=dict)
     """SACConfig values for every agent."""
     sac_task: dict = field(default_factory=dict)
@@ -83,6 +87,7 @@ class TrainConfig:
 
     def __post_init__(self):
         check_method(self.method)
+        resolve_device(self.device)  # a bad name, or cuda without a GPU, fails here: before any training
         for name in ("total_steps", "buffer_size", "metrics_every", "collision_copies"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name}={getattr(self, name)}: expected >= 1")
@@ -146,21 +151,24 @@ class Trainer:
             torch.set_num_threads(tcfg.torch_threads)
         self.shield_mode, self.has_supervisor, self.sup_goal, variant = METHOD_SPEC[tcfg.method]
         seed = tcfg.seed
+        self.device = resolve_device(tcfg.device)
         self.world = World(cfg)
         self.shield = make_shield(self.shield_mode, cfg)
         self.rng = np.random.default_rng([seed, 7])  # warm-up actions
         task_cfg = SACConfig.from_dict({**tcfg.sac_common, **tcfg.sac_task, **tcfg.sac_variant.get(variant, {}),
                                         "variant": variant})
-        self.task = Agent(spaces.task_obs_dim(cfg), 2, task_cfg, seed=seed)
-        self.task_buf = ReplayBuffer(tcfg.buffer_size, spaces.task_obs_dim(cfg), 2, seed=seed)
+        self.task = Agent(spaces.task_obs_dim(cfg), 2, task_cfg, seed=seed, device=self.device)
+        self.task_buf = ReplayBuffer(tcfg.buffer_size, spaces.task_obs_dim(cfg), 2, seed=seed, device=self.device)
         self.sup = self.sup_buf = None
         if self.has_supervisor:
             sup_values = {**tcfg.sac_common, **tcfg.sac_supervisor, "variant": "sac"}
             if sup_values.get("lr_schedule", "constant") != "constant" and not sup_values.get("total_updates"):
                 sup_values["total_updates"] = max(1, (tcfg.total_steps - tcfg.update_after) * tcfg.supervisor_updates_per_step)
             sup_dim = spaces.supervisor_obs_dim(cfg, self.sup_goal)
-            self.sup = Agent(sup_dim, 2 + cfg.lidar.n_sectors, SACConfig.from_dict(sup_values), seed=seed + 10_000)
-            self.sup_buf = ReplayBuffer(tcfg.buffer_size, sup_dim, 2 + cfg.lidar.n_sectors, seed=seed + 10_000)
+            self.sup = Agent(sup_dim, 2 + cfg.lidar.n_sectors, SACConfig.from_dict(sup_values), seed=seed + 10_000,
+                             device=self.device)
+            self.sup_buf = ReplayBuffer(tcfg.buffer_size, sup_dim, 2 + cfg.lidar.n_sectors, seed=seed + 10_000,
+                                        device=self.device)
         # counters (checkpointed)
         self.sessions: list[dict] = []  # {"code_version", "from_step"} of each start() of this run
         # the code this process imported: asked once, not at each save (the tree may change meanwhile)
@@ -316,7 +324,7 @@ class Trainer:
         """What the run is: method, env, seed, full config and the code that trained it. A resumed
         run lists every session's code version and the step it started from (`sessions`)."""
         return {"method": self.tcfg.method, "env": self.cfg.world.env, "seed": self.tcfg.seed,
-                "code_version": self.code_version,
+                "code_version": self.code_version, "device": str(self.device),
                 "sessions": [dict(x) for x in self.sessions], "python": platform.python_version(),
                 "torch": torch.__version__, "config": self.cfg.to_dict(),
                 "train": dataclasses.asdict(self.tcfg)}
@@ -377,7 +385,7 @@ class Trainer:
         self._wall_checkpoint = time.monotonic()
 
     def load_checkpoint(self, path: str) -> None:
-        ck = torch.load(path, weights_only=True)
+        ck = torch.load(path, weights_only=True, map_location="cpu")  # a GPU run's checkpoint loads anywhere
         if not isinstance(ck, dict) or ck.get("format") != "dynshield_checkpoint":
             raise ValueError(f"{path}: not a dynshield checkpoint")
         run = json.loads(ck["run"])

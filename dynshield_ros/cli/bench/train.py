@@ -2,11 +2,14 @@
 
 Defaults as in training ([256, 256], batch 256, T = 10 shield; supervisor 2 and task 1 gradient
 steps per env step). Reports where each step's time goes: gradient updates, shield, world,
-acting (policies + observation building) and the rest of the loop.
+acting (policies + observation building) and the rest of the loop. `--device cuda` puts the
+networks and replay buffers on the GPU (as `dynshield train --device cuda`); on a GPU the update
+times include their kernels: each update waits for its metrics to come back to the host.
 """
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections import defaultdict
 
@@ -27,11 +30,11 @@ def _timed(obj, name: str, acc: dict, key: str) -> None:
     setattr(obj, name, wrapper)
 
 
-def bench_method(method: str, env: str, warmup: int, steps: int, threads: int) -> dict:
+def bench_method(method: str, env: str, warmup: int, steps: int, threads: int, device: str = "cpu") -> dict:
     from ...core import train as train_mod  # noqa: PLC0415
 
     t = train_mod.make_trainer(method, env, seed=0, steps=10**9, out_dir=None, start_steps=warmup // 2,
-                               update_after=warmup // 2, torch_threads=threads)
+                               update_after=warmup // 2, torch_threads=threads, device=device)
     bar = progress_bar(warmup + steps, f"{method} (warm-up, then timed)", "step", mininterval_s=1.0)
     for _ in range(warmup):  # fills the buffers, compiles/warms solvers and kernels
         t.train_step()
@@ -64,10 +67,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=int, default=600, help="env steps before timing (half random, then learning)")
     p.add_argument("--steps", type=int, default=300, help="timed env steps per method")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
+    p.add_argument("--device", default="cpu", help="auto, cpu or cuda: where the networks and buffers live")
     args = p.parse_args(argv)
-    out = {"bench": "train", "env": args.env, "steps": args.steps, "threads": args.threads}
+    from ...core.sac import resolve_device  # noqa: PLC0415
+
+    try:
+        device = str(resolve_device(args.device))
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = {"bench": "train", "env": args.env, "steps": args.steps, "threads": args.threads, "device": device}
+    if device.startswith("cuda"):
+        import torch  # noqa: PLC0415
+
+        out["gpu"] = torch.cuda.get_device_name(torch.device(device))
     for m in args.methods.split(","):
-        r = bench_method(m, args.env, args.warmup, args.steps, args.threads)
+        r = bench_method(m, args.env, args.warmup, args.steps, args.threads, device)
         out[m] = r
         print(f"{m:10s} {r['steps_per_s']:8.1f} env steps/s  {r['breakdown_ms']}", flush=True)
     print(json_line(out))
