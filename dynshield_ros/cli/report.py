@@ -223,7 +223,7 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
-RUN_ONLY_KEYS = ("checkpoint_every", "metrics_every", "torch_threads")
+RUN_ONLY_KEYS = ("checkpoint_every", "checkpoint_every_s", "metrics_every", "torch_threads", "device")
 """Config keys that say how a run was kept, not what it trained: left out of a variant's changes."""
 
 
