@@ -31,5 +31,21 @@ def test_the_ablation_covers_every_environment_with_an_ours_goal_run(tmp_path, c
     assert _png_width(abl) / _png_width(out) == pytest.approx(2 / 3, rel=0.05)  # env1 and env2 of three
     shutil.rmtree(tmp_path / "runs" / "env1" / "ours_goal")
     shutil.rmtree(tmp_path / "runs" / "env2" / "ours_goal")
-    with pytest.raises(ValueError, match="no ours_goal run"):
-        plot.main([str(tmp_path / "runs"), "--out", str(out), "--ablation", str(abl)])
+    out.unlink()
+    abl.unlink()
+    assert plot.main([str(tmp_path / "runs"), "--out", str(out), "--ablation", str(abl)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: no ours_goal run") and "Traceback" not in err
+    assert not out.exists() and not abl.exists()  # refused before anything is written
+
+
+def test_no_runs_is_one_line_and_exit_2(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    empty_csv = tmp_path / "header_only" / "env1" / "ours" / "0"
+    empty_csv.mkdir(parents=True)
+    (empty_csv / "metrics.csv").write_text("step,goals,collisions,goals_to_collisions\n")
+    for runs in (tmp_path / "empty", tmp_path / "missing", tmp_path / "header_only"):
+        assert plot.main([str(runs), "--out", str(tmp_path / "fig.png")]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith(f"error: no runs in '{runs}'"), err
+    assert not (tmp_path / "fig.png").exists()

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import sys
 from glob import glob
 
 import numpy as np
@@ -72,7 +73,9 @@ def _panel(ax, runs_by_method: dict[str, list[dict]], key: str) -> None:
     ax.grid(alpha=0.3)
 
 
-def plot_main(data: dict, out: str, methods=MAIN_METHODS) -> str:
+def figure(data: dict, methods=MAIN_METHODS):
+    """The paper-layout matplotlib Figure of `data` ({(env, method): [metrics of each seed]}):
+    rows ROWS, one column per environment. ValueError when `data` holds no run."""
     import matplotlib  # noqa: PLC0415
 
     matplotlib.use("Agg")
@@ -103,19 +106,33 @@ def plot_main(data: dict, out: str, methods=MAIN_METHODS) -> str:
     legend_rows = -(-len(labels) // ncol)
     fig.legend(handles, [lab.split(" (")[0] for lab in labels], loc="upper center", ncol=ncol, frameon=False)
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.035 * legend_rows))
+    return fig
+
+
+def plot_main(data: dict, out: str, methods=MAIN_METHODS) -> str:
+    """Draw `figure(data, methods)` to `out` (PNG); returns `out`."""
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    fig = figure(data, methods)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
 
 
-def plot_ablation(data: dict, path: str) -> str:
-    """ours against ours_goal in every environment that has an ours_goal run (the paper: env1)."""
+def ablation_data(data: dict) -> dict:
+    """ours and ours_goal of every environment that has an ours_goal run (the paper: env1);
+    ValueError when there is none."""
     envs = {e for e, m in data if m == "ours_goal"}
     if not envs:
-        raise ValueError("no ours_goal run: the ablation compares ours with ours_goal")
-    return plot_main({k: v for k, v in data.items() if k[0] in envs and k[1] in ("ours", "ours_goal")}, path,
-                     methods=("ours", "ours_goal"))
+        raise ValueError("no ours_goal run: the ablation compares ours with ours_goal "
+                         "(expected <runs>/<env>/ours_goal/<seed>/metrics.csv)")
+    return {k: v for k, v in data.items() if k[0] in envs and k[1] in ("ours", "ours_goal")}
+
+
+def plot_ablation(data: dict, path: str) -> str:
+    """ours against ours_goal in every environment that has an ours_goal run (the paper: env1)."""
+    return plot_main(ablation_data(data), path, methods=("ours", "ours_goal"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -126,6 +143,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ablation", default=None, help="also write the ours vs ours_goal figure here")
     args = p.parse_args(argv)
     data = collect(args.runs)
+    try:  # both checked before anything is written
+        if not data:
+            raise ValueError(f"no runs in {args.runs!r}: expected <env>/<method>/<seed>/metrics.csv "
+                             "with at least one row under it")
+        if args.ablation:
+            ablation_data(data)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     written = [plot_main(data, args.out)]
     if args.ablation:
         written.append(plot_ablation(data, args.ablation))
