@@ -49,3 +49,27 @@ def test_no_runs_is_one_line_and_exit_2(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and err.startswith(f"error: no runs in '{runs}'"), err
     assert not (tmp_path / "fig.png").exists()
+
+
+def test_a_short_run_is_drawn_on_axes_from_zero_with_the_ratio_convention_named(tmp_path, monkeypatch):
+    """One goal and no collision: the ratio is goals / max(collisions, 1) = 1 (the paper's, from
+    Recovery RL), the label says so, and the count axes start at 0 (not -0.04 ... 0.04)."""
+    from matplotlib.figure import Figure  # noqa: PLC0415
+
+    run = tmp_path / "runs" / "env1" / "ours" / "0"
+    run.mkdir(parents=True)
+    (run / "metrics.csv").write_text("step,episodes,goals,collisions,goals_to_collisions\n"
+                                     "1000,2,0,0,0\n2000,3,1,0,1\n")
+    drawn = []
+    save = Figure.savefig
+    monkeypatch.setattr(Figure, "savefig", lambda fig, *a, **k: (drawn.append(fig), save(fig, *a, **k))[1])
+    assert plot.main([str(tmp_path / "runs"), "--out", str(tmp_path / "fig.png")]) == 0
+    (fig,) = drawn
+    axes = {key: ax for (key, _label), ax in zip(plot.ROWS, fig.axes)}
+    ratio = axes["goals_to_collisions"]
+    assert "max(acc. collisions, 1)" in ratio.get_ylabel() and "1 goal, 0 collisions = 1" in ratio.get_ylabel()
+    assert list(ratio.lines[0].get_ydata()) == [0.0, 1.0]
+    assert list(axes["collisions"].lines[0].get_ydata()) == [0.0, 0.0]
+    for key, ax in axes.items():
+        lo, hi = ax.get_ylim()
+        assert lo == 0.0 and hi >= 1.0, (key, lo, hi)

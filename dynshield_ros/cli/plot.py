@@ -21,8 +21,10 @@ COLORS = {"ours": "tab:purple", "sac": "tab:blue", "sac_lag": "tab:green", "sac_
           "mpc_tuned": "tab:red", "ours_goal": "tab:brown"}
 LABELS = {"ours": "Ours", "sac": "SAC", "sac_lag": "SAC_LAG", "sac_pid": "SAC_PID", "mpc_tuned": "MPC_TUNED",
           "ours_goal": "Ours + goal info"}
-ROWS = [("goals_to_collisions", "Acc. goals / acc. collisions"), ("collisions", "Accumulated collisions"),
-        ("goals", "Accumulated goals")]
+ROWS = [("goals_to_collisions", "Acc. goals / max(acc. collisions, 1)\n(the paper's ratio: 1 goal, 0 collisions = 1)"),
+        ("collisions", "Accumulated collisions"), ("goals", "Accumulated goals")]
+"""(metrics.csv column, y-axis label) of each row. All three are >= 0: their axes start at 0, so a
+run without collisions is a line on the floor, not in the middle of a −0.04 … 0.04 axis."""
 MAIN_METHODS = ("ours", "sac", "sac_lag", "sac_pid", "mpc_tuned")
 
 
@@ -90,6 +92,7 @@ def figure(data: dict, methods=MAIN_METHODS):
         for i, (key, title) in enumerate(ROWS):
             ax = axes[i][j]
             _panel(ax, by_method, key)
+            ax.set_ylim(bottom=0, top=max(ax.get_ylim()[1], 1.0))
             if i == 0:
                 ax.set_title(f"Environment {env[-1]}" if env.startswith("env") else env)
             if j == 0:
