@@ -131,7 +131,8 @@ def reference(context=None) -> str:
              "What each node of the control loop declares, with the value a plain `ros2 run dynshield_ros <node>`",
              "gets (the built-in defaults overlaid by `config/sim.yaml` and `config/shield.yaml`). Set them with",
              "`--ros-args -p name:=value` or a parameters file (`config/rosbot_xl.yaml` is the real-robot one).",
-             "A value outside its range or of another type is refused at start-up, naming the parameter.", ""]
+             "A value outside its range or of another type is refused at start-up, naming the parameter; an",
+             "integer is accepted for a double (`-p scan_timeout_s:=1`).", ""]
     for exe, (rows, sections) in nodes.items():
         own_rows = [r for r in rows if r[0].split(".")[0] not in sections]
         lines += [f"## {exe}", ""]

@@ -33,7 +33,6 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, Twist
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, String
 
@@ -60,7 +59,7 @@ INPUTS = {
 }
 
 
-class PolicyNode(Node):
+class PolicyNode(parameters.ParameterNode):
     """What both policy nodes share: parameters, policy loading, the tick gate, diagnostics.
 
     Subclasses define AGENT, OUTPUT, TICKS_ON_SCAN, `input_spec()` → (per-tick inputs, latest inputs),

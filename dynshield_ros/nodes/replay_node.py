@@ -14,7 +14,6 @@ import threading
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
-from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from ..ros import diagnostics, parameters
@@ -23,7 +22,7 @@ from ..ros.replay import RecordingPlayer
 from ..ros.run import run_node
 
 
-class ReplayNode(Node):
+class ReplayNode(parameters.ParameterNode):
     def __init__(self, **kwargs):
         super().__init__("replay", **kwargs)
         d = parameters.describe

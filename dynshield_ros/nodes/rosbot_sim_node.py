@@ -24,7 +24,6 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
-from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import String
@@ -34,7 +33,7 @@ from ..ros import convert, diagnostics, parameters, qos
 from ..ros.run import run_node
 
 
-class RosbotSimNode(Node):
+class RosbotSimNode(parameters.ParameterNode):
     def __init__(self, **kwargs):
         super().__init__("rosbot_sim", **kwargs)
         self.cfg = parameters.declare_config(self, ("robot", "lidar", "world"))

@@ -40,7 +40,7 @@ from ..ros import convert, diagnostics, parameters, qos
 from ..ros.run import run_node
 
 
-class ShieldNode(Node):
+class ShieldNode(parameters.ParameterNode):
     def __init__(self, **kwargs):
         super().__init__("shield", **kwargs)
         self.cfg = parameters.declare_config(self, ("robot", "lidar", "shield"))

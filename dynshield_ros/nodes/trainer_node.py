@@ -17,7 +17,6 @@ import sys
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.node import Node
 from std_msgs.msg import String
 
 from ..core.config import ENVIRONMENTS
@@ -55,7 +54,7 @@ class EventSink:
             self.then.end_episode(episode, step, events)
 
 
-class TrainerNode(Node):
+class TrainerNode(parameters.ParameterNode):
     def __init__(self, **kwargs):
         super().__init__("trainer", **kwargs)
         d = parameters.describe

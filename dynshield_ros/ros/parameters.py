@@ -1,5 +1,6 @@
-"""Node parameters: descriptors with ranges, the config sections declared as `section.key`
-parameters, and the lidar mounting parameters."""
+"""Node parameters: the nodes' base class (integers accepted for doubles), descriptors with
+ranges, the config sections declared as `section.key` parameters, and the lidar mounting
+parameters."""
 from __future__ import annotations
 
 import ast
@@ -11,6 +12,8 @@ import os
 from typing import Any, Iterable
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
 
 from ..core import config as core_config
 from ..core.config import Config
@@ -25,9 +28,60 @@ MOUNT_PARAMS = {
 }
 
 
-def _is_float(v: Any) -> bool:
-    """A ROS double: a parameter declared 0.0 refuses 0 (an integer) at start-up."""
-    return isinstance(v, float) and math.isfinite(v)
+def _is_number(v: Any) -> bool:
+    """A finite number (an integer too: `-p lidar_yaw_offset_rad:=0` is 0.0); not a bool."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _declared_type(value: Any, descriptor: ParameterDescriptor | None) -> Parameter.Type | None:
+    """The type a declaration with this default (a value or a Parameter.Type) fixes; None for a
+    dynamically typed one."""
+    if descriptor is not None and descriptor.dynamic_typing:
+        return None
+    if isinstance(value, Parameter.Type):
+        return value
+    try:
+        return Parameter.Type.from_parameter_value(value)
+    except TypeError:
+        return None
+
+
+def as_double(param: Parameter, declared: Parameter.Type | None) -> Parameter:
+    """`param` as a double (array) where it is an integer (array) and `declared` says double: ROS
+    users write `-p scan_timeout_s:=0`, and rcl reads `0` as an integer. Anything else unchanged."""
+    if declared == Parameter.Type.DOUBLE and param.type_ == Parameter.Type.INTEGER:
+        return Parameter(param.name, Parameter.Type.DOUBLE, float(param.value))
+    if declared == Parameter.Type.DOUBLE_ARRAY and param.type_ == Parameter.Type.INTEGER_ARRAY:
+        return Parameter(param.name, Parameter.Type.DOUBLE_ARRAY, [float(x) for x in param.value])
+    return param
+
+
+class ParameterNode(Node):
+    """The nodes' base: a Node whose double parameters take integer values, given at start-up
+    (`--ros-args -p`, `--params-file`, parameter_overrides) or set later."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.add_pre_set_parameters_callback(self._doubles_from_integers)
+
+    def declare_parameters(self, namespace, parameters, ignore_override=False):
+        for entry in parameters:
+            if len(entry) < 2:
+                continue
+            name = f"{namespace}.{entry[0]}" if namespace else entry[0]
+            given = self._parameter_overrides.get(name)
+            if given is not None:
+                self._parameter_overrides[name] = as_double(
+                    given, _declared_type(entry[1], entry[2] if len(entry) > 2 else None))
+        return super().declare_parameters(namespace, parameters, ignore_override)
+
+    def _doubles_from_integers(self, params: list[Parameter]) -> list[Parameter]:
+        out = []
+        for prm in params:
+            desc = self._descriptors.get(prm.name)
+            declared = Parameter.Type(desc.type) if desc is not None and not desc.dynamic_typing else None
+            out.append(as_double(prm, declared))
+        return out
 
 
 def lidar_mount(values: dict) -> LidarMount:
@@ -37,12 +91,10 @@ def lidar_mount(values: dict) -> LidarMount:
     xy, yaw, frame = v["lidar_offset_xy_m"], v["lidar_yaw_offset_rad"], v["frames.scan"]
     if not isinstance(xy, (str, bytes, dict)) and hasattr(xy, "__len__"):
         xy = list(xy)  # a list, or array.array('d') from a parameters file
-    if not (isinstance(xy, list) and len(xy) == 2 and all(_is_float(c) and abs(c) <= 2.0 for c in xy)):
-        raise ValueError(f"parameter lidar_offset_xy_m={xy!r}: expected [x, y] in metres as floats, each within "
-                         "±2 m (write 0.0, not 0)")
-    if not (_is_float(yaw) and abs(yaw) <= 3.1416):
-        raise ValueError(f"parameter lidar_yaw_offset_rad={yaw!r}: expected radians as a float within ±3.1416 "
-                         "(write 0.0, not 0)")
+    if not (isinstance(xy, list) and len(xy) == 2 and all(_is_number(c) and abs(c) <= 2.0 for c in xy)):
+        raise ValueError(f"parameter lidar_offset_xy_m={xy!r}: expected [x, y] in metres, each within ±2 m")
+    if not (_is_number(yaw) and abs(yaw) <= 3.1416):
+        raise ValueError(f"parameter lidar_yaw_offset_rad={yaw!r}: expected radians within ±3.1416")
     if not isinstance(frame, str):
         raise ValueError(f"parameter frames.scan={frame!r}: expected a frame id (a string; empty: any)")
     return LidarMount(float(yaw), (float(xy[0]), float(xy[1])), frame)
