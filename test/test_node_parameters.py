@@ -84,3 +84,67 @@ def test_the_lidar_mount_accepts_integers():
     for bad in ({"lidar_yaw_offset_rad": True}, {"lidar_offset_xy_m": [0, 3]}, {"lidar_offset_xy_m": [0]}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             parameters.lidar_mount(bad)
+
+
+def test_a_mistyped_parameter_is_named_with_the_nearest_declared_one(tmp_path, capfd, monkeypatch):
+    """Through the main() every node shares: `-p horizon:=-3` (the real name is shield.horizon) and a
+    typo in the node's section of a parameters file are each warned about once, with the nearest
+    name; a wildcard section's values for other nodes are not (the robot profile gives every node
+    world.arena_size_m)."""
+    from dynshield_ros.ros.run import run_node  # noqa: PLC0415
+
+    class Interrupted:  # an executor that is Ctrl-C'd as soon as it spins
+        def add_node(self, node):
+            self.node = node
+
+        def spin(self):
+            raise KeyboardInterrupt
+
+    f = tmp_path / "params.yaml"
+    f.write_text("/**:\n  ros__parameters:\n    world:\n      arena_size_m: 9.0\n    stop_at_goal: true\n"
+                 "shield:\n  ros__parameters:\n    scan_timout_s: 0.3\n    shield:\n      min_clearance_m: 0.05\n")
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(unique_domain_id()))
+    argv = ["shield_node", "--ros-args", "-p", "horizon:=-3", "-p", "shield.horizn:=5", "-p", "shield.horizon:=8",
+            "-p", "qqqq_zzzz:=x", "--params-file", str(f)]
+    capfd.readouterr()
+    assert run_node(ShieldNode, "doc", argv, executor=Interrupted()) == 0
+    warned = [line for line in capfd.readouterr().err.splitlines() if "is not a parameter of shield" in line]
+    by_name = {line.split("'")[1]: line for line in warned}
+    assert sorted(by_name) == ["horizon", "qqqq_zzzz", "scan_timout_s", "shield.horizn"], warned
+    assert len(warned) == 4 and "[WARN]" in warned[0]
+    assert "did you mean 'shield.horizon'?" in by_name["horizon"]
+    assert "did you mean 'shield.horizon'?" in by_name["shield.horizn"]
+    assert "did you mean 'scan_timeout_s'?" in by_name["scan_timout_s"]
+    assert "did you mean" not in by_name["qqqq_zzzz"]  # nothing near: no guess
+
+
+def test_shared_names_are_those_only_wildcard_sections_set(tmp_path):
+    f = tmp_path / "p.yaml"
+    f.write_text("/**:\n  ros__parameters:\n    a: 1\n    b: {c: 2}\n    d: 3\n"
+                 "/**/shield:\n  ros__parameters:\n    e: 1\n"
+                 "ns:\n  shield:\n    ros__parameters:\n      d: 4\n")
+    argv = ["x", "--ros-args", "--params-file", str(f), "-p", "a:=2", "--", "--params-file", "/nonexistent"]
+    assert parameters.shared_parameter_names(argv) == {"b.c", "e"}
+    assert parameters.nearest_name("horizon", ["mode", "shield.horizon", "scan_timeout_s"]) == "shield.horizon"
+    assert parameters.nearest_name("qqqqqq", ["mode", "shield.horizon"]) is None
+
+
+def test_the_demo_gives_each_node_only_parameters_it_declares(ros_context, tmp_path):
+    from argparse import Namespace  # noqa: PLC0415
+
+    from dynshield_ros.cli import demo  # noqa: PLC0415
+    from dynshield_ros.cli.demo_monitor import _in_process_nodes  # noqa: PLC0415
+    from dynshield_ros.core.config import default_config  # noqa: PLC0415
+    from policy_files import make_policy_files  # noqa: PLC0415
+
+    pol = make_policy_files(str(tmp_path / "pol"), default_config("env1"))
+    args = Namespace(env="env1", seed=0, mode="dynamic", supervisor=True, policy=pol, weight_smoothing=0.5)
+    nodes = _in_process_nodes({n: demo.node_params(args, n) for n in demo.graph_nodes(args)}, ros_context)
+    try:
+        assert {n.get_name(): n.undeclared_overrides() for n in nodes} == {
+            "rosbot_sim": [], "task_policy": [], "supervisor": [], "shield": []}
+    finally:
+        for n in nodes:
+            if hasattr(n, "close"):
+                n.close()
+            n.destroy_node()

@@ -59,7 +59,8 @@ WALL_DEADLINES = {
 
 
 def node_params(args, name: str) -> dict:
-    p = {"world.env": args.env, **NODES[name], **WALL_DEADLINES[name]}
+    # world.* is declared by the simulator and the policy nodes; the shield has no environment
+    p = {**({"world.env": args.env} if name != "shield_node" else {}), **NODES[name], **WALL_DEADLINES[name]}
     if name == "rosbot_sim_node":
         p["seed"] = args.seed
         if args.mode == "passthrough" or not args.supervisor:

@@ -275,8 +275,11 @@ def _in_process_nodes(node_params: dict[str, dict], context):
 
     classes = {"rosbot_sim_node": RosbotSimNode, "task_policy_node": TaskPolicyNode,
                "supervisor_node": SupervisorNode, "shield_node": ShieldNode}
-    return [classes[n](context=context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
-            for n, params in node_params.items()]
+    nodes = [classes[n](context=context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+             for n, params in node_params.items()]
+    for node in nodes:  # as each node's main() does
+        node.warn_undeclared_overrides()
+    return nodes
 
 
 class _StopSignals:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import difflib
 import functools
 import inspect
 import math
@@ -58,7 +59,8 @@ def as_double(param: Parameter, declared: Parameter.Type | None) -> Parameter:
 
 class ParameterNode(Node):
     """The nodes' base: a Node whose double parameters take integer values, given at start-up
-    (`--ros-args -p`, `--params-file`, parameter_overrides) or set later."""
+    (`--ros-args -p`, `--params-file`, parameter_overrides) or set later, and that names the
+    values it was given but does not declare (`warn_undeclared_overrides`)."""
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -75,6 +77,24 @@ class ParameterNode(Node):
                     given, _declared_type(entry[1], entry[2] if len(entry) > 2 else None))
         return super().declare_parameters(namespace, parameters, ignore_override)
 
+    def undeclared_overrides(self, shared: Iterable[str] = ()) -> list[tuple[str, str | None]]:
+        """(name, nearest declared name or None) of each value given to this node that it did not
+        declare, so ignores; names in `shared` (a wildcard section's, meant for several nodes) left out."""
+        declared = sorted(self._parameters)
+        skip = set(shared)
+        return [(n, nearest_name(n, declared)) for n in sorted(self._parameter_overrides)
+                if n not in self._parameters and n not in skip]
+
+    def warn_undeclared_overrides(self, shared: Iterable[str] = ()) -> list[str]:
+        """Log one warning per undeclared override (see `undeclared_overrides`); returns them."""
+        lines = []
+        for name, near in self.undeclared_overrides(shared):
+            hint = f"; did you mean {near!r}?" if near else ""
+            lines.append(f"parameter {name!r} is not a parameter of {self.get_name()} and is ignored{hint} "
+                         "(`dynshield params` lists them all)")
+            self.get_logger().warning(lines[-1])
+        return lines
+
     def _doubles_from_integers(self, params: list[Parameter]) -> list[Parameter]:
         out = []
         for prm in params:
@@ -82,6 +102,77 @@ class ParameterNode(Node):
             declared = Parameter.Type(desc.type) if desc is not None and not desc.dynamic_typing else None
             out.append(as_double(prm, declared))
         return out
+
+
+def nearest_name(name: str, declared: Iterable[str]) -> str | None:
+    """The declared parameter name `name` was most likely meant to be: one with the same last part
+    (`horizon` → `shield.horizon`), else the closest by difflib; None when nothing is close."""
+    declared = list(declared)
+    leaf = name.rsplit(".", 1)[-1]
+    same_leaf = [d for d in declared if d.rsplit(".", 1)[-1] == leaf]
+    if same_leaf:
+        return difflib.get_close_matches(name, same_leaf, n=1, cutoff=0.0)[0]
+    close = difflib.get_close_matches(name, declared, n=1, cutoff=0.6)
+    if close:
+        return close[0]
+    by_leaf: dict[str, str] = {}
+    for d in declared:
+        by_leaf.setdefault(d.rsplit(".", 1)[-1], d)
+    close = difflib.get_close_matches(leaf, list(by_leaf), n=1, cutoff=0.75)
+    return by_leaf[close[0]] if close else None
+
+
+def _ros_args(argv: Iterable[str]) -> list[str]:
+    """The arguments inside `--ros-args … [--]` sections of a command line."""
+    out, inside = [], False
+    for a in argv:
+        if a == "--ros-args":
+            inside = True
+        elif a == "--":
+            inside = False
+        elif inside:
+            out.append(a)
+    return out
+
+
+def _file_names(tree: Any, wildcard: bool, out: dict[str, bool]) -> None:
+    """Dotted parameter names of a ROS parameters file's (sub)tree → whether only wildcard
+    sections (`/**`, `/**/node`) set them."""
+    if not isinstance(tree, dict):
+        return
+    for key, sub in tree.items():
+        if key == "ros__parameters":
+            for name in _flat(sub):
+                out[name] = out.get(name, True) and wildcard
+        else:
+            _file_names(sub, wildcard or "*" in str(key), out)
+
+
+def _flat(tree: Any, prefix: str = "") -> list[str]:
+    """Dotted names of a nested `ros__parameters` mapping ({"shield": {"horizon": 5}} → shield.horizon)."""
+    if not isinstance(tree, dict):
+        return [prefix[:-1]]
+    return [n for k, v in tree.items() for n in _flat(v, f"{prefix}{k}.")]
+
+
+def shared_parameter_names(argv: Iterable[str]) -> set[str]:
+    """Names that a `--params-file` of the command line sets only in wildcard sections (`/**:`) and
+    no `-p` sets: values meant for several nodes, not each of which declares every one (the
+    robot profile gives all nodes `world.arena_size_m`). Unreadable files count as none."""
+    import yaml  # noqa: PLC0415
+
+    args = _ros_args(argv)
+    explicit, only_wildcard = set(), {}
+    for flag, value in zip(args, args[1:]):
+        if flag in ("-p", "--param"):
+            explicit.add(value.split(":=", 1)[0].rsplit(":", 1)[-1])
+        elif flag == "--params-file":
+            try:
+                with open(value, encoding="utf-8") as f:
+                    _file_names(yaml.safe_load(f), False, only_wildcard)
+            except (OSError, yaml.YAMLError):
+                continue
+    return {n for n, wild in only_wildcard.items() if wild and n not in explicit}
 
 
 def lidar_mount(values: dict) -> LidarMount:

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 def run_node(node_factory, doc: str, args: list[str] | None = None, executor=None) -> int:
     """The whole `main()` of a node: --help, init, construct (ValueError → clear error, exit 2),
-    spin until Ctrl-C or shutdown, clean up."""
+    warn about each given parameter the node does not declare, spin until Ctrl-C or shutdown,
+    clean up."""
     import sys  # noqa: PLC0415
 
     import rclpy  # noqa: PLC0415
     from rclpy.exceptions import ParameterException  # noqa: PLC0415
     from rclpy.executors import ExternalShutdownException  # noqa: PLC0415
+
+    from .parameters import shared_parameter_names  # noqa: PLC0415
 
     argv = list(sys.argv if args is None else args)
     if "-h" in argv or "--help" in argv:
@@ -29,6 +32,9 @@ def run_node(node_factory, doc: str, args: list[str] | None = None, executor=Non
         print(f"error: {exc}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
+    warn = getattr(node, "warn_undeclared_overrides", None)
+    if callable(warn):  # a mistyped name would otherwise be ignored without a word
+        warn(shared_parameter_names(argv))
     try:
         if executor is None:
             rclpy.spin(node)
