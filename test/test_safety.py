@@ -9,6 +9,7 @@ from dynshield_ros.core.config import default_config
 from dynshield_ros.core.shield import ShieldResult
 
 CFG = default_config("env1")
+R = CFG.robot
 M = CFG.lidar.n_sectors
 OBST = np.array([[-2.0, 0.0], [0.0, -2.0], [2.0, 0.0], [0.0, 2.0]])
 GOOD_W = np.array([1.0, 1.0, 0.3, 0.3, 0.3, 0.3])
@@ -87,7 +88,27 @@ def test_task_command_non_finite_is_zero_and_out_of_bounds_is_clipped():
         a, why = safety.check_task(np.array(bad), CFG)
         assert why == "task_nonfinite" and np.all(a == 0)
     a, why = safety.check_task(np.array([3.0, -7.0]), CFG)
-    assert why == "" and a.tolist() == [CFG.robot.v_max_mps, -CFG.robot.omega_max_radps]
+    assert why == "task_out_of_bounds" and a.tolist() == [CFG.robot.v_max_mps, -CFG.robot.omega_max_radps]
+
+
+@pytest.mark.parametrize("a, named", [((1e9, 0.0), "v=1e+09 m/s"), ((0.56, 0.0), "v=0.56 m/s"),
+                                      ((-0.06, 0.0), "v=-0.06 m/s"), ((0.2, -1.2), "ω=-1.2 rad/s"),
+                                      ((0.2, 1.11), "ω=1.11 rad/s"), ((0.54, 1.09), None), ((-0.04, -1.05), None),
+                                      ((0.5, 1.0), None)])
+def test_a_task_command_more_than_10_percent_beyond_a_bound_warns_naming_it(a, named):
+    """Clipped either way; beyond a bound by more than 10 % (of the bound, of the range for v_min = 0)
+    the command is WARN and /diagnostics names the value (the bounds: v in [0, 0.5], ω in ±1)."""
+    assert (R.v_min_mps, R.v_max_mps, R.omega_max_radps) == (0.0, 0.5, 1.0)
+    sh = FakeShield(gain=1.0)
+    lay = layer(primary=sh)
+    (cmd,) = tick(lay, 0.0, a=a)
+    np.testing.assert_allclose(sh.calls[-1][0], np.clip(a, [0.0, -1.0], [0.5, 1.0]))  # the shield gets it clipped
+    level, msg, values = lay.diagnostics(0.01)
+    if named is None:
+        assert cmd.reasons == [] and level == safety.OK and values["fallback_task_out_of_bounds"] == 0
+    else:
+        assert cmd.reasons == ["task_out_of_bounds"] and cmd.level == safety.WARN and level == safety.WARN
+        assert named in msg and "clipped" in msg and values["fallback_task_out_of_bounds"] == 1
 
 
 @pytest.mark.parametrize("w, reason", [

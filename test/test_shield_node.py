@@ -434,6 +434,16 @@ def test_task_command_nan_is_treated_as_zero_and_events_reset_the_shield(rig):
     assert r.spin_until(lambda: r.node.layer.counts["resets"] == 1, 2.0)
 
 
+def test_a_task_command_far_beyond_the_bounds_is_clipped_and_warned_on_diagnostics(rig):
+    r = rig(mode="passthrough")
+    r.run_healthy(2)
+    a = r.tick(task=(1e9, 0.0))
+    assert a is not None and a[0] == pytest.approx(R.v_max_mps)
+    st_, values = r.diag_values(task=(1e9, 0.0))
+    assert st_.level == diagnostics.WARN and "v=1e+09 m/s" in st_.message, st_.message
+    assert int(values["fallback_task_out_of_bounds"]) >= 1
+
+
 # ----------------------------------------------------------------------------- fuzzing
 
 class _Recorder:

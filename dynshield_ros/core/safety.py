@@ -16,7 +16,8 @@ collision_monitor, in three named pieces that the layer only combines:
   solver failure, or a solve slower than `shield.time_budget_s` — turned into the fallback chain
   tuned shield → stop. An unsolved action is never returned.
 - **fallback policy** (`check_task`, `check_weights`, `FallbackPolicy`): a non-finite task
-  command is treated as zero; weights missing, stale, of the wrong length, non-finite, negative
+  command is treated as zero; one beyond a velocity bound is clipped to it, and WARNed about,
+  naming the value, when it is beyond by more than `TASK_BOUND_TOL`; weights missing, stale, of the wrong length, non-finite, negative
   or outside the supervisor's ranges → `weights_fallback` (the config's default weights or the
   tuned shield); the stop and the deceleration ramp; how long the watchdog keeps publishing.
 
@@ -71,7 +72,7 @@ SOLVER_FALLBACKS = ("tuned", "stop")
 REASONS = {
     "scan_missing": ERROR, "scan_stale": ERROR, "scan_invalid": ERROR,
     "odom_missing": ERROR, "odom_stale": ERROR, "odom_invalid": ERROR,
-    "task_timeout": WARN, "task_nonfinite": WARN,
+    "task_timeout": WARN, "task_nonfinite": WARN, "task_out_of_bounds": WARN,
     "weights_missing": WARN, "weights_stale": WARN, "weights_wrong_length": WARN,
     "weights_nonfinite": WARN, "weights_negative": WARN, "weights_out_of_range": WARN,
     "solver_exception": WARN, "solver_not_converged": WARN, "solver_failure": WARN,
@@ -199,14 +200,36 @@ def stamp_age_problem(age_s: float | None, max_age_s: float, clock_unset: bool =
 
 # ----------------------------------------------------------------------------- fallback policy
 
+TASK_BOUND_TOL = 0.1
+"""A task command beyond a velocity bound by more than this fraction of the bound (of the range
+where the bound is 0) is reported ('task_out_of_bounds', WARN), not only clipped: the agents map
+into the bounds, so a command far outside them is a wrong unit or a broken publisher."""
+
+
+def task_bound_excess(vel: np.ndarray, cfg: Config) -> str:
+    """The finite (v [m/s], ω [rad/s]) task command's components beyond their bounds by more than
+    TASK_BOUND_TOL, in words naming the value and the bounds; "" when there is none."""
+    r = cfg.robot
+    out = []
+    for name, unit, x, lo, hi in (("v", "m/s", vel[0], r.v_min_mps, r.v_max_mps),
+                                  ("ω", "rad/s", vel[1], -r.omega_max_radps, r.omega_max_radps)):
+        span = hi - lo
+        if x > hi + TASK_BOUND_TOL * (abs(hi) or span) or x < lo - TASK_BOUND_TOL * (abs(lo) or span):
+            out.append(f"{name}={float(x):.6g} {unit} outside [{lo:g}, {hi:g}]")
+    return f"task command {', '.join(out)} (more than {TASK_BOUND_TOL:.0%} beyond, clipped)" if out else ""
+
+
 def check_task(vel: Any, cfg: Config) -> tuple[np.ndarray, str]:
     """a_RL cleaned for the shield: non-finite or mis-shaped → zero ('task_nonfinite'), then clipped
-    to the action bounds (the agents map into them; a command outside is clipped, not refused)."""
+    to the action bounds (the agents map into them; a command outside is clipped, not refused;
+    'task_out_of_bounds' when it is beyond a bound by more than TASK_BOUND_TOL)."""
     r = cfg.robot
     a = np.asarray(vel, dtype=np.float64).reshape(-1)
     reason = ""
     if a.shape != (2,) or not np.all(np.isfinite(a)):
         a, reason = np.zeros(2), "task_nonfinite"
+    elif task_bound_excess(a, cfg):
+        reason = "task_out_of_bounds"
     return np.array([min(max(a[0], r.v_min_mps), r.v_max_mps),
                      min(max(a[1], -r.omega_max_radps), r.omega_max_radps)]), reason
 
@@ -519,6 +542,8 @@ class SafetyLayer:
             return self._emit(cmd)
         reasons: list[str] = []
         a_rl, why = check_task(values["task"], self.cfg)
+        excess = task_bound_excess(np.asarray(values["task"], dtype=np.float64).reshape(-1), self.cfg) \
+            if why == "task_out_of_bounds" else ""
         if why:
             reasons.append(why)
         weights, use_tuned = None, False
@@ -535,7 +560,7 @@ class SafetyLayer:
         reasons += s.reasons
         level = max([REASONS[r] for r in reasons], default=OK)
         cmd = Command(s.action, s.status, reasons, level, "tick", s.result, scan.sectors, s.solve_s,
-                      scan.stamp_ns, received, detail=s.detail)
+                      scan.stamp_ns, received, detail="; ".join(d for d in (s.detail, excess) if d))
         self.solve_stats.add(s.solve_s)
         self.fault_since = self.stopped_at = None  # a healthy tick ends any fault episode
         return self._emit(cmd)
@@ -612,6 +637,9 @@ class SafetyLayer:
         if REASONS[reason] == ERROR or reason == "task_timeout":
             text = next((d for d in cmd.detail.split("; ") if d.startswith(reason.split("_")[0])), reason)
             return f"{text} → {'decelerate to zero' if reason == 'task_timeout' else 'stop'}"
+        if reason == "task_out_of_bounds":
+            text = next((d for d in cmd.detail.split("; ") if d.startswith("task command")), reason)
+            return f"{text} → {cmd.decision}"
         if reason in ("plan_contact", "plan_below_clearance") and cmd.detail:
             return f"{reason.replace('_', ' ')} ({cmd.detail.split('; ')[0]}) → {cmd.decision}"
         return f"{reason.replace('_', ' ')} → {cmd.decision}"
