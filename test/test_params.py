@@ -16,8 +16,13 @@ def test_the_reference_is_current_and_complete(ros_context):
     assert len(rows) > 80
     undescribed = [r[0] for r in rows if not r[-1].strip(" |")]
     assert not undescribed, f"parameters without a description: {undescribed}"
-    for node in params.NODES:
+    for node in ("shield_node", "task_policy_node", "supervisor_node", "rosbot_sim_node", "trainer_node",
+                 "replay_node"):  # every executable but the CLI, as their --help promises
         assert f"## {node}" in text
+    assert "| `steps_per_callback` | integer | `50` | 1 … 100000 |" in text  # trainer_node
+    assert "| `record_every` | integer | `50` |" in text
+    assert "| `path` | string | `\"\"` |  | the .mcap recording to play |" in text  # replay_node
+    assert "| `topics` | string_array | unset |" in text
     # parameters a real robot needs are in it, with the range the node enforces
     assert "| `cmd_vel_timeout_s` | double | `1` | 0.01 … 60 |" in text
     assert "| `tick_at_dt` | bool | `true` |" in text

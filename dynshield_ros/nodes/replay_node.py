@@ -22,23 +22,32 @@ from ..ros.replay import RecordingPlayer
 from ..ros.run import run_node
 
 
+def declare(node) -> dict:
+    """Declare replay_node's parameters on `node` (also what `dynshield params` lists); their values."""
+    d = parameters.describe
+    v = {"path": node.declare_parameter("path", "", d("path", "the .mcap recording to play")).value,
+         "rate": float(node.declare_parameter("rate", 1.0, d("rate", "playback speed factor", 0.001, 1000.0)).value),
+         "loop": bool(node.declare_parameter("loop", False, d("loop", "start over at the end")).value),
+         "topics": list(node.declare_parameter("topics", Parameter.Type.STRING_ARRAY,
+                                               d("topics", "play only these topics (unset: all)")).value or []),
+         "start_offset": float(node.declare_parameter(
+             "start_offset", 0.0, d("start_offset", "skip the first seconds", 0.0, 1e9)).value),
+         "clock": bool(node.declare_parameter("clock", True, d("clock", "publish /clock with the recorded time")).value),
+         "delay": float(node.declare_parameter(
+             "delay", 0.5, d("delay", "seconds to wait before playing so subscribers are discovered", 0.0, 3600.0)).value)}
+    return v
+
+
 class ReplayNode(parameters.ParameterNode):
     def __init__(self, **kwargs):
         super().__init__("replay", **kwargs)
-        d = parameters.describe
-        path = self.declare_parameter("path", "", d("path", "the .mcap recording to play")).value
-        rate = float(self.declare_parameter("rate", 1.0, d("rate", "playback speed factor", 0.001, 1000.0)).value)
-        loop = bool(self.declare_parameter("loop", False, d("loop", "start over at the end")).value)
-        topics = self.declare_parameter("topics", Parameter.Type.STRING_ARRAY,
-                                        d("topics", "play only these topics (unset: all)"))
-        offset = float(self.declare_parameter("start_offset", 0.0, d("start_offset", "skip the first seconds", 0.0, 1e9)).value)
-        clock = bool(self.declare_parameter("clock", True, d("clock", "publish /clock with the recorded time")).value)
-        self.delay_s = float(self.declare_parameter(
-            "delay", 0.5, d("delay", "seconds to wait before playing so subscribers are discovered", 0.0, 3600.0)).value)
+        v = declare(self)
+        path, rate, loop, topics, offset, clock = v["path"], v["rate"], v["loop"], v["topics"], v["start_offset"], v["clock"]
+        self.delay_s = v["delay"]
         if not path:
             raise ValueError("parameter path is empty: expected -p path:=FILE.mcap")
         try:
-            self.player = RecordingPlayer(self, path, rate=rate, topics=list(topics.value or []) or None,
+            self.player = RecordingPlayer(self, path, rate=rate, topics=topics or None,
                                           start_offset_s=offset, loop=loop, clock=clock)
         except RecordingError as exc:
             raise ValueError(str(exc)) from None

@@ -54,24 +54,35 @@ class EventSink:
             self.then.end_episode(episode, step, events)
 
 
+def declare(node) -> dict:
+    """Declare trainer_node's parameters on `node` (also what `dynshield params` lists); their values."""
+    d = parameters.describe
+    p = lambda n, v, text, *r: node.declare_parameter(n, v, d(n, text, *r)).value  # noqa: E731
+    v = {"method": p("method", "ours", f"one of {', '.join(METHODS)}"),
+         "env": p("env", "env1", f"one of {', '.join(ENVIRONMENTS)}"),
+         "seed": int(p("seed", 0, "run seed", 0, 2**31 - 1)),
+         "steps": int(p("steps", 200_000, "total env steps", 1, 10**9)),
+         "out": p("out", "", "run folder (default runs/<env>/<method>/<seed>)"),
+         "resume": bool(p("resume", False, "continue from <out>/checkpoint.pt")),
+         "record_every": int(p("record_every", 50, "record every k-th episode (0: none; collisions always when > 0)",
+                               0, 10**9)),
+         "steps_per_callback": int(p("steps_per_callback", 50, "env steps per timer callback", 1, 100_000)),
+         "topics.events": p("topics.events", "/episode/events", "topic of the episodes' events")}
+    return v
+
+
 class TrainerNode(parameters.ParameterNode):
     def __init__(self, **kwargs):
         super().__init__("trainer", **kwargs)
-        d = parameters.describe
-        p = lambda n, v, text, *r: self.declare_parameter(n, v, d(n, text, *r)).value  # noqa: E731
-        method = p("method", "ours", f"one of {', '.join(METHODS)}")
-        env = p("env", "env1", f"one of {', '.join(ENVIRONMENTS)}")
+        v = declare(self)
+        method, env, seed, steps = v["method"], v["env"], v["seed"], v["steps"]
         if method not in METHODS:
             raise ValueError(f"parameter method={method!r}: expected one of {list(METHODS)}")
         if env not in ENVIRONMENTS:
             raise ValueError(f"parameter env={env!r}: expected one of {list(ENVIRONMENTS)}")
-        seed = int(p("seed", 0, "run seed", 0, 2**31 - 1))
-        steps = int(p("steps", 200_000, "total env steps", 1, 10**9))
-        out = p("out", "", "run folder (default runs/<env>/<method>/<seed>)") or f"runs/{env}/{method}/{seed}"
-        resume = bool(p("resume", False, "continue from <out>/checkpoint.pt"))
-        record_every = int(p("record_every", 50, "record every k-th episode (0: none; collisions always when > 0)", 0, 10**9))
-        self.chunk = int(p("steps_per_callback", 50, "env steps per timer callback", 1, 100_000))
-        events = p("topics.events", "/episode/events", "topic of the episodes' events")
+        out = v["out"] or f"runs/{env}/{method}/{seed}"
+        resume, record_every, events = v["resume"], v["record_every"], v["topics.events"]
+        self.chunk = v["steps_per_callback"]
         self.recorder = TrainingRecorder(f"{out}/recordings", every_k=record_every) if record_every > 0 else None
         self.pub_events = self.create_publisher(String, events, qos.EVENTS_QOS)
         self.events = EventSink(self.pub_events, lambda: self.trainer.world.sim_time_s, self.recorder)
