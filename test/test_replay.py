@@ -20,7 +20,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor  #
 from rclpy.parameter import Parameter  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import LaserScan  # noqa: E402
-from std_msgs.msg import Float32MultiArray  # noqa: E402
+from std_msgs.msg import Float32MultiArray, String  # noqa: E402
 
 from dynshield_ros.cli import replay  # noqa: E402
 from dynshield_ros.ros import convert, diagnostics, qos  # noqa: E402
@@ -211,6 +211,44 @@ def test_replay_node_refuses_a_missing_path(ros_context):
 
     with pytest.raises(ValueError, match="path is empty"):
         ReplayNode(context=ros_context)
+
+
+def _events_recording(path, goal_reached: dict) -> None:
+    """A demo-like recording: its events on /episode/events and again in the episode record."""
+    rec = EpisodeRecorder()
+    rec.begin_episode(path, {"source": "dynshield demo", "env": "env1"})
+    events = [{"event": "reset", "step": 0, "goal": [1.0, 2.0], "sim_time_s": 0.0},
+              {"event": "goal_reached", "step": 5, "sim_time_s": 1.0, **goal_reached},
+              {"event": "collision", "step": 9, "goal": goal_reached.get("next_goal", goal_reached["goal"]),
+               "sim_time_s": 1.8}]
+    for ev in events:
+        rec.write("/episode/events", String(data=json.dumps(ev)), int(round(ev["sim_time_s"] * 1e9)))
+    rec.end_episode([e for e in events if e["event"] != "reset"] + [{"type": "time_limit", "step": 12}],
+                    goals=1, collisions=1)
+
+
+def test_info_lists_each_event_once_with_the_goal_reached_and_the_next(tmp_path, capsys):
+    path = tmp_path / "demo.mcap"
+    _events_recording(path, {"goal": [1.0, 2.0], "next_goal": [-3.0, 0.5]})
+    assert replay.main(["--info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "end event" not in out
+    listed = [line for line in out.splitlines() if line.startswith("  t=") or line.startswith("  (episode record)")]
+    shown = [json.loads(line[line.index("{"):]) for line in listed]
+    assert [e.get("event", e.get("type")) for e in shown] == ["reset", "goal_reached", "collision", "time_limit"]
+    assert listed[-1].startswith("  (episode record)")  # once each; time_limit is only in the record
+    reached = shown[1]
+    assert reached["goal"] == [1.0, 2.0] and reached["next_goal"] == [-3.0, 0.5]
+    assert "events:    3 on /episode/events, 1 more in the episode record only" in out
+
+
+def test_info_reads_a_goal_reached_of_an_older_recording_which_held_the_next_goal(tmp_path, capsys):
+    path = tmp_path / "old.mcap"
+    _events_recording(path, {"goal": [-3.0, 0.5]})  # before next_goal: `goal` was the new goal
+    assert replay.main(["--info", str(path), "--json"]) == 0
+    events = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["events"]
+    assert events[1]["event"] == "goal_reached"
+    assert events[1]["goal"] == [1.0, 2.0] and events[1]["next_goal"] == [-3.0, 0.5]  # the reset's goal was reached
 
 
 def test_cli_info_prints_topics_counts_run_and_events(tmp_path, capsys):

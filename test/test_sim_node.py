@@ -127,8 +127,11 @@ def test_reach_goal_gives_new_goal(sim):
     old = w.goal.copy()
     drive(node, ex, col, pub, 0.5, 0.0, 2)
     spin_until(ex, lambda: any('"goal_reached"' in m.data for m in col["events"].msgs), timeout_s=3)
-    assert any(json.loads(m.data)["event"] == "goal_reached" for m in col["events"].msgs)
+    (ev,) = [e for e in map(json.loads, (m.data for m in col["events"].msgs)) if e["event"] == "goal_reached"]
     assert not np.allclose(w.goal, old)
+    # the event names the goal reached, and the next one under its own key
+    np.testing.assert_allclose(ev["goal"], old, atol=1e-4)
+    np.testing.assert_allclose(ev["next_goal"], w.goal, atol=1e-4)
 
 
 def test_bad_parameter_is_a_clear_error(ros_context):

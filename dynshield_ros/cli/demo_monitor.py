@@ -160,11 +160,13 @@ class Monitor(Node):
             self._mark_reached(ev)
 
     def _mark_reached(self, ev: dict) -> None:
-        """The goal that was active before this event is the one reached."""
-        pose = ev.get("pose", [math.nan, math.nan])
+        """Mark the goal this event says was reached: its `goal` (with `next_goal` beside it), or
+        from a simulator that sent only the next goal, the goal of this episode nearest its pose."""
+        at = ev.get("goal") if "next_goal" in ev else ev.get("pose")
+        at = at if isinstance(at, list) and len(at) >= 2 else [math.nan, math.nan]
         best = None
         for i, (e, x, y, _r) in enumerate(self.goal_points):
-            if e == self.episodes and math.hypot(x - pose[0], y - pose[1]) < 0.5:
+            if e == self.episodes and math.hypot(x - at[0], y - at[1]) < 0.5:
                 best = i
         if best is not None:
             e, x, y, _ = self.goal_points[best]

@@ -65,19 +65,66 @@ def format_info(info: RecordingInfo) -> str:
         cfg = info.run["config"]
         lines.append("config:    " + (", ".join(sorted(cfg)) if isinstance(cfg, dict) else str(cfg)[:200])
                      + "  (--json prints it)")
+    only_in_record = record_only_events(info)
     if info.episode:
         ep = {k: v for k, v in info.episode.items() if k != "events"}
         lines.append("episode:   " + ", ".join(f"{k}={v}" for k, v in ep.items()))
-        end_events = info.episode.get("events") or []
-        for ev in end_events if isinstance(end_events, list) else [end_events]:
-            lines.append(f"  end event: {json.dumps(ev, sort_keys=True)}")
     else:
         lines.append("episode:   (not ended: no dynshield.episode record)")
-    lines.append(f"events:    {len(info.events)} on /episode/events")
-    for ev in info.events:
+    lines.append(f"events:    {len(info.events)} on /episode/events"
+                 + (f", {len(only_in_record)} more in the episode record only" if only_in_record else ""))
+    for ev in shown_events(info.events):
         rest = {k: v for k, v in ev.items() if k != "t_ns"}
         lines.append(f"  t={ev['t_ns'] * 1e-9:9.3f} s  {json.dumps(rest, sort_keys=True)}")
+    for ev in only_in_record:
+        lines.append(f"  (episode record)  {json.dumps(ev, sort_keys=True, default=str)}")
     return "\n".join(lines)
+
+
+def shown_events(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The /episode/events of a recording as --info shows them: a `goal_reached` names the goal
+    reached (`goal`) and the next one (`next_goal`). Recordings made before `next_goal` existed
+    held the next goal in `goal`; there the reached one is the goal the episode had before (of its
+    `reset`, or of the goal_reached before), and the next one is moved to `next_goal`."""
+    out, current = [], None
+    for ev in events:
+        ev = dict(ev)
+        if ev.get("event") == "goal_reached" and "next_goal" not in ev and "goal" in ev:
+            ev["next_goal"] = ev.pop("goal")
+            if current is not None:
+                ev["goal"] = current
+        if ev.get("event") == "reset":
+            current = ev.get("goal")
+        elif ev.get("event") == "goal_reached":
+            current = ev.get("next_goal")
+        out.append(ev)
+    return out
+
+
+def _event_key(ev: Any) -> tuple:
+    """(kind, step) of an event: /episode/events messages name it `event`, the training recorder's
+    episode record `type`."""
+    if not isinstance(ev, dict):
+        return (str(ev), None)
+    return (ev.get("event", ev.get("type")), ev.get("step"))
+
+
+def record_only_events(info: RecordingInfo) -> list:
+    """The events of the `dynshield.episode` record that no /episode/events message of the
+    recording is (both list an episode's events; each is printed once)."""
+    recorded = info.episode.get("events") or [] if info.episode else []
+    recorded = recorded if isinstance(recorded, list) else [recorded]
+    seen: dict[tuple, int] = {}
+    for ev in info.events:
+        seen[_event_key(ev)] = seen.get(_event_key(ev), 0) + 1
+    out = []
+    for ev in recorded:
+        k = _event_key(ev)
+        if seen.get(k, 0) > 0:
+            seen[k] -= 1
+        else:
+            out.append(ev)
+    return out
 
 
 def info_dict(info: RecordingInfo) -> dict[str, Any]:
@@ -85,7 +132,7 @@ def info_dict(info: RecordingInfo) -> dict[str, Any]:
             "duration_s": info.duration_s, "start_ns": info.start_ns, "end_ns": info.end_ns,
             "message_count": info.message_count,
             "topics": {n: {"type": t.type, "count": t.count} for n, t in sorted(info.topics.items())},
-            "run": info.run, "episode": info.episode, "events": info.events}
+            "run": info.run, "episode": info.episode, "events": shown_events(info.events)}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -58,6 +58,8 @@ class StepResult:
     """Steps taken in this episode."""
     min_obstacle_distance: float = math.inf
     """Free distance from the footprint to the nearest obstacle surface [m]."""
+    reached_goal: np.ndarray | None = None
+    """The goal (x, y) [m] reached this step ('goal_reached'; `goal` is then the next one), else None."""
 
 
 def _free_distance(px: float, py: float, circles: np.ndarray, boxes: np.ndarray) -> float:
@@ -254,12 +256,14 @@ class World:
         events: list[str] = []
         clearance = self._footprint_clearance()
         terminated = False
+        reached = None
         if clearance <= 0.0:
             events.append("collision")
             terminated = True
         else:
             if after <= cfg.world.goal_tolerance_m:
                 events.append("goal_reached")
+                reached = self.goal.copy()
                 self.goal = self._sample_free_point(min_dist_from=self.pose[:2])
             self.still_steps = self.still_steps + 1 if moved < cfg.world.stuck_motion_m else 0
             if self.still_steps >= cfg.world.stuck_steps:
@@ -269,7 +273,7 @@ class World:
         if truncated:
             events.append("time_limit")
         return StepResult(self.lidar(), self.pose.copy(), cmd, self.goal.copy(), before, after,
-                          events, terminated, truncated, self.steps, clearance)
+                          events, terminated, truncated, self.steps, clearance, reached)
 
     # ----- sensing --------------------------------------------------------------------------
     def lidar(self) -> np.ndarray:

@@ -1,7 +1,8 @@
 """rosbot_sim_node: the PyBullet world standing in for the ROSbot XL, its lidar and its tracker.
 
 Publishes /scan (SensorDataQoS, frame `laser`), /odom (odom → base_link), /goal_pose (transient
-local), /clock (sim time) and /episode/events; obeys /cmd_vel (Twist or TwistStamped).
+local), /clock (sim time) and /episode/events (see `event_fields`); obeys /cmd_vel (Twist or
+TwistStamped).
 
 Modes:
 - `realtime`: one world step per dt of wall time with the latest command (zero if older than
@@ -31,6 +32,19 @@ from std_msgs.msg import String
 from ..core.world import StepResult, World
 from ..ros import convert, diagnostics, parameters, qos
 from ..ros.run import run_node
+
+
+def event_fields(event: str, res: StepResult, world: World) -> dict:
+    """What an /episode/events message of `event` says besides its name, step and time: the pose
+    and the goal, which for `goal_reached` is the goal reached (the new one is `next_goal`), and for
+    `reset` the new episode's obstacles."""
+    xy = lambda a: [round(float(x), 4) for x in a]  # noqa: E731
+    out = {"pose": xy(res.pose), "goal": xy(res.goal)}
+    if event == "goal_reached" and res.reached_goal is not None:
+        out.update(goal=xy(res.reached_goal), next_goal=xy(res.goal))
+    if event == "reset":
+        out["obstacles"] = world.obstacles()
+    return out
 
 
 class RosbotSimNode(parameters.ParameterNode):
@@ -177,11 +191,8 @@ class RosbotSimNode(parameters.ParameterNode):
         stamp = convert.ns_to_stamp(ns)
         self.pub_clock.publish(Clock(clock=stamp))
         for e in res.events if events else ():
-            extra = {"obstacles": self.world.obstacles()} if e == "reset" else {}
-            self.pub_events.publish(convert.event_msg(e, sim_time_s=ns * 1e-9, step=res.step,
-                                                     episode=self.world.episode,
-                                                     pose=[round(float(x), 4) for x in res.pose],
-                                                     goal=[round(float(x), 4) for x in res.goal], **extra))
+            self.pub_events.publish(convert.event_msg(e, sim_time_s=ns * 1e-9, step=res.step, episode=self.world.episode,
+                                                     **event_fields(e, res, self.world)))
         if not observation:
             return
         goal = tuple(np.round(res.goal, 9))
