@@ -37,6 +37,8 @@ def _demo(pol: str, out, steps: int, *extra: str) -> dict:
                         "--out", str(out), "--timeout", "240", *extra], env=_env(), capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    # a clean end: no callback left to fail on a destroyed handle, nothing unhandled
+    assert "never retrieved" not in r.stderr and "Traceback" not in r.stderr, r.stderr[-3000:]
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 

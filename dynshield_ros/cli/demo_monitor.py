@@ -284,6 +284,25 @@ def _in_process_nodes(node_params: dict[str, dict], context):
     return nodes
 
 
+class DrainingExecutor(MultiThreadedExecutor):
+    """A MultiThreadedExecutor whose shutdown() first lets the callbacks already handed to its
+    threads finish. rclpy's (Jazzy) marks itself shut down before it checks whether to wait, so it
+    never waits, and destroys its guard condition while a callback still running is about to
+    trigger it: 'The following exception was never retrieved: cannot use Destroyable because
+    destruction was requested'."""
+
+    def shutdown(self, timeout_sec: float | None = None) -> bool:
+        """Wait up to `timeout_sec` (None: 10 s) for the running callbacks, then shut down; True when
+        all had finished."""
+        end = time.monotonic() + (10.0 if timeout_sec is None else timeout_sec)
+        while any(not f.done() for f in self._futures) and time.monotonic() < end:
+            time.sleep(0.005)
+        drained = all(f.done() for f in self._futures)
+        super().shutdown(timeout_sec=0)
+        self._executor.shutdown(wait=drained)  # the thread pool: nothing is left to run
+        return drained
+
+
 class _StopSignals:
     """SIGINT/SIGTERM set a flag the run loop checks, instead of an exception at an arbitrary point
     (inside a recorder write, say): the run then ends the same way as on its step limit."""
@@ -323,7 +342,7 @@ def _run_graph(args, meta: dict, node_params: dict[str, dict], start_processes, 
     procs, nodes = [], []
     if args.in_process:
         nodes = _in_process_nodes(node_params, ctx)
-        ex = MultiThreadedExecutor(num_threads=4, context=ctx)
+        ex = DrainingExecutor(num_threads=4, context=ctx)
         for n in nodes:
             ex.add_node(n)
     else:
@@ -373,6 +392,8 @@ def _run_graph(args, meta: dict, node_params: dict[str, dict], start_processes, 
         for n in nodes:
             if hasattr(n, "close"):
                 n.close()
+            n.destroy_node()
+        mon.destroy_node()
         ctx.try_shutdown()
     t = mon.tally()
     d = mon.shield_diag
