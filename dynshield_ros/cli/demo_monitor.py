@@ -6,7 +6,6 @@ import os
 import signal
 import time
 
-import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, Twist
@@ -26,6 +25,7 @@ from std_msgs.msg import Float32MultiArray, String
 
 from ..ros import convert, qos
 from ..ros.recording import EpisodeRecorder
+from .demo_figure import ENDS, RunTrace, draw, event_ns
 
 GRAPH_SETTLE_S = 1.0
 
@@ -49,12 +49,7 @@ class Monitor(Node):
         self.clock_ns = 0
         self.dt_ns = int(round(dt_s * 1e9))
         self.cutoff_ns: int | None = None
-        self.episodes = 0  # the episode being observed (for the figure)
-        self.poses: list[tuple[int, float, float]] = []  # (episode, x, y)
-        self.goal_points: list[tuple[int, float, float, bool]] = []  # (episode, x, y, reached)
-        self.obstacles: dict[int, dict] = {}
-        self.weights: list[tuple[float, list[float]]] = []
-        self.cmd: list[tuple[float, float, float]] = []
+        self.trace = RunTrace(self.dt_ns)  # what the figure is drawn from
         self.shield_diag: dict[str, str] = {}
         self.shield_diag_count = 0
         self.events: list[dict] = []
@@ -63,7 +58,7 @@ class Monitor(Node):
         sub(Clock, "/clock", self._on_clock, _deep(qos.CMD_QOS))
         sub(Odometry, "/odom", self._on_odom, _deep(qos.ODOM_QOS))
         sub(PoseStamped, "/goal_pose", self._on_goal, _deep(qos.GOAL_QOS))
-        sub(Twist, "/task/cmd_vel", lambda m: self._write("/task/cmd_vel", m, self.clock_ns), _deep(qos.CMD_QOS))
+        sub(Twist, "/task/cmd_vel", self._on_task, _deep(qos.CMD_QOS))
         sub(Float32MultiArray, "/shield/weights", self._on_weights, _deep(qos.CMD_QOS))
         sub(Twist, "/cmd_vel", self._on_cmd, _deep(qos.CMD_QOS))
         sub(String, "/episode/events", self._on_event, _deep(qos.EVENTS_QOS))
@@ -105,14 +100,14 @@ class Monitor(Node):
     @property
     def goal_times(self) -> list[int]:
         """Sim time [ns] of each goal event seen."""
-        return [_event_ns(e) for e in self.events if e.get("event") == "goal_reached"]
+        return [event_ns(e) for e in self.events if e.get("event") == "goal_reached"]
 
     def tally(self) -> dict[str, int]:
         """Episodes started, goals, collisions and stuck events up to the cutoff."""
         end = self.end_ns
         counts = {"reset": 0, "goal_reached": 0, "collision": 0, "stuck": 0}
         for ev in self.events:
-            if ev.get("event") in counts and _event_ns(ev) <= end:
+            if ev.get("event") in counts and event_ns(ev) <= end:
                 counts[ev["event"]] += 1
         return {"episodes": counts["reset"], "goals": counts["goal_reached"], "collisions": counts["collision"],
                 "stuck": counts["stuck"]}
@@ -126,51 +121,43 @@ class Monitor(Node):
         self._write("/clock", m, self.clock_ns)
 
     def _on_odom(self, m: Odometry) -> None:
-        self._write("/odom", m, convert.stamp_to_ns(m.header.stamp))
+        t = convert.stamp_to_ns(m.header.stamp)
+        self._write("/odom", m, t)
         p = m.pose.pose.position
-        self.poses.append((self.episodes, p.x, p.y))
+        self.trace.poses.append((t, p.x, p.y))
 
     def _on_goal(self, m: PoseStamped) -> None:
-        self._write("/goal_pose", m, convert.stamp_to_ns(m.header.stamp))
-        g = (self.episodes, m.pose.position.x, m.pose.position.y, False)
-        if not self.goal_points or self.goal_points[-1][:3] != g[:3]:
-            self.goal_points.append(g)
+        t = convert.stamp_to_ns(m.header.stamp)
+        self._write("/goal_pose", m, t)
+        g = (m.pose.position.x, m.pose.position.y)
+        if not self.trace.goals or self.trace.goals[-1][1:] != g:  # published every tick; kept when it changes
+            self.trace.goals.append((t, *g))
+
+    def _on_task(self, m: Twist) -> None:
+        self._write("/task/cmd_vel", m, self.clock_ns)
+        self.trace.task.append((self.clock_ns, m.linear.x, m.angular.z))
 
     def _on_weights(self, m: Float32MultiArray) -> None:
         self._write("/shield/weights", m, self.clock_ns)
-        self.weights.append((self.clock_ns * 1e-9, list(m.data)))
+        self.trace.weights.append((self.clock_ns, list(m.data)))
 
     def _on_cmd(self, m: Twist) -> None:
         self._write("/cmd_vel", m, self.clock_ns)
-        self.cmd.append((self.clock_ns * 1e-9, m.linear.x, m.angular.z))
+        self.trace.applied.append((self.clock_ns, m.linear.x, m.angular.z))
 
     def _on_event(self, m: String) -> None:
         ev = convert.parse_event(m)
         if ev is None:  # not an episode event: ignored, the demo goes on
             return
-        self._write("/episode/events", m, _event_ns(ev))
+        t = event_ns(ev)
+        self._write("/episode/events", m, t)
         self.events.append({k: v for k, v in ev.items() if k != "obstacles"})
-        kind = ev.get("event")
-        if kind in ("collision", "stuck", "time_limit") and len(ev.get("pose", [])) >= 2:
-            self.poses.append((self.episodes, ev["pose"][0], ev["pose"][1]))  # the final pose has no /odom
+        self.trace.events = self.events
+        kind, pose = ev.get("event"), ev.get("pose")
+        if kind in ENDS and isinstance(pose, list) and len(pose) >= 2:
+            self.trace.end_poses.append((t, float(pose[0]), float(pose[1])))  # the final pose has no /odom
         if kind == "reset":
-            self.episodes += 1
-            self.obstacles[self.episodes] = ev.get("obstacles", {})
-        elif kind == "goal_reached":
-            self._mark_reached(ev)
-
-    def _mark_reached(self, ev: dict) -> None:
-        """Mark the goal this event says was reached: its `goal` (with `next_goal` beside it), or
-        from a simulator that sent only the next goal, the goal of this episode nearest its pose."""
-        at = ev.get("goal") if "next_goal" in ev else ev.get("pose")
-        at = at if isinstance(at, list) and len(at) >= 2 else [math.nan, math.nan]
-        best = None
-        for i, (e, x, y, _r) in enumerate(self.goal_points):
-            if e == self.episodes and math.hypot(x - at[0], y - at[1]) < 0.5:
-                best = i
-        if best is not None:
-            e, x, y, _ = self.goal_points[best]
-            self.goal_points[best] = (e, x, y, True)
+            self.trace.obstacles.append((t, ev.get("obstacles") or {}))
 
     def _on_diag(self, m: DiagnosticArray) -> None:
         for st in m.status:
@@ -180,12 +167,8 @@ class Monitor(Node):
 
     def finish(self) -> str:
         t, end = self.tally(), self.end_ns
-        return self.rec.end_episode([e for e in self.events if e.get("event") != "reset" and _event_ns(e) <= end],
+        return self.rec.end_episode([e for e in self.events if e.get("event") != "reset" and event_ns(e) <= end],
                                     goals=t["goals"], collisions=t["collisions"], steps=self.steps)
-
-
-def _event_ns(ev: dict) -> int:
-    return int(round(float(ev.get("sim_time_s", 0.0)) * 1e9))
 
 
 def stop_point(goal_times: list[int], clock_ns: int, goals: int, steps: int, dt_ns: int) -> tuple[int, str] | None:
@@ -209,65 +192,6 @@ def _diag_value(diag: dict, *words: str) -> float:
             except ValueError:
                 pass
     return math.nan
-
-
-def draw(mon: Monitor, path: str, env: str) -> str:
-    import matplotlib  # noqa: PLC0415
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415
-    from matplotlib.patches import Circle, Rectangle  # noqa: PLC0415
-    from matplotlib.transforms import Affine2D  # noqa: PLC0415
-
-    poses = np.array(mon.poses) if mon.poses else np.zeros((0, 3))
-    eps = [int(e) for e in np.unique(poses[:, 0])] if len(poses) else []
-    ep = max(eps, key=lambda e: int(np.sum(poses[:, 0] == e))) if eps else 1
-    fig, (ax, axw, axr) = plt.subplots(3, 1, figsize=(7, 12), gridspec_kw={"height_ratios": [3, 1.3, 1.0]},
-                                       sharex=False)
-    obs = mon.obstacles.get(ep, {})
-    for x, y, r in obs.get("circles", []):
-        ax.add_patch(Circle((x, y), r, color="tab:blue", alpha=0.7))
-    for cx, cy, hx, hy, yaw in obs.get("boxes", []):
-        rect = Rectangle((-hx, -hy), 2 * hx, 2 * hy, color="tab:blue", alpha=0.7)
-        rect.set_transform(Affine2D().rotate(yaw).translate(cx, cy) + ax.transData)
-        ax.add_patch(rect)
-    tr = poses[poses[:, 0] == ep] if len(poses) else poses
-    if len(tr):
-        ax.plot(tr[:, 1], tr[:, 2], "-", color="tab:purple", lw=2, label="trajectory")
-        ax.plot(tr[0, 1], tr[0, 2], "o", color="k", label="start")
-    for e, x, y, reached in mon.goal_points:
-        if e == ep:
-            ax.plot(x, y, "*", ms=14, color="tab:green" if reached else "tab:gray",
-                    label="goal reached" if reached else "goal")
-    h, lab = ax.get_legend_handles_labels()
-    uniq = dict(zip(lab, h))
-    ax.legend(uniq.values(), uniq.keys(), loc="upper right", fontsize=8)
-    ax.set_aspect("equal")
-    ax.set_xlim(-4.6, 4.6)
-    ax.set_ylim(-4.6, 4.6)
-    t = mon.tally()
-    ax.set_title(f"{env}, episode {ep} shown; run: {t['goals']} goals, {t['collisions']} collisions in {mon.steps} steps")
-    if mon.weights:
-        t = np.array([w[0] for w in mon.weights])
-        W = np.array([w[1] for w in mon.weights])
-        names = ["behind-right", "front-right", "front-left", "behind-left"]
-        for j in range(2, W.shape[1]):
-            axw.plot(t, W[:, j], lw=1.5, label=f"ω_{j - 1} ({names[j - 2] if W.shape[1] == 6 else j - 1})")
-        axw.set_ylabel("obstacle weight")
-        axw.legend(fontsize=7, ncol=2)
-        # R0 on its log scale: a supervisor that switches it by orders of magnitude per tick shows here
-        axr.semilogy(t, W[:, 0], lw=1.0, label="r_v")
-        axr.semilogy(t, W[:, 1], lw=1.0, label="r_ω")
-        axr.set_ylabel("R0 (tracking weight)")
-        axr.legend(fontsize=7, ncol=2)
-    else:
-        for a in (axw, axr):
-            a.text(0.5, 0.5, "no supervisor weights (shield mode without supervisor)", ha="center", transform=a.transAxes)
-    axr.set_xlabel("sim time [s]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
 
 
 def _in_process_nodes(node_params: dict[str, dict], context):
@@ -388,7 +312,8 @@ def _run_graph(args, meta: dict, node_params: dict[str, dict], start_processes, 
         if mon.cutoff_ns is None:  # interrupted, timed out or a node died: up to what was seen
             mon.cutoff_ns = mon.clock_ns
         recording = mon.finish()
-        figure = draw(mon, os.path.join(args.out, "demo.png"), args.env)
+        mon.trace.cutoff_ns = mon.cutoff_ns
+        figure = draw(mon.trace, os.path.join(args.out, "demo.png"), args.env, args.mode, mon.tally(), mon.steps)
         for n in nodes:
             if hasattr(n, "close"):
                 n.close()
