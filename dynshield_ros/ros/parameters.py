@@ -1,9 +1,11 @@
-"""Node parameters: descriptors with ranges, the config sections declared as `section.key`
-parameters, and the lidar mounting parameters."""
+"""Node parameters: the nodes' base class (integers accepted for doubles), descriptors with
+ranges, the config sections declared as `section.key` parameters, and the lidar mounting
+parameters."""
 from __future__ import annotations
 
 import ast
 import dataclasses
+import difflib
 import functools
 import inspect
 import math
@@ -11,6 +13,8 @@ import os
 from typing import Any, Iterable
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
 
 from ..core import config as core_config
 from ..core.config import Config
@@ -25,9 +29,150 @@ MOUNT_PARAMS = {
 }
 
 
-def _is_float(v: Any) -> bool:
-    """A ROS double: a parameter declared 0.0 refuses 0 (an integer) at start-up."""
-    return isinstance(v, float) and math.isfinite(v)
+def _is_number(v: Any) -> bool:
+    """A finite number (an integer too: `-p lidar_yaw_offset_rad:=0` is 0.0); not a bool."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _declared_type(value: Any, descriptor: ParameterDescriptor | None) -> Parameter.Type | None:
+    """The type a declaration with this default (a value or a Parameter.Type) fixes; None for a
+    dynamically typed one."""
+    if descriptor is not None and descriptor.dynamic_typing:
+        return None
+    if isinstance(value, Parameter.Type):
+        return value
+    try:
+        return Parameter.Type.from_parameter_value(value)
+    except TypeError:
+        return None
+
+
+def as_double(param: Parameter, declared: Parameter.Type | None) -> Parameter:
+    """`param` as a double (array) where it is an integer (array) and `declared` says double: ROS
+    users write `-p scan_timeout_s:=0`, and rcl reads `0` as an integer. Anything else unchanged."""
+    if declared == Parameter.Type.DOUBLE and param.type_ == Parameter.Type.INTEGER:
+        return Parameter(param.name, Parameter.Type.DOUBLE, float(param.value))
+    if declared == Parameter.Type.DOUBLE_ARRAY and param.type_ == Parameter.Type.INTEGER_ARRAY:
+        return Parameter(param.name, Parameter.Type.DOUBLE_ARRAY, [float(x) for x in param.value])
+    return param
+
+
+class ParameterNode(Node):
+    """The nodes' base: a Node whose double parameters take integer values, given at start-up
+    (`--ros-args -p`, `--params-file`, parameter_overrides) or set later, and that names the
+    values it was given but does not declare (`warn_undeclared_overrides`)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.add_pre_set_parameters_callback(self._doubles_from_integers)
+
+    def declare_parameters(self, namespace, parameters, ignore_override=False):
+        for entry in parameters:
+            if len(entry) < 2:
+                continue
+            name = f"{namespace}.{entry[0]}" if namespace else entry[0]
+            given = self._parameter_overrides.get(name)
+            if given is not None:
+                self._parameter_overrides[name] = as_double(
+                    given, _declared_type(entry[1], entry[2] if len(entry) > 2 else None))
+        return super().declare_parameters(namespace, parameters, ignore_override)
+
+    def undeclared_overrides(self, shared: Iterable[str] = ()) -> list[tuple[str, str | None]]:
+        """(name, nearest declared name or None) of each value given to this node that it did not
+        declare, so ignores; names in `shared` (a wildcard section's, meant for several nodes) left out."""
+        declared = sorted(self._parameters)
+        skip = set(shared)
+        return [(n, nearest_name(n, declared)) for n in sorted(self._parameter_overrides)
+                if n not in self._parameters and n not in skip]
+
+    def warn_undeclared_overrides(self, shared: Iterable[str] = ()) -> list[str]:
+        """Log one warning per undeclared override (see `undeclared_overrides`); returns them."""
+        lines = []
+        for name, near in self.undeclared_overrides(shared):
+            hint = f"; did you mean {near!r}?" if near else ""
+            lines.append(f"parameter {name!r} is not a parameter of {self.get_name()} and is ignored{hint} "
+                         "(`dynshield params` lists them all)")
+            self.get_logger().warning(lines[-1])
+        return lines
+
+    def _doubles_from_integers(self, params: list[Parameter]) -> list[Parameter]:
+        out = []
+        for prm in params:
+            desc = self._descriptors.get(prm.name)
+            declared = Parameter.Type(desc.type) if desc is not None and not desc.dynamic_typing else None
+            out.append(as_double(prm, declared))
+        return out
+
+
+def nearest_name(name: str, declared: Iterable[str]) -> str | None:
+    """The declared parameter name `name` was most likely meant to be: one with the same last part
+    (`horizon` → `shield.horizon`), else the closest by difflib; None when nothing is close."""
+    declared = list(declared)
+    leaf = name.rsplit(".", 1)[-1]
+    same_leaf = [d for d in declared if d.rsplit(".", 1)[-1] == leaf]
+    if same_leaf:
+        return difflib.get_close_matches(name, same_leaf, n=1, cutoff=0.0)[0]
+    close = difflib.get_close_matches(name, declared, n=1, cutoff=0.6)
+    if close:
+        return close[0]
+    by_leaf: dict[str, str] = {}
+    for d in declared:
+        by_leaf.setdefault(d.rsplit(".", 1)[-1], d)
+    close = difflib.get_close_matches(leaf, list(by_leaf), n=1, cutoff=0.75)
+    return by_leaf[close[0]] if close else None
+
+
+def _ros_args(argv: Iterable[str]) -> list[str]:
+    """The arguments inside `--ros-args … [--]` sections of a command line."""
+    out, inside = [], False
+    for a in argv:
+        if a == "--ros-args":
+            inside = True
+        elif a == "--":
+            inside = False
+        elif inside:
+            out.append(a)
+    return out
+
+
+def _file_names(tree: Any, wildcard: bool, out: dict[str, bool]) -> None:
+    """Dotted parameter names of a ROS parameters file's (sub)tree → whether only wildcard
+    sections (`/**`, `/**/node`) set them."""
+    if not isinstance(tree, dict):
+        return
+    for key, sub in tree.items():
+        if key == "ros__parameters":
+            for name in _flat(sub):
+                out[name] = out.get(name, True) and wildcard
+        else:
+            _file_names(sub, wildcard or "*" in str(key), out)
+
+
+def _flat(tree: Any, prefix: str = "") -> list[str]:
+    """Dotted names of a nested `ros__parameters` mapping ({"shield": {"horizon": 5}} → shield.horizon)."""
+    if not isinstance(tree, dict):
+        return [prefix[:-1]]
+    return [n for k, v in tree.items() for n in _flat(v, f"{prefix}{k}.")]
+
+
+def shared_parameter_names(argv: Iterable[str]) -> set[str]:
+    """Names that a `--params-file` of the command line sets only in wildcard sections (`/**:`) and
+    no `-p` sets: values meant for several nodes, not each of which declares every one (the
+    robot profile gives all nodes `world.arena_size_m`). Unreadable files count as none."""
+    import yaml  # noqa: PLC0415
+
+    args = _ros_args(argv)
+    explicit, only_wildcard = set(), {}
+    for flag, value in zip(args, args[1:]):
+        if flag in ("-p", "--param"):
+            explicit.add(value.split(":=", 1)[0].rsplit(":", 1)[-1])
+        elif flag == "--params-file":
+            try:
+                with open(value, encoding="utf-8") as f:
+                    _file_names(yaml.safe_load(f), False, only_wildcard)
+            except (OSError, yaml.YAMLError):
+                continue
+    return {n for n, wild in only_wildcard.items() if wild and n not in explicit}
 
 
 def lidar_mount(values: dict) -> LidarMount:
@@ -37,12 +182,10 @@ def lidar_mount(values: dict) -> LidarMount:
     xy, yaw, frame = v["lidar_offset_xy_m"], v["lidar_yaw_offset_rad"], v["frames.scan"]
     if not isinstance(xy, (str, bytes, dict)) and hasattr(xy, "__len__"):
         xy = list(xy)  # a list, or array.array('d') from a parameters file
-    if not (isinstance(xy, list) and len(xy) == 2 and all(_is_float(c) and abs(c) <= 2.0 for c in xy)):
-        raise ValueError(f"parameter lidar_offset_xy_m={xy!r}: expected [x, y] in metres as floats, each within "
-                         "±2 m (write 0.0, not 0)")
-    if not (_is_float(yaw) and abs(yaw) <= 3.1416):
-        raise ValueError(f"parameter lidar_yaw_offset_rad={yaw!r}: expected radians as a float within ±3.1416 "
-                         "(write 0.0, not 0)")
+    if not (isinstance(xy, list) and len(xy) == 2 and all(_is_number(c) and abs(c) <= 2.0 for c in xy)):
+        raise ValueError(f"parameter lidar_offset_xy_m={xy!r}: expected [x, y] in metres, each within ±2 m")
+    if not (_is_number(yaw) and abs(yaw) <= 3.1416):
+        raise ValueError(f"parameter lidar_yaw_offset_rad={yaw!r}: expected radians within ±3.1416")
     if not isinstance(frame, str):
         raise ValueError(f"parameter frames.scan={frame!r}: expected a frame id (a string; empty: any)")
     return LidarMount(float(yaw), (float(xy[0]), float(xy[1])), frame)
