@@ -9,7 +9,7 @@ import pytest
 from dynshield_ros.cli import plot
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CSV = os.path.join(ROOT, "results", "runs", "env1", "ours", "0", "metrics.csv")
+CSV = os.path.join(ROOT, "results", "runs", "env1", "sac", "0", "metrics.csv")  # a committed run
 
 
 def _png_width(path) -> int:
@@ -73,3 +73,16 @@ def test_a_short_run_is_drawn_on_axes_from_zero_with_the_ratio_convention_named(
     for key, ax in axes.items():
         lo, hi = ax.get_ylim()
         assert lo == 0.0 and hi >= 1.0, (key, lo, hi)
+
+
+def test_a_curve_of_few_rows_has_markers_and_a_long_one_none(tmp_path):
+    """One metrics row per run drew an empty-looking figure: few points are drawn as markers."""
+    for method, rows in (("sac", 1), ("ours", 30)):
+        run = tmp_path / "runs" / "env1" / method / "0"
+        run.mkdir(parents=True)
+        (run / "metrics.csv").write_text("step,episodes,goals,collisions,goals_to_collisions\n" + "".join(
+            f"{1000 * (i + 1)},{i},{i},0,{i}\n" for i in range(rows)))
+    fig = plot.figure(plot.collect(str(tmp_path / "runs")), methods=("sac", "ours"))
+    lines = {ln.get_label().split(" ")[0]: ln for ln in fig.axes[0].lines}
+    assert lines["SAC"].get_marker() == "o" and len(lines["SAC"].get_xdata()) == 1
+    assert lines["Ours"].get_marker() in ("None", None, "")

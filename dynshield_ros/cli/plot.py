@@ -57,6 +57,10 @@ def collect(runs_dir: str) -> dict[tuple[str, str], list[dict]]:
     return out
 
 
+FEW_POINTS = 20
+"""A curve with at most this many points is drawn with markers."""
+
+
 def mean_std(runs: list[dict], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mean and sample std (ddof = 1; zero for one seed) over seeds on the steps that all seeds reached."""
     n = min(len(r["step"]) for r in runs)
@@ -70,7 +74,9 @@ def _panel(ax, runs_by_method: dict[str, list[dict]], key: str) -> None:
     for method, runs in runs_by_method.items():
         steps, mu, sd = mean_std(runs, key)
         c = COLORS.get(method, "gray")
-        ax.plot(steps, mu, color=c, lw=2, label=f"{LABELS.get(method, method)} (n={len(runs)})")
+        # a curve of a few metrics rows (a short run) is drawn with markers: one row alone is no line
+        marker = "o" if len(steps) <= FEW_POINTS else None
+        ax.plot(steps, mu, color=c, lw=2, marker=marker, label=f"{LABELS.get(method, method)} (n={len(runs)})")
         ax.fill_between(steps, mu - sd, mu + sd, color=c, alpha=0.2, lw=0)
     ax.grid(alpha=0.3)
 
