@@ -137,3 +137,49 @@ def test_reach_goal_gives_new_goal(sim):
 def test_bad_parameter_is_a_clear_error(ros_context):
     with pytest.raises(ValueError, match="mode"):
         RosbotSimNode(context=ros_context, parameter_overrides=[Parameter("mode", value="fast")])
+
+
+def test_robot_profile_publishes_as_the_robot_and_a_collision_stops_it(ros_context):
+    """robot_profile:=true: odometry on the profile's topic with wall-clock stamps, a scan from the
+    mounted lidar in its frame, no /goal_pose or /clock of its own, TwistStamped commands; driving
+    into a wall stops the robot there (no reset, no teleport) and counts the collision."""
+    import time  # noqa: PLC0415
+
+    from geometry_msgs.msg import TwistStamped  # noqa: PLC0415
+
+    params = {"robot_profile": True, "mode": "realtime", "seed": 3, "cmd_vel_stamped": True,
+              "topics.odom": "/odometry/filtered", "lidar_yaw_offset_rad": math.pi, "frames.scan": "lidar"}
+    node = RosbotSimNode(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+    probe = Node("probe", context=ros_context)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(node)
+    ex.add_node(probe)
+    try:
+        odom = Collector(probe, Odometry, "/odometry/filtered", qos.ODOM_QOS)
+        scans = Collector(probe, LaserScan, "/scan", qos.SENSOR_QOS)
+        events = Collector(probe, String, "/episode/events", qos.EVENTS_QOS)
+        pub = probe.create_publisher(TwistStamped, "/cmd_vel", qos.CMD_QOS)
+        assert node.pub_goal is None and node.pub_clock is None
+        assert probe.count_publishers("/goal_pose") == 0 and probe.count_publishers("/clock") == 0
+        assert spin_until(ex, lambda: odom.msgs and scans.msgs, timeout_s=10)
+        age = time.time() - convert.stamp_to_ns(odom.msgs[-1].header.stamp) * 1e-9
+        assert 0 <= age < 1.0, f"odometry stamped {age:.3f} s before the wall clock"
+        assert scans.msgs[-1].header.frame_id == "lidar"
+        # face the nearest wall from 0.5 m and drive on it at full speed
+        half = node.cfg.world.arena_size_m / 2
+        node.world.pose = np.array([half - node.cfg.robot.radius_m - 0.5, 0.0, 0.0])
+        n_odom = len(odom.msgs)
+        end = time.monotonic() + 6
+        while time.monotonic() < end:
+            pub.publish(convert.make_twist(0.5, 0.0, stamped=True, stamp=probe.get_clock().now().to_msg()))
+            ex.spin_once(timeout_sec=0.05)
+        xs = [convert.odom_to_pose(m)[0] for m in odom.msgs[n_odom:]]
+        assert node.counts["collision"] >= 1
+        assert max(xs) < half - node.cfg.robot.radius_m  # never into the wall
+        assert xs[-1] > half - node.cfg.robot.radius_m - 0.2  # it drove up to it and stands there
+        assert not any(json.loads(m.data)["event"] == "reset" for m in events.msgs)  # no new episode
+    finally:
+        ex.shutdown()
+        node.close()
+        node.destroy_node()
+        probe.destroy_node()

@@ -71,6 +71,23 @@ def test_lidar_sees_a_pillar_at_the_right_range():
     w.close()
 
 
+def test_a_mounted_lidar_sees_from_its_place_and_yaw():
+    """World.lidar(mount): a lidar turned by π sees the centre lidar's scan half a turn on (its beam
+    i is the centre's beam i + N/2), and one 0.1 m ahead sees a pillar ahead 0.1 m nearer."""
+    w = World(default_config("env1"))
+    w.reset(0)
+    w.pose = np.array([0.0, 0.0, 0.0])
+    w.circles = np.array([[2.0, 0.0, 0.3]])
+    w._box_array = w._box_array[:4]
+    w._build_bodies()
+    centre = w.lidar()
+    assert np.allclose(w.lidar((0.0, 0.0, math.pi)), np.roll(centre, -50), atol=1e-5, equal_nan=True)
+    ahead = w.lidar((0.1, 0.0, 0.0))
+    assert ahead[50] == pytest.approx(centre[50] - 0.1, abs=1e-3)  # beam 50 points ahead (0 rad)
+    assert np.array_equal(w.lidar((0.0, 0.0, 0.0)), centre)  # the default is the training lidar, bit for bit
+    w.close()
+
+
 def test_collision_goal_and_stuck_events():
     w = World(default_config("env1"))
     w.reset(1)

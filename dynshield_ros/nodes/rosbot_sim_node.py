@@ -204,19 +204,19 @@ class RosbotSimNode(parameters.ParameterNode):
     def _advance_robot(self, cmd: np.ndarray) -> None:
         """One step as the robot: the world's episode bookkeeping (goals, stuck, time limit) is not
         used; a step that would collide is undone, so the robot stands at the obstacle."""
-        before = (self.world.pose.copy(), self.world.still_steps, self.world.steps)
+        before = self.world.pose.copy()
         res = self.world.step(float(cmd[0]), float(cmd[1]))
         self.sim_steps += 1
         self.world.still_steps, self.world.steps = 0, 0  # no stuck or time-limit end on a robot
         self.blocked = "collision" in res.events
         if self.blocked:
-            self.world.pose = before[0]
+            self.world.pose = before
             self.counts["collision"] += 1
             self.get_logger().error(f"collision: the command (v={cmd[0]:.2f} m/s, ω={cmd[1]:.2f} rad/s) would hit an "
-                                    f"obstacle at pose {np.round(before[0], 3).tolist()}; the robot stops there",
+                                    f"obstacle at pose {np.round(before, 3).tolist()}; the robot stops there",
                                     throttle_duration_sec=1.0)
             self.pub_events.publish(convert.event_msg("collision", step=self.sim_steps,
-                                                     pose=[round(float(x), 4) for x in before[0]]))
+                                                     pose=[round(float(x), 4) for x in before]))
         vel = np.zeros(2) if self.blocked else res.velocity
         self._publish_robot(self.world.pose, vel)
 
