@@ -145,13 +145,23 @@ def test_bringup_sim_runs_in_realtime_and_stops_cleanly():
     assert "Traceback" not in text
 
 
-def test_killing_one_node_stops_the_rest_and_names_it():
-    env = _env(unique_domain_id())
-    up = _cli("bringup", "--sim", env=env)
+def _bringup_sim() -> tuple[subprocess.Popen, _Lines, dict[str, int]]:
+    """`dynshield bringup --sim` started, with its output and each node's pid (from its first line)."""
+    up = _cli("bringup", "--sim", env=_env(unique_domain_id()))
     out = _Lines(up)
     line = out.wait_for(r"^bringup: started ", 30)
     assert line, out.lines
-    pids = dict((n, int(p)) for n, p in re.findall(r"(\w+_node) \(pid (\d+)\)", line))
+    return up, out, {n: int(p) for n, p in re.findall(r"(\w+_node) \(pid (\d+)\)", line)}
+
+
+def _all_gone(pids) -> None:
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):
+            os.killpg(pid, 0)  # the process group is gone
+
+
+def test_killing_one_node_stops_the_rest_and_names_it():
+    up, out, pids = _bringup_sim()
     time.sleep(3)
     os.killpg(pids["shield_node"], signal.SIGKILL)
     rc = up.wait(timeout=30)
@@ -159,9 +169,7 @@ def test_killing_one_node_stops_the_rest_and_names_it():
     assert rc == 1, text[-2000:]
     assert re.search(r"error: shield_node exited with code -9; stopped rosbot_sim_node, task_policy_node, "
                      r"supervisor_node", text), text[-2000:]
-    for name, pid in pids.items():
-        with pytest.raises(ProcessLookupError):
-            os.killpg(pid, 0)  # every process group is gone
+    _all_gone(pids.values())
 
 
 def test_bringup_graph_and_bad_arguments(tmp_path, capsys):
@@ -178,16 +186,9 @@ def test_bringup_graph_and_bad_arguments(tmp_path, capsys):
 
 
 def test_ctrl_c_stops_every_node():
-    env = _env(unique_domain_id())
-    up = _cli("bringup", "--sim", env=env)
-    out = _Lines(up)
-    line = out.wait_for(r"^bringup: started ", 30)
-    assert line, out.lines
-    pids = [int(p) for p in re.findall(r"\(pid (\d+)\)", line)]
+    up, out, pids = _bringup_sim()
     time.sleep(2)
     os.killpg(up.pid, signal.SIGINT)
     assert up.wait(timeout=30) == 0, "\n".join(out.lines[-20:])
     assert out.wait_for(r"^bringup: SIGINT: stopped rosbot_sim_node, task_policy_node, supervisor_node, shield_node", 5)
-    for pid in pids:
-        with pytest.raises(ProcessLookupError):
-            os.killpg(pid, 0)
+    _all_gone(pids.values())
