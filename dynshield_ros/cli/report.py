@@ -349,6 +349,7 @@ def build(runs: str, results: str, out_dir: str = "docs", gen1_runs: str = GEN1_
             if os.path.exists(os.path.join(results, name)):
                 rel = os.path.relpath(os.path.abspath(os.path.join(results, name)), os.path.abspath(out_dir))
                 parts += ["", f"![{title}]({rel})"]
+        parts.append("")
     for name, title in (("figure.png", "Training curves (paper layout)"), ("ablation.png", "Ablation: goal information for the supervisor")):
         if os.path.exists(os.path.join(results, name)):
             parts += [f"## {title}", "", f"![{title}]({os.path.relpath(os.path.abspath(os.path.join(results, name)), os.path.abspath(out_dir))})", ""]
