@@ -169,3 +169,12 @@ def test_a_method_mixing_shield_generations_is_refused_and_generations_are_shown
 def test_shield_generation_is_read_from_the_resolved_config():
     assert report.shield_generation({"shield": {"w_min": 0.1}}) == 2
     assert report.shield_generation({"shield": {"horizon": 10}}) == 1 and report.shield_generation({}) == 1
+
+
+def test_an_evaluation_by_first_generation_code_of_a_folder_now_holding_a_second_generation_policy_is_replaced(tmp_path):
+    import json as _json
+    (tmp_path / "metrics.csv").write_text("step,goals\n100000,5\n")
+    (tmp_path / "config.json").write_text(_json.dumps({"config": {"shield": {"w_min": 0.1}}}))
+    e = {"policy": str(tmp_path), "trained_steps": 100000, "config": {"shield": {"horizon": 10}}}
+    assert report.replaced(e) and report.policy_label(e).endswith("(replaced since)")
+    assert not report.replaced({**e, "config": {"shield": {"w_min": 0.1}}})

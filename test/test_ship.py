@@ -93,3 +93,17 @@ def test_a_toy_sweep_writes_its_figure_and_summary_in_its_own_folder(tmp_path, m
     assert (runs / "results" / "figure.png").exists() and (runs / "results" / "summary.md").exists()
     assert not (tmp_path / "results").exists()
     assert "random warm-up" in capsys.readouterr().err
+
+
+def test_a_policy_of_another_shield_generation_is_replaced_and_its_evaluations_kept(tmp_path):
+    pol, res = str(tmp_path / "policies"), str(tmp_path / "results")
+    old = _run(tmp_path / "gen1", 3000, method="sac")
+    cfg = json.loads((tmp_path / "gen1" / "config.json").read_text())
+    del cfg["config"]["shield"]["w_min"]  # a first-generation run: no weight floor
+    (tmp_path / "gen1" / "config.json").write_text(json.dumps(cfg))
+    assert ship.ship(old, pol, res, episodes=1) is not None
+    new = _run(tmp_path / "gen2", 2000, method="sac")  # shorter, but of the second generation
+    notes = []
+    assert ship.ship(new, pol, res, episodes=1, log=notes.append) is not None
+    assert sorted(os.listdir(os.path.join(res, "eval"))) == ["env1_sac3k_gen1_own.json", "env1_sac_own.json"]
+    assert any("kept the replaced policy's evaluation" in n for n in notes)

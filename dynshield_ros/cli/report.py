@@ -53,11 +53,23 @@ def policy_steps(policy_dir: str) -> int | None:
     return int(steps[-1]) if len(steps) else None
 
 
+def policy_generation(policy_dir: str) -> int | None:
+    """The shield generation a policy folder's policy was trained with (its config.json); None without one."""
+    try:
+        with open(os.path.join(policy_dir, "config.json"), encoding="utf-8") as f:
+            return shield_generation(json.load(f).get("config", {}))
+    except (OSError, ValueError):
+        return None
+
+
 def replaced(e: dict) -> bool:
-    """Whether an evaluation's policy folder now holds a policy trained for other steps than it evaluated
-    (a shipped policy replaced by a longer-trained one). Unknown (no trained_steps, no folder): False."""
+    """Whether an evaluation's policy folder now holds another policy than it evaluated: one trained for
+    other steps (a longer-trained one), or a second-generation one where the evaluation ran with
+    first-generation code (which could not have evaluated it). Unknown (no folder): False."""
     now = policy_steps(e["policy"])
-    return e.get("trained_steps") is not None and now is not None and now != int(e["trained_steps"])
+    if e.get("trained_steps") is not None and now is not None and now != int(e["trained_steps"]):
+        return True
+    return policy_generation(e["policy"]) == 2 and shield_generation(e.get("config", {})) == 1
 
 
 def policy_label(e: dict) -> str:
@@ -65,18 +77,20 @@ def policy_label(e: dict) -> str:
     return f"{e['policy']} (replaced since)" if replaced(e) else e["policy"]
 
 
-def keep_replaced_evaluations(results: str, env: str, method: str, policy_dir: str) -> list[tuple[str, str]]:
+def keep_replaced_evaluations(results: str, env: str, method: str, policy_dir: str,
+                              generation: int | None = None) -> list[tuple[str, str]]:
     """Before policy_dir is replaced: rename every <results>/eval/<env>_<method>_*.json that evaluated the
-    policy now in it (own shield, none, variants) to <env>_<method><k>k_*.json, k its trained_steps / 1000,
-    so that the next evaluations do not overwrite them. Returns the (old, new) paths."""
+    policy now in it (own shield, none, variants) to <env>_<method><k>k_*.json, k its trained_steps / 1000
+    (<k>k_gen<generation>_ with `generation`: the replaced policy's shield generation, where the new one
+    is of another), so that the next evaluations do not overwrite them. Returns the (old, new) paths."""
     moved = []
     prefix = f"{env}_{method}_"
     for path in sorted(glob(os.path.join(results, "eval", prefix + "*.json"))):
         e = read_evaluation(path)
         if os.path.normpath(e["policy"]) != os.path.normpath(policy_dir) or not e.get("trained_steps"):
             continue
-        new = os.path.join(results, "eval", f"{env}_{method}{int(e['trained_steps']) // 1000}k_"
-                           + os.path.basename(path)[len(prefix):])
+        tag = f"{int(e['trained_steps']) // 1000}k" + (f"_gen{generation}" if generation else "")
+        new = os.path.join(results, "eval", f"{env}_{method}{tag}_" + os.path.basename(path)[len(prefix):])
         os.replace(path, new)
         moved.append((path, new))
     return moved

@@ -5,13 +5,14 @@
     dynshield ship RUN --episodes 20 --policies P --results R
 
 RUN's task.pt (and supervisor.pt), metrics.csv and config.json are copied to <policies>/<env>/<method>
-with a manifest (SHA-256 of each file). A policy already there that was trained for more steps is
-kept and RUN is not shipped (exit 0, said on stderr). The shipped policy is evaluated with
+with a manifest (SHA-256 of each file). A policy already there that was trained for more steps with
+the same shield generation is kept and RUN is not shipped (exit 0, said on stderr); one of another
+generation is replaced. The shipped policy is evaluated with
 `dynshield evaluate` on --episodes fresh episodes into <results>/eval/<env>_<method>_own.json (its own
 shield), for ours and mpc_tuned also _noshield.json; --variants (ours) adds _own_<variant>.json:
 default weights in place of the supervisor, two solver starts, smoothed weights (0.5, 0.8) and
-sampled actions. Evaluations of a replaced, shorter-trained policy are kept as
-<env>_<method><k>k_*.json (k: its trained steps / 1000).
+sampled actions. Evaluations of a replaced policy (shorter-trained, or of another shield generation)
+are kept as <env>_<method><k>k_*.json (k: its trained steps / 1000; <k>k_gen<g>_ for generation g).
 """
 from __future__ import annotations
 
@@ -74,16 +75,17 @@ def ship(run: str, policies: str = "policies", results: str = "results", episode
     """Ship RUN (see the module doc) and evaluate it; returns the policy folder, None when a
     longer-trained policy there was kept."""
     from . import evaluate  # noqa: PLC0415
-    from .report import keep_replaced_evaluations, policy_steps  # noqa: PLC0415
+    from .report import keep_replaced_evaluations, policy_generation, policy_steps  # noqa: PLC0415
 
     env, method, steps = run_identity(run)
     dst = os.path.join(policies, env, method)
     old = policy_steps(dst) if os.path.isdir(dst) else None
-    if old is not None and old > steps:
+    old_gen, new_gen = policy_generation(dst), policy_generation(run)
+    if old is not None and old > steps and old_gen == new_gen:
         log(f"{dst} was trained for {old} steps, {run} for {steps}: {dst} is kept, {run} is not shipped")
         return None
-    if old is not None and old < steps:
-        for a, b in keep_replaced_evaluations(results, env, method, dst):
+    if old is not None and (old < steps or old_gen != new_gen):
+        for a, b in keep_replaced_evaluations(results, env, method, dst, old_gen if old_gen != new_gen else None):
             log(f"kept the replaced policy's evaluation {a} as {b}")
     os.makedirs(dst, exist_ok=True)
     for name in POLICY_FILES:
