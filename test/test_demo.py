@@ -9,7 +9,8 @@ import time
 from conftest import unique_domain_id
 from policy_files import make_policy_files
 
-from dynshield_ros.cli.demo_monitor import stop_point
+from dynshield_ros.cli import replay
+from dynshield_ros.cli.demo_monitor import PublishTimes, stop_point
 from dynshield_ros.core.config import default_config
 from dynshield_ros.ros.recording import read_info, read_messages
 
@@ -59,6 +60,22 @@ def test_stop_point_is_decided_by_sim_time_whatever_arrives_first():
     assert stop_point([400, 2000], 2000, goals=2, steps=10, dt_ns=dt) == (2000, "goals")
 
 
+def test_a_stampless_message_gets_the_sim_time_of_the_clock_published_before_it():
+    got = []
+    times = PublishTimes()
+    times.put(50, lambda t: got.append(("before any clock", t)))
+    times.clock(100, 0)              # tick 0's /clock, sent at wall 100
+    times.put(130, lambda t: got.append(("answer to tick 0", t)))  # after the newest clock: waits
+    assert got == [("before any clock", 0)]
+    times.clock(200, 200_000_000)    # tick 1's /clock releases it at tick 0
+    times.put(150, lambda t: got.append(("taken late, sent in tick 0", t)))  # the race the old rule lost
+    times.put(230, lambda t: got.append(("answer to tick 1", t)))
+    times.flush()
+    assert got[1:] == [("answer to tick 0", 0), ("taken late, sent in tick 0", 0),
+                       ("answer to tick 1", 200_000_000)]
+    assert times.sim_at(99) == 0 and times.sim_at(200) == 200_000_000
+
+
 def test_demo_refuses_a_limit_below_one():
     r = subprocess.run([sys.executable, "-m", "dynshield_ros.cli", "demo", "--goals", "0"], env=_env(),
                        capture_output=True, text=True, timeout=60)
@@ -94,6 +111,18 @@ def test_demo_runs_the_graph_and_writes_outputs(tmp_path):
     assert summary["config"]["shield"]["time_budget_s"] == 1.0
     for topic in ("/scan", "/odom", "/task/cmd_vel", "/shield/weights", "/cmd_vel"):
         assert info.topics[topic].count >= 40, topic  # a deep-queued recorder loses none
+    # each tick's task command, weights and shielded command are recorded at that tick's sim time
+    # (by when they were sent), so the shield re-run offline on the recording gives what it did
+    per_tick: dict[int, list[str]] = {}
+    loop = ["/scan", "/task/cmd_vel", "/shield/weights", "/cmd_vel"]
+    for topic, _m, t in read_messages(out / "demo.mcap", loop):
+        per_tick.setdefault(t, []).append(topic)
+    last = max(per_tick)
+    if per_tick[last] == ["/scan"]:
+        del per_tick[last]  # the stopping tick's answer may come after the stop
+    assert all(sorted(v) == sorted(loop) for v in per_tick.values()), per_tick
+    res = replay.reshield(str(out / "demo.mcap"), "dynamic")
+    assert res["steps"] >= 40 and res["frac_differ"] == 0.0, res
     # lockstep: a second run is the same run, tick for tick, and so is its tally, also with all
     # the nodes in one process on a multi-threaded executor
     again = _demo(pol, tmp_path / "again", 40, "--in-process")

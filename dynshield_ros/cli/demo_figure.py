@@ -45,11 +45,11 @@ class RunTrace:
     obstacles: list[tuple[int, dict]] = field(default_factory=list)
     """(time of the reset, its `obstacles`: circles (x, y, r), boxes (cx, cy, hx, hy, yaw))."""
     weights: list[tuple[int, list[float]]] = field(default_factory=list)
-    """(sim time at arrival, [r_v, r_ω, ω_1..ω_M]) of each /shield/weights."""
+    """(sim time of the /clock before it was published, [r_v, r_ω, ω_1..ω_M]) of each /shield/weights."""
     task: list[tuple[int, float, float]] = field(default_factory=list)
-    """(sim time at arrival, v [m/s], ω [rad/s]) of each /task/cmd_vel (a_RL)."""
+    """(sim time of the /clock before it was published, v [m/s], ω [rad/s]) of each /task/cmd_vel (a_RL)."""
     applied: list[tuple[int, float, float]] = field(default_factory=list)
-    """(sim time at arrival, v, ω) of each /cmd_vel (a_MPC)."""
+    """(sim time of the /clock before it was published, v, ω) of each /cmd_vel (a_MPC)."""
     cutoff_ns: int | None = None
     """Sim time the run stopped at (None: the latest seen)."""
 

@@ -1,10 +1,12 @@
 """The demo's observer: records every topic of the loop, counts events, stops the run, draws it."""
 from __future__ import annotations
 
+import bisect
 import math
 import os
 import signal
 import time
+from collections.abc import Callable
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
@@ -37,6 +39,57 @@ def _deep(qos: QoSProfile) -> QoSProfile:
                       durability=qos.durability)
 
 
+class PublishTimes:
+    """Sim time of the loop's messages that carry no stamp (/task/cmd_vel, /shield/weights and
+    /cmd_vel are Twist and Float32MultiArray): the sim time of the newest /clock *published* before
+    each was published, by the DDS source timestamps (one host, one wall clock). The time at which
+    the monitor happens to take a message is no good: its executor takes ready subscriptions in its
+    own order, not the order they were sent in, so an answer to tick k was often taken after the
+    /clock of tick k+1 and recorded a tick late (`replay --reshield` then paired it with the next
+    scan).
+
+    A message published after the newest /clock seen so far waits: a /clock sent before it may
+    still be queued. It is released, with its time, by the next /clock, or by `flush`."""
+
+    def __init__(self) -> None:
+        self._src: list[int] = []   # source timestamps of the /clock messages, in order [ns]
+        self._sim: list[int] = []   # their sim times [ns]
+        self._pending: list[tuple[int, Callable[[int], None]]] = []
+
+    def sim_at(self, src_ns: int) -> int:
+        """Sim time of the newest /clock published at or before `src_ns` (0 before the first)."""
+        i = bisect.bisect_right(self._src, src_ns) - 1
+        return self._sim[i] if i >= 0 else 0
+
+    def clock(self, src_ns: int, sim_ns: int) -> None:
+        """A /clock message, published at wall time `src_ns`, of sim time `sim_ns`."""
+        if self._src and src_ns < self._src[-1]:  # out of order: one publisher, reliable; never expected
+            src_ns = self._src[-1]
+        self._src.append(src_ns)
+        self._sim.append(sim_ns)
+        waiting, self._pending = self._pending, []
+        for src, deliver in waiting:
+            self.put(src, deliver)
+
+    def put(self, src_ns: int, deliver: Callable[[int], None]) -> None:
+        """Call `deliver(sim_ns)` for a message published at `src_ns`, once its sim time is known."""
+        if self._src and src_ns < self._src[-1]:
+            deliver(self.sim_at(src_ns))
+        else:
+            self._pending.append((src_ns, deliver))
+
+    def flush(self) -> None:
+        """Deliver every waiting message at the newest sim time (no /clock will follow)."""
+        waiting, self._pending = self._pending, []
+        for src, deliver in waiting:
+            deliver(self.sim_at(src))
+
+
+def _source_ns(info) -> int:
+    """The DDS source timestamp of a message [ns], from rclpy's message info."""
+    return int(info["source_timestamp"])
+
+
 class Monitor(Node):
     """Records and counts. The run's tally is by sim time: events up to `cutoff_ns` (the stopping
     tick), wherever the observer happens to be when it decides to stop, so that a lockstep run
@@ -47,6 +100,7 @@ class Monitor(Node):
         self.rec = EpisodeRecorder()
         self.rec.begin_episode(recording_path, metadata)
         self.clock_ns = 0
+        self.publish_times = PublishTimes()
         self.dt_ns = int(round(dt_s * 1e9))
         self.cutoff_ns: int | None = None
         self.trace = RunTrace(self.dt_ns)  # what the figure is drawn from
@@ -116,9 +170,10 @@ class Monitor(Node):
         if self.rec.recording and (self.cutoff_ns is None or t_ns <= self.cutoff_ns):
             self.rec.write(topic, msg, max(int(t_ns), 0))
 
-    def _on_clock(self, m: Clock) -> None:
+    def _on_clock(self, m: Clock, info) -> None:
         self.clock_ns = max(self.clock_ns, convert.stamp_to_ns(m.clock))
         self._write("/clock", m, self.clock_ns)
+        self.publish_times.clock(_source_ns(info), self.clock_ns)
 
     def _on_odom(self, m: Odometry) -> None:
         t = convert.stamp_to_ns(m.header.stamp)
@@ -133,17 +188,23 @@ class Monitor(Node):
         if not self.trace.goals or self.trace.goals[-1][1:] != g:  # published every tick; kept when it changes
             self.trace.goals.append((t, *g))
 
-    def _on_task(self, m: Twist) -> None:
-        self._write("/task/cmd_vel", m, self.clock_ns)
-        self.trace.task.append((self.clock_ns, m.linear.x, m.angular.z))
+    def _on_task(self, m: Twist, info) -> None:
+        self.publish_times.put(_source_ns(info), lambda t: self._unstamped("/task/cmd_vel", m, t))
 
-    def _on_weights(self, m: Float32MultiArray) -> None:
-        self._write("/shield/weights", m, self.clock_ns)
-        self.trace.weights.append((self.clock_ns, list(m.data)))
+    def _on_weights(self, m: Float32MultiArray, info) -> None:
+        self.publish_times.put(_source_ns(info), lambda t: self._unstamped("/shield/weights", m, t))
 
-    def _on_cmd(self, m: Twist) -> None:
-        self._write("/cmd_vel", m, self.clock_ns)
-        self.trace.applied.append((self.clock_ns, m.linear.x, m.angular.z))
+    def _on_cmd(self, m: Twist, info) -> None:
+        self.publish_times.put(_source_ns(info), lambda t: self._unstamped("/cmd_vel", m, t))
+
+    def _unstamped(self, topic: str, m, t_ns: int) -> None:
+        """Record and trace a stampless message at its sim time (see PublishTimes)."""
+        self._write(topic, m, t_ns)
+        if topic == "/shield/weights":
+            self.trace.weights.append((t_ns, list(m.data)))
+        else:
+            (self.trace.task if topic == "/task/cmd_vel" else self.trace.applied).append(
+                (t_ns, m.linear.x, m.angular.z))
 
     def _on_event(self, m: String) -> None:
         ev = convert.parse_event(m)
@@ -166,6 +227,7 @@ class Monitor(Node):
                 self.shield_diag_count += 1
 
     def finish(self) -> str:
+        self.publish_times.flush()
         t, end = self.tally(), self.end_ns
         return self.rec.end_episode([e for e in self.events if e.get("event") != "reset" and event_ns(e) <= end],
                                     goals=t["goals"], collisions=t["collisions"], steps=self.steps)
