@@ -1,5 +1,6 @@
 """Installs dynshield_ros as an ament_python package (colcon) or a plain pip package."""
 import os
+import runpy
 from glob import glob
 
 from setuptools import find_packages, setup
@@ -7,15 +8,9 @@ from setuptools import find_packages, setup
 PACKAGE = "dynshield_ros"
 
 # Every executable of DESIGN §8; `ros2 run dynshield_ros <name>` finds them in lib/dynshield_ros.
-EXECUTABLES = {
-    "rosbot_sim_node": "dynshield_ros.nodes.rosbot_sim_node:main",
-    "shield_node": "dynshield_ros.nodes.shield_node:main",
-    "task_policy_node": "dynshield_ros.nodes.policy_nodes:task_main",
-    "supervisor_node": "dynshield_ros.nodes.policy_nodes:supervisor_main",
-    "trainer_node": "dynshield_ros.nodes.trainer_node:main",
-    "replay_node": "dynshield_ros.nodes.replay_node:main",
-    "dynshield": "dynshield_ros.cli:main",
-}
+_NODES = runpy.run_path(os.path.join(os.path.dirname(os.path.abspath(__file__)), PACKAGE, "nodes", "__init__.py"))
+EXECUTABLES = {**{name: _NODES["entry_point"](name) for name in _NODES["EXECUTABLES"]},
+               "dynshield": "dynshield_ros.cli:main"}
 
 
 def _tree(src: str) -> list:

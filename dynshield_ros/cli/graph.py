@@ -8,11 +8,7 @@ import subprocess
 import sys
 import time
 
-# executable -> "module[:function]" (setup.py's console scripts; `main` when no function is named)
-EXECUTABLES = {"rosbot_sim_node": "dynshield_ros.nodes.rosbot_sim_node",
-               "task_policy_node": "dynshield_ros.nodes.policy_nodes:task_main",
-               "supervisor_node": "dynshield_ros.nodes.policy_nodes:supervisor_main",
-               "shield_node": "dynshield_ros.nodes.shield_node"}
+from ..nodes import entry_point
 
 
 def ros_args(params: dict, params_files: tuple[str, ...] = ()) -> list[str]:
@@ -29,8 +25,8 @@ def ros_args(params: dict, params_files: tuple[str, ...] = ()) -> list[str]:
 
 def node_command(name: str, params: dict, params_files: tuple[str, ...] = ()) -> list[str]:
     """The command line that runs executable `name` with ROS parameters, in this Python."""
-    mod, _, fn = EXECUTABLES[name].partition(":")
-    code = f"import sys; from {mod} import {fn or 'main'} as m; sys.exit(m())"
+    mod, _, fn = entry_point(name).partition(":")
+    code = f"import sys; from {mod} import {fn} as m; sys.exit(m())"
     return [sys.executable, "-c", code, *ros_args(params, params_files)]
 
 
