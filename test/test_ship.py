@@ -72,7 +72,7 @@ def test_ship_keeps_a_longer_trained_policy_and_the_evaluations_of_a_replaced_on
 
 def test_ship_variants_are_the_ours_evaluations():
     stems = ship.evaluations("env2", "ours", variants=True)
-    assert set(stems) == {"env2_ours_own", "env2_ours_noshield"} | {f"env2_ours_own_{v}" for v in ship.VARIANTS}
+    assert set(stems) == {"env2_ours_own", "env2_ours_noshield", "env2_ours_tuned"} | {f"env2_ours_own_{v}" for v in ship.VARIANTS}
     assert set(ship.evaluations("env2", "sac", variants=True)) == {"env2_sac_own"}
 
 

@@ -9,7 +9,8 @@ with a manifest (SHA-256 of each file). A policy already there that was trained 
 the same shield generation is kept and RUN is not shipped (exit 0, said on stderr); one of another
 generation is replaced. The shipped policy is evaluated with
 `dynshield evaluate` on --episodes fresh episodes into <results>/eval/<env>_<method>_own.json (its own
-shield), for ours and mpc_tuned also _noshield.json; --variants (ours) adds _own_<variant>.json:
+shield), for ours and mpc_tuned also _noshield.json; --variants (ours) adds _tuned.json (the tuned
+shield) and _own_<variant>.json:
 default weights in place of the supervisor, two solver starts, smoothed weights (0.5, 0.8) and
 sampled actions. Evaluations of a replaced policy (shorter-trained, or of another shield generation)
 are kept as <env>_<method><k>k_*.json (k: its trained steps / 1000; <k>k_gen<g>_ for generation g).
@@ -66,6 +67,7 @@ def evaluations(env: str, method: str, variants: bool) -> dict[str, list[str]]:
     if method in NOSHIELD_METHODS:
         out[f"{env}_{method}_noshield"] = ["--shield", "none"]
     if variants and method == "ours":
+        out[f"{env}_ours_tuned"] = ["--shield", "tuned"]  # the task policy under the pre-tuned shield
         out.update({f"{env}_ours_own_{name}": args for name, args in VARIANTS.items()})
     return out
 
