@@ -10,6 +10,7 @@ from dynshield_ros.cli import evaluate as evaluate_cli
 from dynshield_ros.core import config as core_config
 from dynshield_ros.core import spaces
 from dynshield_ros.core.evaluate import (
+    fallback_kind,
     at_bounds,
     evaluate,
     interventions,
@@ -74,6 +75,14 @@ def _cfg(max_steps=60):
     return core_config.from_dict({"world": {"env": "env1", "max_steps": max_steps}}, core_config.default_config())
 
 
+def test_a_fallback_is_counted_by_the_kind_its_reason_names():
+    assert fallback_kind("contact: the plan meets at step 3 obstacle 1 (predicted gap -0.010 m); stopping") == "contact"
+    assert fallback_kind("infeasible: clearance 0.320 m cannot be kept") == "infeasible"
+    assert fallback_kind("not converged: no start reached a stationary point") == "not converged"
+    assert fallback_kind("over budget 12.3 ms") == "over budget"
+    assert fallback_kind("") == "unspecified"
+
+
 def test_evaluation_is_deterministic_and_reports_every_metric():
     cfg = _cfg()
     task = load_policy(os.path.join(OURS, "task.pt"), spaces.layout(cfg, "task"))
@@ -91,6 +100,8 @@ def test_evaluation_is_deterministic_and_reports_every_metric():
     # no shield, and the dynamic shield with its default weights, for the same task policy
     none = evaluate(cfg, task, None, "passthrough", episodes=2)
     assert math.isnan(none["shield_solve_ms_median"]) and none["shield_fallbacks"] == 0
+    assert none["shield_fallback_kinds"] == {}
+    assert sum(a["shield_fallback_kinds"].values()) == a["shield_fallbacks"]
     assert math.isnan(none["r0_jump_rate"]) and math.isnan(none["supervisor_bound_rate"])  # no supervisor to judge
     assert none["intervention_rate"] == 0.0  # a_RL is already inside the bounds
     fixed = evaluate(cfg, task, None, "dynamic", episodes=1)

@@ -59,6 +59,18 @@ def at_bounds(actions: np.ndarray, tol: float = 0.01) -> float:
     return float(np.mean(np.abs(a) >= 1.0 - tol)) if a.size else math.nan
 
 
+def fallback_kind(reason: str) -> str:
+    """The kind of a shield fallback, from its reason: the words before the first ':' ("contact",
+    "infeasible", "not converged", ...), or the whole reason up to its first number."""
+    head = reason.split(":", 1)[0] if ":" in reason else reason
+    words = []
+    for w in head.split():
+        if any(c.isdigit() for c in w):
+            break
+        words.append(w)
+    return " ".join(words) or "unspecified"
+
+
 def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dynamic", episodes: int = 100,
              seed: int = 0, sup_sees_goal: bool = False, deterministic: bool = True,
              on_episode: Callable[[int], None] | None = None) -> dict:
@@ -83,6 +95,7 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
         fixed = weights_to_supervisor_action(np.asarray(cfg.shield.default_weights, dtype=np.float64), cfg)
     smoother = WeightSmoother(cfg.shield.weight_smoothing) if sup is not None else None
     goals, cols, stuck, success, fallbacks, steps, speeds, solve = [], [], [], [], 0, 0, [], []
+    fallback_kinds: dict[str, int] = {}
     omegas, r0s, ends, applied, proposed, sup_actions = [], [], [], [], [], []
     try:
         for ep in range(episodes):
@@ -98,7 +111,10 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
                 tick = control_tick(cfg, shield, task_policy, sup, scan01, sectors, a_prev, res.pose, res.goal,
                                     sup_sees_goal, deterministic=deterministic, sup_action=fixed,
                                     smoother=smoother)
-                fallbacks += tick.shield.status == "fallback"
+                if tick.shield.status == "fallback":
+                    fallbacks += 1
+                    kind = fallback_kind(tick.shield.reason)
+                    fallback_kinds[kind] = fallback_kinds.get(kind, 0) + 1
                 solve.append(tick.shield.solve_time_s)
                 res = world.step(float(tick.applied[0]), float(tick.applied[1]))
                 a_prev = res.velocity
@@ -130,6 +146,7 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
             "goals_per_episode_sem": float(np.std(goals, ddof=1) / math.sqrt(episodes)) if episodes > 1 else math.nan,
             "collisions_per_episode": float(np.mean(cols)), "success_rate": float(np.mean(success)),
             "stuck_rate": float(np.mean(stuck)), "shield_fallbacks": int(fallbacks),
+            "shield_fallback_kinds": dict(sorted(fallback_kinds.items())),
             "fallback_rate": fallbacks / max(steps, 1), "mean_speed_mps": float(np.mean(speeds)),
             "turn_reversal_rate": turn_reversals(np.array(omegas), cfg.robot.omega_max_radps, np.array(ends)) / max(steps, 1),
             "task_turn_reversal_rate": turn_reversals(proposed[:, 1], cfg.robot.omega_max_radps,
