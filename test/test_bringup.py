@@ -139,8 +139,10 @@ def test_bringup_sim_runs_in_realtime_and_stops_cleanly():
     assert rc == 0, text[-3000:]
     assert re.search(r"^bringup: started rosbot_sim_node .*task_policy_node .*supervisor_node .*shield_node", text,
                      re.M)
-    for name in ("rosbot_sim_node", "supervisor_node", "shield_node"):  # (the task node logs nothing here)
+    for name in ("rosbot_sim_node", "task_policy_node", "supervisor_node", "shield_node"):
         assert re.search(rf"^\[{name}\] ", text, re.M), f"no output of {name}"
+    assert re.search(r"^\[supervisor_node\] .*loaded \S*policies/env1/ours/supervisor.pt \(method ours, env env1.*"
+                     r"manifest verified\)", text, re.M), "the supervisor does not say which policy it drives with"
     assert "bringup: --duration 30 s: stopped rosbot_sim_node, task_policy_node, supervisor_node, shield_node" in text
     assert "Traceback" not in text
 

@@ -17,6 +17,7 @@ import sys
 
 from ..core import config as core_config
 from . import json_line, positive_int
+from .demo_figure import counted
 from .graph import node_command, start, stop_processes
 
 NODES = {  # executable module -> node-specific parameters
@@ -133,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "summary.json"), "w", encoding="utf-8") as f:
         json.dump(summary, f, indent=2)
-    print(f"{args.env}: {summary['steps']} steps, {summary['goals']} goals, {summary['collisions']} collisions, "
+    print(f"{args.env}: {summary['steps']} steps, {counted(summary['goals'], 'goal')}, "
+          f"{counted(summary['collisions'], 'collision')}, "
           f"ratio {summary['goals_to_collisions']:.2f}, shield solve median {summary['shield_solve_ms_median']:.3g} ms "
           f"(p99 {summary['shield_solve_ms_p99']:.3g}), fallbacks {summary['shield_fallbacks']}")
     print(f"recording: {summary['recording']}\nfigure:    {summary['figure']}")

@@ -140,6 +140,11 @@ def _index(times: list[int], starts: list[int]) -> np.ndarray:
     return np.searchsorted(np.asarray(starts), np.asarray(times, dtype=np.int64), side="right") - 1
 
 
+def counted(n: int, word: str) -> str:
+    """'1 goal', '3 goals'."""
+    return f"{n} {word}{'s' * (n != 1)}"
+
+
 def episode_view(trace: RunTrace) -> EpisodeView | None:
     """The longest episode up to the stop and what the figure draws of it; None before any data."""
     eps = _episodes(trace)
@@ -212,8 +217,8 @@ def draw(trace: RunTrace, path: str, env: str, mode: str, tally: dict, steps: in
     ax = fig.add_subplot(grid[:, 0])
     top = fig.add_subplot(grid[0, 1])
     bottom = fig.add_subplot(grid[1, 1], sharex=top)
-    fig.suptitle(f"{env}, {mode} shield: {tally.get('goals', 0)} goals, {tally.get('collisions', 0)} collisions "
-                 f"in {steps} steps")
+    fig.suptitle(f"{env}, {mode} shield: {counted(tally.get('goals', 0), 'goal')}, "
+                 f"{counted(tally.get('collisions', 0), 'collision')} in {steps} steps")
     if view is None:
         for a in (ax, top, bottom):
             a.text(0.5, 0.5, "nothing recorded before the stop", ha="center", transform=a.transAxes)
