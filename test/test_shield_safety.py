@@ -194,20 +194,19 @@ def test_the_barrier_has_no_plateau_and_is_c2():
     assert barrier(np.array([0.0]), eps)[0] == pytest.approx(3.0 / eps)
 
 
-def test_a_first_generation_supervisor_file_loads_and_cannot_switch_an_obstacle_off():
-    """The shipped env1 supervisor was trained with ω_j linear on [0, w_max]: it loads, says so
-    (no w_min in its layout), and every weight it produces is at least w_min."""
-    import os
-
+def test_a_first_generation_supervisor_file_loads_and_cannot_switch_an_obstacle_off(tmp_path):
+    """A supervisor file of the first generation (trained with ω_j linear on [0, w_max]: no w_min
+    in its stored layout, as the first generation's shipped and committed policies) loads, says
+    so, and every weight it produces is at least w_min."""
     from dynshield_ros.core.pipeline import supervisor_step
-    from dynshield_ros.core.sac import load_policy
+    from dynshield_ros.core.sac import Agent, SACConfig, load_policy
 
-    path = os.path.join(os.path.dirname(__file__), "..", "policies", "env1", "ours", "supervisor.pt")
-    if not os.path.exists(path):
-        pytest.skip("no shipped env1 supervisor")
+    layout = {k: v for k, v in spaces.layout(CFG, "supervisor").items() if k not in ("w_min", "w_scale")}
+    path = str(tmp_path / "supervisor.pt")
+    Agent(spaces.supervisor_obs_dim(CFG), 2 + CFG.lidar.n_sectors, SACConfig(hidden=(64, 64)), seed=3).save_policy(
+        path, {"layout": layout, "method": "ours", "env": "env1", "seed": 0, "steps": 0})
     pol = load_policy(path, spaces.layout(CFG, "supervisor"))
-    if not spaces.is_first_weight_map(pol.layout):
-        pytest.skip("the shipped supervisor is of the current weight map")
+    assert spaces.is_first_weight_map(pol.layout)
     a_rl = np.array([0.5, 0.0])
     for c in SUP_CORNERS[:: 7]:
         _, _, w = supervisor_step(pol, np.ones(CFG.lidar.n_beams), a_rl, a_rl, scene("wall", 0.1), CFG, action=c)
