@@ -10,9 +10,9 @@ from dynshield_ros.cli import evaluate as evaluate_cli
 from dynshield_ros.core import config as core_config
 from dynshield_ros.core import spaces
 from dynshield_ros.core.evaluate import (
-    fallback_kind,
     at_bounds,
     evaluate,
+    fallback_kind,
     interventions,
     r0_jumps,
     turn_reversals,

@@ -189,22 +189,22 @@ class Monitor(Node):
             self.trace.goals.append((t, *g))
 
     def _on_task(self, m: Twist, info) -> None:
-        self.publish_times.put(_source_ns(info), lambda t: self._unstamped("/task/cmd_vel", m, t))
+        self._unstamped("/task/cmd_vel", m, info, self.trace.task, (m.linear.x, m.angular.z))
 
     def _on_weights(self, m: Float32MultiArray, info) -> None:
-        self.publish_times.put(_source_ns(info), lambda t: self._unstamped("/shield/weights", m, t))
+        self._unstamped("/shield/weights", m, info, self.trace.weights, (list(m.data),))
 
     def _on_cmd(self, m: Twist, info) -> None:
-        self.publish_times.put(_source_ns(info), lambda t: self._unstamped("/cmd_vel", m, t))
+        self._unstamped("/cmd_vel", m, info, self.trace.applied, (m.linear.x, m.angular.z))
 
-    def _unstamped(self, topic: str, m, t_ns: int) -> None:
-        """Record and trace a stampless message at its sim time (see PublishTimes)."""
-        self._write(topic, m, t_ns)
-        if topic == "/shield/weights":
-            self.trace.weights.append((t_ns, list(m.data)))
-        else:
-            (self.trace.task if topic == "/task/cmd_vel" else self.trace.applied).append(
-                (t_ns, m.linear.x, m.angular.z))
+    def _unstamped(self, topic: str, m, info, trace: list, values: tuple) -> None:
+        """Record a stampless message, and append (its sim time, *values) to `trace`, once its sim
+        time is known (see PublishTimes)."""
+        def deliver(t_ns: int) -> None:
+            self._write(topic, m, t_ns)
+            trace.append((t_ns, *values))
+
+        self.publish_times.put(_source_ns(info), deliver)
 
     def _on_event(self, m: String) -> None:
         ev = convert.parse_event(m)

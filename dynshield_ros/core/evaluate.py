@@ -94,7 +94,7 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
     if shield_mode == "dynamic" and sup_policy is None:
         fixed = weights_to_supervisor_action(np.asarray(cfg.shield.default_weights, dtype=np.float64), cfg)
     smoother = WeightSmoother(cfg.shield.weight_smoothing) if sup is not None else None
-    goals, cols, stuck, success, fallbacks, steps, speeds, solve = [], [], [], [], 0, 0, [], []
+    goals, cols, stuck, success, steps, speeds, solve = [], [], [], [], 0, [], []
     fallback_kinds: dict[str, int] = {}
     omegas, r0s, ends, applied, proposed, sup_actions = [], [], [], [], [], []
     try:
@@ -112,7 +112,6 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
                                     sup_sees_goal, deterministic=deterministic, sup_action=fixed,
                                     smoother=smoother)
                 if tick.shield.status == "fallback":
-                    fallbacks += 1
                     kind = fallback_kind(tick.shield.reason)
                     fallback_kinds[kind] = fallback_kinds.get(kind, 0) + 1
                 solve.append(tick.shield.solve_time_s)
@@ -141,6 +140,7 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
     finally:
         world.close()
     proposed = np.array(proposed).reshape(-1, 2)  # a_RL (v, ω) of every step
+    fallbacks = sum(fallback_kinds.values())
     return {"episodes": episodes, "shield": shield_mode, "actions": "mean" if deterministic else "sampled",
             "goals_per_episode": float(np.mean(goals)),
             "goals_per_episode_sem": float(np.std(goals, ddof=1) / math.sqrt(episodes)) if episodes > 1 else math.nan,

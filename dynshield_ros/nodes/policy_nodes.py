@@ -102,11 +102,11 @@ class PolicyNode(parameters.ParameterNode):
 
         torch.set_num_threads(threads)
         self.policy = self._load_policy()
-        meta = getattr(self.policy, "metadata", None) or {}
+        meta, verified = self.policy.metadata or {}, self.policy.verified
         what = ", ".join(f"{k} {meta[k]}" for k in ("method", "env", "seed", "steps", "code_version") if k in meta)
         self.get_logger().info(f"loaded {self.policy_path} ({what or 'no training metadata'}; "
-                               f"{'manifest verified' if getattr(self.policy, 'verified', False) else 'unverified'})")
-        if not getattr(self.policy, "verified", False):
+                               f"{'manifest verified' if verified else 'unverified'})")
+        if not verified:
             self.get_logger().warning(f"{self.policy_path}: no manifest.json beside it: loaded unverified "
                                       f"(`dynshield manifest FOLDER` writes one)")
         if spaces.is_first_weight_map(self.policy.layout):
