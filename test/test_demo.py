@@ -120,9 +120,11 @@ def test_demo_runs_the_graph_and_writes_outputs(tmp_path):
     last = max(per_tick)
     if per_tick[last] == ["/scan"]:
         del per_tick[last]  # the stopping tick's answer may come after the stop
-    # (the simulator may have published the first observation again, which the nodes answered again)
-    assert set(per_tick[0]) == set(loop) and all(per_tick[0].count(t) == per_tick[0].count("/cmd_vel")
-                                                 for t in loop[1:]), per_tick[0]
+    # the simulator may have published the first observation again while the graph came up; the
+    # shield answers a repeat or drops an answer that came after the next repeat (it pairs each
+    # scan with the task command and weights sent for it), but never commands without all three
+    first = per_tick[0]
+    assert set(first) == set(loop) and 1 <= first.count("/cmd_vel") <= min(first.count(t) for t in loop[:3]), first
     assert all(sorted(v) == sorted(loop) for t, v in per_tick.items() if t > 0), per_tick
     res = replay.reshield(str(out / "demo.mcap"), "dynamic")
     assert res["steps"] >= 40 and res["frac_differ"] == 0.0, res
