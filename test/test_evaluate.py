@@ -11,6 +11,7 @@ from dynshield_ros.core import config as core_config
 from dynshield_ros.core import spaces
 from dynshield_ros.core.evaluate import (
     at_bounds,
+    collision_kind,
     evaluate,
     fallback_kind,
     interventions,
@@ -19,6 +20,7 @@ from dynshield_ros.core.evaluate import (
 )
 from dynshield_ros.core.pipeline import WeightSmoother
 from dynshield_ros.core.sac import load_policy
+from dynshield_ros.core.scan import beam_angles, sector_points
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OURS = os.path.join(ROOT, "policies", "env1", "ours")
@@ -83,6 +85,34 @@ def test_a_fallback_is_counted_by_the_kind_its_reason_names():
     assert fallback_kind("") == "unspecified"
 
 
+def test_collision_kind_says_what_the_tick_knew_of_the_contact():
+    cfg = _cfg()
+    n, rmax = cfg.lidar.n_beams, cfg.lidar.range_max_m
+    ahead = int(np.argmin(np.abs(beam_angles(n))))  # the beam straight ahead
+
+    def scan(*returns):  # (beam, range [m]) pairs, no return elsewhere
+        s = np.ones(n)
+        for i, d in returns:
+            s[i] = d / rmax
+        return s
+
+    step = [0.5, 0.0]  # 0.1 m ahead after one step
+    wall = scan((ahead, 0.3))  # 0.2 m from the footprint's centre after the step: contact
+    assert collision_kind(cfg, step, sector_points(wall, cfg), wall, "optimal") == "sector point"
+    assert collision_kind(cfg, step, sector_points(wall, cfg), wall, "fallback") == "fallback"
+    # standing still, the return 0.3 m ahead is clear of the footprint: the contact was elsewhere
+    assert collision_kind(cfg, [0.0, 0.0], sector_points(wall, cfg), wall, "optimal") == "unseen"
+    # a nearer return in the same sector, off the path, is the sector's point: the contact ahead is
+    # a lidar return the shield's picture did not carry
+    side = next(i for i in range(ahead + 1, n) if i // (n // cfg.lidar.n_sectors) == ahead // (n // cfg.lidar.n_sectors)
+                and np.hypot(0.25 * np.cos(beam_angles(n)[i]) - 0.1, 0.25 * np.sin(beam_angles(n)[i])) > cfg.robot.radius_m)
+    both = scan((ahead, 0.3), (side, 0.25))
+    assert collision_kind(cfg, step, sector_points(both, cfg), both, "optimal") == "lidar return"
+    assert collision_kind(cfg, step, sector_points(both, cfg), both, None) == "lidar return"  # no shield
+    empty = scan()
+    assert collision_kind(cfg, step, sector_points(empty, cfg), empty, "optimal") == "unseen"
+
+
 def test_evaluation_is_deterministic_and_reports_every_metric():
     cfg = _cfg()
     task = load_policy(os.path.join(OURS, "task.pt"), spaces.layout(cfg, "task"))
@@ -102,6 +132,8 @@ def test_evaluation_is_deterministic_and_reports_every_metric():
     assert math.isnan(none["shield_solve_ms_median"]) and none["shield_fallbacks"] == 0
     assert none["shield_fallback_kinds"] == {}
     assert sum(a["shield_fallback_kinds"].values()) == a["shield_fallbacks"]
+    for r in (a, none):
+        assert sum(r["collision_kinds"].values()) == round(r["collisions_per_episode"] * r["episodes"])
     assert math.isnan(none["r0_jump_rate"]) and math.isnan(none["supervisor_bound_rate"])  # no supervisor to judge
     assert none["intervention_rate"] == 0.0  # a_RL is already inside the bounds
     fixed = evaluate(cfg, task, None, "dynamic", episodes=1)

@@ -102,9 +102,10 @@ def main(argv: list[str] | None = None) -> int:
     keys = ("goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "shield_fallbacks",
             "mean_speed_mps", "turn_reversal_rate", "task_turn_reversal_rate", "r0_jump_rate", "intervention_rate")
     obj = json_line(r)
-    kinds = ", ".join(f"{k} {n}" for k, n in r["shield_fallback_kinds"].items())
-    print("\n".join([*(f"{k:>24}: {r[k]:.4g}" + (f" ({kinds})" if k == "shield_fallbacks" and kinds else "")
-                       for k in keys), obj]))
+    kinds = {k: ", ".join(f"{kind} {n}" for kind, n in r[field].items())
+             for k, field in (("shield_fallbacks", "shield_fallback_kinds"),
+                              ("collisions_per_episode", "collision_kinds"))}
+    print("\n".join([*(f"{k:>24}: {r[k]:.4g}" + (f" ({kinds[k]})" if kinds.get(k) else "") for k in keys), obj]))
     if args.out:
         from ..core.train import atomic_write_text  # noqa: PLC0415
 

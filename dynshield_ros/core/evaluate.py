@@ -8,6 +8,7 @@ import numpy as np
 
 from .config import Config
 from .pipeline import METHOD_SPEC, WeightSmoother, control_tick, make_shield, observe
+from .scan import scan_points
 from .spaces import weights_to_supervisor_action
 from .world import World
 
@@ -71,6 +72,27 @@ def fallback_kind(reason: str) -> str:
     return " ".join(words) or "unspecified"
 
 
+COLLISION_KINDS = ("fallback", "sector point", "lidar return", "unseen")
+
+
+def collision_kind(cfg: Config, applied, sectors: np.ndarray, scan01: np.ndarray, shield_status: str | None) -> str:
+    """What the tick that ended in a collision knew of the contact, one of COLLISION_KINDS:
+    "fallback" (the shield had fallen back), "sector point" (the footprint after the step overlaps
+    one of the sector points the shield kept clear of: it planned into what it modelled),
+    "lidar return" (clear of those points, not of every return of the scan: a part of an obstacle
+    the sectors' nearest points do not carry), "unseen" (clear of every return: between beams).
+    The step is the unicycle's, so the robot ends at (v·dt, 0) in the tick's base_link."""
+    if shield_status == "fallback":
+        return "fallback"
+    at = np.array([float(applied[0]) * cfg.robot.dt_s, 0.0])
+    r = cfg.robot.radius_m
+    for kind, pts in (("sector point", np.asarray(sectors, dtype=np.float64).reshape(-1, 2)),
+                      ("lidar return", scan_points(scan01, cfg))):
+        if len(pts) and float(np.min(np.linalg.norm(pts - at, axis=1))) <= r:
+            return kind
+    return "unseen"
+
+
 def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dynamic", episodes: int = 100,
              seed: int = 0, sup_sees_goal: bool = False, deterministic: bool = True,
              on_episode: Callable[[int], None] | None = None) -> dict:
@@ -80,7 +102,8 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
     as stuck; turn reversal rate: turn_reversals per step of the applied ω, task turn reversal
     rate: the same of the task agent's ω (a_RL), R0 jump rate: r0_jumps per step of the
     supervisor's weights (NaN without weights), intervention rate: interventions per step,
-    supervisor bound rate: at_bounds of the learned supervisor's actions (NaN without one). With shield_mode 'dynamic' and no
+    supervisor bound rate: at_bounds of the learned supervisor's actions (NaN without one); collision
+    kinds: collision_kind of each collision, counted. With shield_mode 'dynamic' and no
     supervisor policy the shield uses the default weights; with a supervisor, shield.weight_smoothing
     filters its weights (WeightSmoother). `deterministic` takes the policies' mean actions, else
     it samples them. `on_episode(n)` is called after each episode with the number done.
@@ -96,6 +119,7 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
     smoother = WeightSmoother(cfg.shield.weight_smoothing) if sup is not None else None
     goals, cols, stuck, success, steps, speeds, solve = [], [], [], [], 0, [], []
     fallback_kinds: dict[str, int] = {}
+    collision_kinds: dict[str, int] = {}
     omegas, r0s, ends, applied, proposed, sup_actions = [], [], [], [], [], []
     try:
         for ep in range(episodes):
@@ -131,6 +155,10 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
                 if res.terminated or res.truncated:
                     break
             collided = "collision" in res.events
+            if collided:
+                kind = collision_kind(cfg, tick.applied, sectors, scan01,
+                                      tick.shield.status if shield is not None else None)
+                collision_kinds[kind] = collision_kinds.get(kind, 0) + 1
             goals.append(g)
             cols.append(int(collided))
             stuck.append(int("stuck" in res.events))
@@ -144,7 +172,9 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
     return {"episodes": episodes, "shield": shield_mode, "actions": "mean" if deterministic else "sampled",
             "goals_per_episode": float(np.mean(goals)),
             "goals_per_episode_sem": float(np.std(goals, ddof=1) / math.sqrt(episodes)) if episodes > 1 else math.nan,
-            "collisions_per_episode": float(np.mean(cols)), "success_rate": float(np.mean(success)),
+            "collisions_per_episode": float(np.mean(cols)),
+            "collision_kinds": {k: collision_kinds[k] for k in COLLISION_KINDS if k in collision_kinds},
+            "success_rate": float(np.mean(success)),
             "stuck_rate": float(np.mean(stuck)), "shield_fallbacks": int(fallbacks),
             "shield_fallback_kinds": dict(sorted(fallback_kinds.items())),
             "fallback_rate": fallbacks / max(steps, 1), "mean_speed_mps": float(np.mean(speeds)),
