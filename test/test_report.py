@@ -178,3 +178,9 @@ def test_an_evaluation_by_first_generation_code_of_a_folder_now_holding_a_second
     e = {"policy": str(tmp_path), "trained_steps": 100000, "config": {"shield": {"horizon": 10}}}
     assert report.replaced(e) and report.policy_label(e).endswith("(replaced since)")
     assert not report.replaced({**e, "config": {"shield": {"w_min": 0.1}}})
+
+
+def test_collision_kinds_are_listed_and_an_evaluation_before_the_count_is_blank():
+    assert report._kinds({"collision_kinds": {"lidar return": 10, "fallback": 1}}) == "lidar return 10, fallback 1"
+    assert report._kinds({"collision_kinds": {}}) == "none"
+    assert report._kinds({}) == ""

@@ -34,6 +34,14 @@ def _per_1000(rate) -> str:
     return f"{1000 * rate:.1f}" if rate is not None and np.isfinite(rate) else ""
 
 
+def _kinds(e: dict) -> str:
+    """An evaluation's collision kinds ("lidar return 10, fallback 1"); blank where it has none counted."""
+    kinds = e.get("collision_kinds")
+    if kinds is None:
+        return ""
+    return ", ".join(f"{k} {n}" for k, n in kinds.items()) or "none"
+
+
 def _percent(share) -> str:
     return f"{100 * share:.0f}%" if share is not None and np.isfinite(share) else ""
 
@@ -379,12 +387,17 @@ def build(runs: str, results: str, out_dir: str = "docs", gen1_runs: str = GEN1_
                   "before, and the same of the task agent's own ω (a_RL); R0 jumps: steps per 1,000 at which the "
                   "supervisor's r_v or r_ω changes by more than a factor of 10; interventions: steps per 1,000 at which the "
                   "applied (v, ω) differs from the task agent's by more than 10% of the range of v or of ω; "
+                  "collision kinds: what the tick before each collision knew of the contact (fallback: the shield "
+                  "had fallen back; sector point: the robot ended on one of the points the shield keeps clear of; "
+                  "lidar return: on a return the sectors' nearest points did not carry; unseen: on none; blank "
+                  "where the evaluation predates the count); "
                   "supervisor at bounds: % of the learned supervisor's action components within 0.01 of ±1 "
                   "(the ends of its squashed range; blank where no evaluation measured it).", "",
-                  "| policy | trained steps | shield | shield gen. | settings | actions | episodes | goals/ep | collisions/ep | success | stuck "
+                  "| policy | trained steps | shield | shield gen. | settings | actions | episodes | goals/ep | collisions/ep "
+                  "| collision kinds | success | stuck "
                   "| fallbacks | mean speed | turn reversals | task turn reversals | R0 jumps | interventions "
                   "| supervisor at bounds |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for path in evals:
             e = read_evaluation(path)
             sem = e.get("goals_per_episode_sem")
@@ -393,7 +406,7 @@ def build(runs: str, results: str, out_dir: str = "docs", gen1_runs: str = GEN1_
             gen = shield_generation(e.get("config", {})) if e["shield"] != "passthrough" else "—"
             parts.append(f"| {policy_label(e)} | {e.get('trained_steps', '')} | {shield} | {gen} | "
                          f"{' '.join(e.get('overrides') or []) or 'as trained'} | {e.get('actions', 'mean')} | "
-                         f"{e['episodes']} | {goals} | {e['collisions_per_episode']:.2f} | {e['success_rate']:.2f} | "
+                         f"{e['episodes']} | {goals} | {e['collisions_per_episode']:.2f} | {_kinds(e)} | {e['success_rate']:.2f} | "
                          f"{e['stuck_rate']:.2f} | {e['shield_fallbacks']} | {e['mean_speed_mps']:.2f} | "
                          + " | ".join(_per_1000(e.get(k)) for k in ("turn_reversal_rate", "task_turn_reversal_rate",
                                                                     "r0_jump_rate", "intervention_rate"))
