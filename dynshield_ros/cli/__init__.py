@@ -68,6 +68,11 @@ def json_line(obj, **kwargs) -> str:
     return json.dumps(_strict(obj), allow_nan=False, **kwargs)
 
 
+def kinds_text(counts: dict[str, int]) -> str:
+    """Counts by kind as one phrase: {"lidar return": 10, "fallback": 1} → "lidar return 10, fallback 1"."""
+    return ", ".join(f"{kind} {n}" for kind, n in counts.items())
+
+
 def finite_float(text: str) -> float:
     """argparse type: a finite number, else a usage error naming the value."""
     try:

@@ -19,7 +19,7 @@ import sys
 
 from ..core import config as core_config
 from ..core import spaces
-from . import json_line, parse_sets, positive_int, progress_bar
+from . import json_line, kinds_text, parse_sets, positive_int, progress_bar
 
 
 def trained_config(policy_dir: str):
@@ -102,8 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     keys = ("goals_per_episode", "collisions_per_episode", "success_rate", "stuck_rate", "shield_fallbacks",
             "mean_speed_mps", "turn_reversal_rate", "task_turn_reversal_rate", "r0_jump_rate", "intervention_rate")
     obj = json_line(r)
-    kinds = {k: ", ".join(f"{kind} {n}" for kind, n in r[field].items())
-             for k, field in (("shield_fallbacks", "shield_fallback_kinds"),
+    kinds = {k: kinds_text(r[field]) for k, field in (("shield_fallbacks", "shield_fallback_kinds"),
                               ("collisions_per_episode", "collision_kinds"))}
     print("\n".join([*(f"{k:>24}: {r[k]:.4g}" + (f" ({kinds[k]})" if kinds.get(k) else "") for k in keys), obj]))
     if args.out:

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..core.config import ENVIRONMENTS
 from ..core.pipeline import METHODS
-from . import json_line
+from . import json_line, kinds_text
 from .summary import common_steps, final_rows, summary_markdown
 
 PAPER_STEPS = 1_000_000
@@ -39,7 +39,7 @@ def _kinds(e: dict) -> str:
     kinds = e.get("collision_kinds")
     if kinds is None:
         return ""
-    return ", ".join(f"{k} {n}" for k, n in kinds.items()) or "none"
+    return kinds_text(kinds) or "none"
 
 
 def _percent(share) -> str:

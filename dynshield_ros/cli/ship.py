@@ -10,10 +10,10 @@ the same shield generation is kept and RUN is not shipped (exit 0, said on stder
 generation is replaced. The shipped policy is evaluated with
 `dynshield evaluate` on --episodes fresh episodes into <results>/eval/<env>_<method>_own.json (its own
 shield), for ours and mpc_tuned also _noshield.json; --variants (ours) adds _tuned.json (the tuned
-shield) and _own_<variant>.json:
-default weights in place of the supervisor, two solver starts, smoothed weights (0.5, 0.8),
-sampled actions and the first action checked against every scan return (the robot profile's). Evaluations of a replaced policy (shorter-trained, or of another shield generation)
-are kept as <env>_<method><k>k_*.json (k: its trained steps / 1000; <k>k_gen<g>_ for generation g).
+shield) and _own_<variant>.json: default weights in place of the supervisor, two solver starts,
+smoothed weights (0.5, 0.8), sampled actions and the first action checked against every scan return
+(the robot profile's). Evaluations of a replaced policy (shorter-trained, or of another shield
+generation) are kept as <env>_<method><k>k_*.json (k: its trained steps / 1000; <k>k_gen<g>_ for generation g).
 """
 from __future__ import annotations
 

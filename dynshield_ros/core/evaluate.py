@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Callable
 
 import numpy as np
@@ -118,8 +119,8 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
         fixed = weights_to_supervisor_action(np.asarray(cfg.shield.default_weights, dtype=np.float64), cfg)
     smoother = WeightSmoother(cfg.shield.weight_smoothing) if sup is not None else None
     goals, cols, stuck, success, steps, speeds, solve = [], [], [], [], 0, [], []
-    fallback_kinds: dict[str, int] = {}
-    collision_kinds: dict[str, int] = {}
+    fallback_kinds: Counter[str] = Counter()
+    collision_kinds: Counter[str] = Counter()
     omegas, r0s, ends, applied, proposed, sup_actions = [], [], [], [], [], []
     try:
         for ep in range(episodes):
@@ -136,8 +137,7 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
                                     sup_sees_goal, deterministic=deterministic, sup_action=fixed,
                                     smoother=smoother)
                 if tick.shield.status == "fallback":
-                    kind = fallback_kind(tick.shield.reason)
-                    fallback_kinds[kind] = fallback_kinds.get(kind, 0) + 1
+                    fallback_kinds[fallback_kind(tick.shield.reason)] += 1
                 solve.append(tick.shield.solve_time_s)
                 res = world.step(float(tick.applied[0]), float(tick.applied[1]))
                 a_prev = res.velocity
@@ -156,9 +156,8 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
                     break
             collided = "collision" in res.events
             if collided:
-                kind = collision_kind(cfg, tick.applied, sectors, scan01,
-                                      tick.shield.status if shield is not None else None)
-                collision_kinds[kind] = collision_kinds.get(kind, 0) + 1
+                collision_kinds[collision_kind(cfg, tick.applied, sectors, scan01,
+                                               tick.shield.status if shield is not None else None)] += 1
             goals.append(g)
             cols.append(int(collided))
             stuck.append(int("stuck" in res.events))
@@ -168,7 +167,7 @@ def evaluate(cfg: Config, task_policy, sup_policy=None, shield_mode: str = "dyna
     finally:
         world.close()
     proposed = np.array(proposed).reshape(-1, 2)  # a_RL (v, ω) of every step
-    fallbacks = sum(fallback_kinds.values())
+    fallbacks = fallback_kinds.total()
     return {"episodes": episodes, "shield": shield_mode, "actions": "mean" if deterministic else "sampled",
             "goals_per_episode": float(np.mean(goals)),
             "goals_per_episode_sem": float(np.std(goals, ddof=1) / math.sqrt(episodes)) if episodes > 1 else math.nan,
