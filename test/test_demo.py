@@ -125,7 +125,8 @@ def test_demo_runs_the_graph_and_writes_outputs(tmp_path):
     # scan with the task command and weights sent for it), but never commands without all three
     first = per_tick[0]
     assert set(first) == set(loop) and 1 <= first.count("/cmd_vel") <= min(first.count(t) for t in loop[:3]), first
-    assert all(sorted(v) == sorted(loop) for t, v in per_tick.items() if t > 0), per_tick
+    bad = {t: v for t, v in per_tick.items() if t > 0 and sorted(v) != sorted(loop)}
+    assert not bad, (bad, sorted(per_tick)[-3:])
     res = replay.reshield(str(out / "demo.mcap"), "dynamic")
     assert res["steps"] >= 40 and res["frac_differ"] == 0.0, res
     # lockstep: a second run is the same run, tick for tick, and so is its tally, also with all

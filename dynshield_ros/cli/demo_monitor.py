@@ -108,6 +108,7 @@ class Monitor(Node):
         self.shield_diag_count = 0
         self.events: list[dict] = []
         self.alive = True
+        self.need_weights = need_weights
         sub = self.create_subscription
         sub(Clock, "/clock", self._on_clock, _deep(qos.CMD_QOS))
         sub(Odometry, "/odom", self._on_odom, _deep(qos.ODOM_QOS))
@@ -155,6 +156,12 @@ class Monitor(Node):
     def goal_times(self) -> list[int]:
         """Sim time [ns] of each goal event seen."""
         return [event_ns(e) for e in self.events if e.get("event") == "goal_reached"]
+
+    def answered(self, t_ns: int) -> bool:
+        """Whether the loop's outputs for the tick at sim time `t_ns` (task command, weights where a
+        supervisor runs, shielded command) have all been taken."""
+        traces = [self.trace.task, self.trace.applied] + ([self.trace.weights] if self.need_weights else [])
+        return all(any(e[0] == t_ns for e in tr) for tr in traces)
 
     def tally(self) -> dict[str, int]:
         """Episodes started, goals, collisions and stuck events up to the cutoff."""
@@ -358,9 +365,14 @@ def _run_graph(args, meta: dict, node_params: dict[str, dict], start_processes, 
                 break
         # the shield's statistics come at 1 Hz on /diagnostics: take one that covers the whole run.
         # Meanwhile the rest of the stopping tick's messages arrive (topics race: a goal event may
-        # come after the clock that passed the step limit), and the stop is decided again on them.
+        # come after the clock that passed the step limit, the stopping tick's /cmd_vel after the
+        # next tick's /clock), and the stop is decided again on them.
         seen, end = mon.shield_diag_count, time.monotonic() + 2.5
-        while (mon.shield_diag_count == seen or (mon.cutoff_ns is not None and mon.clock_ns <= mon.cutoff_ns)) \
+
+        def stopping_tick_open() -> bool:
+            return mon.cutoff_ns is not None and (mon.clock_ns <= mon.cutoff_ns or not mon.answered(mon.cutoff_ns))
+
+        while (mon.shield_diag_count == seen or stopping_tick_open()) \
                 and time.monotonic() < end and not reason.startswith("a node") and not stop.received:
             ex.spin_once(timeout_sec=0.05)
         if mon.cutoff_ns is not None:
