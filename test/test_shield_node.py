@@ -229,12 +229,26 @@ def test_stamped_output_and_invalid_parameters(rig, ros_context):
     assert r.spin_until(lambda: r.raw_cmds, 3.0)
     got = r.raw_cmds
     assert isinstance(got[0], TwistStamped) and got[0].header.frame_id == "base_link" and got[0].twist.linear.x == pytest.approx(R.v_max_mps)
+    assert convert.stamp_to_ns(got[0].header.stamp) != r.k * 200_000_000  # the node's clock, not the scan's
     for bad, word in (({"mode": "fast"}, "mode"), ({"scan_timeout_s": -1.0}, "scan_timeout_s"),
+                      ({"cmd_vel_stamp": "later"}, "cmd_vel_stamp"),
                       ({"weights_fallback": "none"}, "weights_fallback"),
                       ({"lidar_offset_xy_m": [0.1]}, "lidar_offset_xy_m"),
                       ({"lidar_offset_xy_m": [0.1, 5.0]}, "lidar_offset_xy_m")):
         with pytest.raises(ValueError, match=word):
             ShieldNode(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in bad.items()])
+
+
+def test_stamped_with_the_scan_a_tick_answers_and_a_watchdog_stop_with_the_clock(rig):
+    r = rig(mode="passthrough", cmd_vel_stamped=True, cmd_vel_stamp="scan")
+    for _ in range(3):
+        n = len(r.raw_cmds)
+        r.send(task=(0.3, 0.0))
+        assert r.spin_until(lambda: len(r.raw_cmds) > n, 3.0)
+        assert convert.stamp_to_ns(r.raw_cmds[-1].header.stamp) == r.k * 200_000_000
+    n = len(r.raw_cmds)
+    assert r.spin_until(lambda: len(r.raw_cmds) > n, 3.0)  # inputs stop: the watchdog stops the robot
+    assert convert.stamp_to_ns(r.raw_cmds[-1].header.stamp) > 10**18  # by the node's (wall) clock
 
 
 def test_main_help_and_bad_parameter_exit_codes(capsys):

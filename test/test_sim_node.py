@@ -33,7 +33,7 @@ def sim(ros_context):
             "clock": Collector(probe, Clock, "/clock", 10),
             "events": Collector(probe, String, "/episode/events", qos.EVENTS_QOS),
         }
-        pub = probe.create_publisher(Twist, "/cmd_vel", qos.CMD_QOS)
+        pub = probe.create_publisher(convert.twist_type(params.get("cmd_vel_stamped", False)), "/cmd_vel", qos.CMD_QOS)
         made.append((node, probe, ex))
         # wait until the probe is matched so no command is lost
         assert spin_until(ex, lambda: pub.get_subscription_count() > 0 and node.pub_scan.get_subscription_count() > 0)
@@ -92,6 +92,24 @@ def test_lockstep_timeout_publishes_the_observation_again_without_stepping(sim):
     assert [json.loads(m.data)["event"] for m in col["events"].msgs] in ([], ["reset"])
     drive(node, ex, col, pub, 0.2, 0.0, 1)  # the loop answers: one step, as usual
     assert node.sim_steps == 1 and convert.stamp_to_ns(col["odom"].msgs[-1].header.stamp) == int(0.2e9)
+
+
+def test_lockstep_with_stamped_commands_steps_only_on_the_answer_to_the_latest_observation(sim):
+    node, ex, col, pub = sim(cmd_vel_stamped=True, lockstep_timeout_s=0.2)
+    assert spin_until(ex, lambda: node.counts["republished"] >= 1, timeout_s=5.0)  # the first observation, twice
+    send = lambda stamp_ns: pub.publish(convert.make_twist(0.2, 0.0, True, convert.ns_to_stamp(stamp_ns)))  # noqa: E731
+    send(0)  # the answer to the first observation
+    assert spin_until(ex, lambda: node.sim_steps == 1, timeout_s=5.0)
+    send(0)  # the late second answer (to its repeat), then a watchdog's stop, stamped by the node's clock
+    assert spin_until(ex, lambda: node.counts["stale_cmd"] == 1, timeout_s=5.0)
+    send(1_700_000_000 * 10**9)
+    assert spin_until(ex, lambda: node.counts["stale_cmd"] == 2, timeout_s=5.0)
+    ex.spin_once(timeout_sec=0.2)
+    assert node.sim_steps == 1 and node.obs_ns == int(0.2e9)  # neither stepped it
+    send(int(0.2e9))  # the answer to the latest observation
+    assert spin_until(ex, lambda: node.sim_steps == 2, timeout_s=5.0)
+    assert convert.stamp_to_ns(col["scan"].msgs[-1].header.stamp) == int(0.4e9) or \
+        spin_until(ex, lambda: convert.stamp_to_ns(col["scan"].msgs[-1].header.stamp) == int(0.4e9))
 
 
 def test_nan_command_does_not_move_the_robot(sim):

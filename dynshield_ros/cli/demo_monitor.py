@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseStamped, Twist
+from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rclpy.executors import (
     ExternalShutdownException,
@@ -40,8 +40,8 @@ def _deep(qos: QoSProfile) -> QoSProfile:
 
 
 class PublishTimes:
-    """Sim time of the loop's messages that carry no stamp (/task/cmd_vel, /shield/weights and
-    /cmd_vel are Twist and Float32MultiArray): the sim time of the newest /clock *published* before
+    """Sim time of the loop's messages that carry no stamp (/task/cmd_vel and /shield/weights are
+    Twist and Float32MultiArray; /cmd_vel carries its scan's stamp but a watchdog's): the sim time of the newest /clock *published* before
     each was published, by the DDS source timestamps (one host, one wall clock). The time at which
     the monitor happens to take a message is no good: its executor takes ready subscriptions in its
     own order, not the order they were sent in, so an answer to tick k was often taken after the
@@ -115,7 +115,7 @@ class Monitor(Node):
         sub(PoseStamped, "/goal_pose", self._on_goal, _deep(qos.GOAL_QOS))
         sub(Twist, "/task/cmd_vel", self._on_task, _deep(qos.CMD_QOS))
         sub(Float32MultiArray, "/shield/weights", self._on_weights, _deep(qos.CMD_QOS))
-        sub(Twist, "/cmd_vel", self._on_cmd, _deep(qos.CMD_QOS))
+        sub(TwistStamped, "/cmd_vel", self._on_cmd, _deep(qos.CMD_QOS))
         sub(String, "/episode/events", self._on_event, _deep(qos.EVENTS_QOS))
         sub(DiagnosticArray, "/diagnostics", self._on_diag, 10)
         # The simulator starts once /scan has all its subscribers, this monitor included: subscribe
@@ -201,8 +201,17 @@ class Monitor(Node):
     def _on_weights(self, m: Float32MultiArray, info) -> None:
         self._unstamped("/shield/weights", m, info, self.trace.weights, (list(m.data),))
 
-    def _on_cmd(self, m: Twist, info) -> None:
-        self._unstamped("/cmd_vel", m, info, self.trace.applied, (m.linear.x, m.angular.z))
+    def _on_cmd(self, m: TwistStamped, info) -> None:
+        """A shielded command: at the sim time of the scan it answers (its stamp), so that a late
+        second answer to a repeated first observation is the first tick's; one stamped otherwise
+        (a watchdog's, by the node's clock) at the sim time it was published in."""
+        values = (m.twist.linear.x, m.twist.angular.z)
+        t = convert.stamp_to_ns(m.header.stamp)
+        if t <= self.clock_ns + self.dt_ns:
+            self._write("/cmd_vel", m, t)
+            self.trace.applied.append((t, *values))
+        else:
+            self._unstamped("/cmd_vel", m, info, self.trace.applied, values)
 
     def _unstamped(self, topic: str, m, info, trace: list, values: tuple) -> None:
         """Record a stampless message, and append (its sim time, *values) to `trace`, once its sim

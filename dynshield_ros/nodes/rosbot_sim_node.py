@@ -11,9 +11,13 @@ Modes:
   advances exactly dt per step, so a run is deterministic and as fast as the nodes in the loop.
   Until the loop's first command, the first observation is published again every
   `lockstep_timeout_s` of wall time: a node whose subscription discovery had not yet matched
-  missed it (a first tick slower than that would be answered twice: keep it well above the
-  loop's start-up latency). After that the simulator waits for the loop as long as it takes (and
-  says so): stepping on its own would let a late answer drive the next state.
+  missed it. After that the simulator waits for the loop as long as it takes (and says so):
+  stepping on its own would let a late answer drive the next state. With TwistStamped commands
+  (`cmd_vel_stamped:=true`, the shield's `cmd_vel_stamp:=scan`) only a command stamped with the
+  latest observation's stamp steps it: a late second answer to a repeated first observation, or a
+  watchdog's stop, is ignored (counted as `stale_cmd`). A plain Twist does not say which
+  observation it answers: then a first tick slower than `lockstep_timeout_s` is answered twice
+  and the second answer steps the simulator.
 
 `robot_profile:=true` (realtime only; with the robot's parameters file, config/rosbot_xl.yaml)
 publishes what the ROSbot XL's drivers do instead: odometry on the profile's `topics.odom`, scans
@@ -97,11 +101,12 @@ class RosbotSimNode(parameters.ParameterNode):
         self.sim_steps = 0
         self.episodes = 0
         self.counts = {"goal_reached": 0, "collision": 0, "stuck": 0, "time_limit": 0, "rejected_cmd": 0,
-                       "republished": 0}
+                       "republished": 0, "stale_cmd": 0}
         self.blocked = False  # robot profile: the last step was refused (it would have collided)
         self.cmd = np.zeros(2)
         self.cmd_wall = -math.inf
         self.waiting_since = None  # lockstep: wall time the latest scan was published
+        self.obs_ns: int | None = None  # sim time [ns] the latest observation is stamped with
         self._last_goal = None
         self._pending_reset = None
         self.cmd_topic = self.get_parameter("topics.cmd_vel").value
@@ -142,6 +147,13 @@ class RosbotSimNode(parameters.ParameterNode):
 
     # ----- inputs -------------------------------------------------------------------------------
     def _on_cmd(self, msg) -> None:
+        if self.mode == "lockstep" and self.stamped and convert.stamp_to_ns(msg.header.stamp) != self.obs_ns:
+            self.counts["stale_cmd"] += 1
+            self.get_logger().warn(f"ignored a /cmd_vel stamped {convert.stamp_to_ns(msg.header.stamp) * 1e-9:.3f} s: "
+                                   f"lockstep steps only on the answer to the latest observation (stamped "
+                                   f"{(self.obs_ns or 0) * 1e-9:.3f} s; the shield's cmd_vel_stamp must be scan)",
+                                   throttle_duration_sec=5.0)
+            return
         vel = convert.twist_to_vel(msg)
         if not np.all(np.isfinite(vel)):
             self.counts["rejected_cmd"] += 1
@@ -250,6 +262,7 @@ class RosbotSimNode(parameters.ParameterNode):
             self._last_goal = goal
         self.pub_odom.publish(convert.make_odom_msg(res.pose, res.velocity, stamp, self.frames["odom"], self.frames["base"]))
         self.pub_scan.publish(convert.make_scan_msg(res.ranges, stamp, self.frames["laser"], self.cfg))
+        self.obs_ns = ns
         if self.mode == "lockstep":
             self.waiting_since = time.monotonic()
 

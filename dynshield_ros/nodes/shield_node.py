@@ -1,7 +1,8 @@
 """shield_node: the MPC safety shield between the task agent and the robot, failing safe.
 
     /scan, /odom, /task/cmd_vel (a_RL), /shield/weights (r_v, r_ω, ω_1..ω_M), /episode/events
-        → /cmd_vel (a_MPC; Twist, or TwistStamped with cmd_vel_stamped:=true)
+        → /cmd_vel (a_MPC; Twist, or TwistStamped with cmd_vel_stamped:=true, stamped with the
+          node's clock, or with cmd_vel_stamp:=scan the stamp of the scan a tick's command answers)
         + /shield/plan (nav_msgs/Path, base_link), /shield/obstacles (MarkerArray), /diagnostics (1 Hz)
 
 One /cmd_vel per scan with a fresh task command (plus the supervisor's weights in `dynamic`
@@ -49,6 +50,11 @@ class ShieldNode(parameters.ParameterNode):
         d = parameters.describe
         p = lambda n, v, text, *r: self._declare(n, v, d(n, text, *r))
         self.stamped = bool(p("cmd_vel_stamped", False, "publish /cmd_vel as TwistStamped"))
+        self.stamp_from = p("cmd_vel_stamp", "now", "stamp of a TwistStamped /cmd_vel: now (the node's clock) or "
+                            "scan (a tick's command carries its scan's stamp, a watchdog command the node's clock; "
+                            "the lockstep simulator steps only on a command stamped with its latest observation)")
+        if self.stamp_from not in ("now", "scan"):
+            raise ValueError(f"parameter cmd_vel_stamp={self.stamp_from!r}: expected 'now' or 'scan'")
         self.mount = parameters.declare_lidar_mount(self)
         self.base_frame = p("frames.base", "base_link", "frame of /cmd_vel, /shield/plan and /shield/obstacles")
         self.publish_viz = bool(p("publish_plan", True, "publish /shield/plan and /shield/obstacles"))
@@ -155,7 +161,9 @@ class ShieldNode(parameters.ParameterNode):
             return
         v, w = float(cmd.action[0]), float(cmd.action[1])
         stamp = self.get_clock().now().to_msg()
-        self.pub_cmd.publish(convert.make_twist(v, w, self.stamped, stamp, self.base_frame))
+        answers_scan = cmd.source == "tick" and cmd.scan_stamp_ns is not None
+        cmd_stamp = convert.ns_to_stamp(cmd.scan_stamp_ns) if self.stamp_from == "scan" and answers_scan else stamp
+        self.pub_cmd.publish(convert.make_twist(v, w, self.stamped, cmd_stamp, self.base_frame))
         self.layer.record_latency(cmd, time.perf_counter() - t0, time.monotonic())
         if cmd.level >= safety.WARN:
             self.get_logger().warn(f"{cmd.decision}: {', '.join(cmd.reasons)} {cmd.detail}".strip(),
