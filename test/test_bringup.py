@@ -71,7 +71,10 @@ def _fails_for_rate_alone(line: str) -> bool:
     """Whether a preflight FAIL line is the scan check failing only for its rate (below the
     `need ≥` it names, in wall-clock arrivals or by stamps), not for the stamps' age or anything else."""
     m = re.match(r"scan /scan: .* ([\d.]+) Hz, loop ([\d.]+) Hz \(need ≥ ([\d.]+)", line)
-    return bool(m) and "the shield would stop" not in line and min(float(m[1]), float(m[2])) < float(m[3])
+    if not m or "the shield would stop" in line or "do not advance" in line:
+        return False
+    rate, loop, need = float(m[1]), float(m[2]), float(m[3])
+    return min(rate, loop) < need and min(rate, loop) >= need / 2  # a tick or two missed, not a stalled lidar
 
 
 def test_the_robot_path_rehearsed_in_simulation(ros_context):

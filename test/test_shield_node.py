@@ -240,15 +240,22 @@ def test_stamped_output_and_invalid_parameters(rig, ros_context):
 
 
 def test_stamped_with_the_scan_a_tick_answers_and_a_watchdog_stop_with_the_clock(rig):
-    r = rig(mode="passthrough", cmd_vel_stamped=True, cmd_vel_stamp="scan")
-    for _ in range(3):
+    r = rig(mode="passthrough", cmd_vel_stamped=True, cmd_vel_stamp="scan", **{"frames.scan": "laser"})
+    wall = lambda m: convert.stamp_to_ns(m.header.stamp) > 10**18  # noqa: E731 — the node's (wall) clock
+    for malformed in (False, False, True, False):  # a malformed scan's tick answers it with a stop
+        want = (r.k + 1) * 200_000_000  # the stamp send() gives the next scan
+        msg = convert.make_scan_msg(ring_ranges(), convert.ns_to_stamp(want), "laser", CFG)
+        if malformed:
+            msg.angle_increment = 0.0
         n = len(r.raw_cmds)
-        r.send(task=(0.3, 0.0))
-        assert r.spin_until(lambda: len(r.raw_cmds) > n, 3.0)
-        assert convert.stamp_to_ns(r.raw_cmds[-1].header.stamp) == r.k * 200_000_000
+        r.send(task=(0.3, 0.0), scan_msg=msg)
+        assert r.spin_until(lambda: any(convert.stamp_to_ns(m.header.stamp) == want for m in r.raw_cmds[n:]), 3.0)
+        # a watchdog command may come in between (a loaded machine), never one stamped with another scan
+        assert all(wall(m) or convert.stamp_to_ns(m.header.stamp) == want for m in r.raw_cmds[n:])
+    ticks = [m for m in r.raw_cmds if not wall(m)]
+    assert [m.twist.linear.x > 0 for m in ticks[-2:]] == [False, True]  # the stop, then driving again
     n = len(r.raw_cmds)
-    assert r.spin_until(lambda: len(r.raw_cmds) > n, 3.0)  # inputs stop: the watchdog stops the robot
-    assert convert.stamp_to_ns(r.raw_cmds[-1].header.stamp) > 10**18  # by the node's (wall) clock
+    assert r.spin_until(lambda: any(wall(m) for m in r.raw_cmds[n:]), 3.0)  # inputs stop: the watchdog stops
 
 
 def test_main_help_and_bad_parameter_exit_codes(capsys):

@@ -22,17 +22,19 @@ from .graph import node_command, start, stop_processes
 
 NODES = {  # executable module -> node-specific parameters
     # /cmd_vel is TwistStamped with the stamp of the scan it answers: the simulator steps only on the
-    # answer to its latest observation, so a first tick slower than the simulator's start-up repeat,
-    # answered twice, still steps it once
+    # answer to its latest observation, so a shield that answers a repeated first observation twice
+    # steps it once. The task command and the weights carry no stamp: a task or supervisor node
+    # answering the repeat too late would have its answer paired with the next scan, so the repeat
+    # waits 5 s (a loaded machine's first tick takes well under that; a lost first scan costs 5 s)
     "rosbot_sim_node": {"mode": "lockstep", "goal_every_tick": True, "min_scan_subscribers": 4,
-                        "cmd_vel_stamped": True},
+                        "cmd_vel_stamped": True, "lockstep_timeout_s": 5.0},
     "task_policy_node": {"goal_per_tick": True, "cmd_vel_stamped": True},
     "supervisor_node": {"cmd_vel_stamped": True},
     "shield_node": {"cmd_vel_stamped": True, "cmd_vel_stamp": "scan"},
 }
 # Lockstep: the simulator waits for the loop, so the nodes' wall-clock deadlines (made for a robot
 # at 5 Hz) would only let a loaded machine change the run, a late tick becoming a fallback. They are
-# widened here, to well above the simulator's start-up repeat (lockstep_timeout_s, 2 s), so that no
+# widened here, to well above the simulator's start-up repeat (lockstep_timeout_s, 5 s), so that no
 # node acts on its own before the simulator has repeated a lost first observation. The shield's
 # tests hold them at their real-time defaults.
 LOCKSTEP_WAIT_S = 10.0

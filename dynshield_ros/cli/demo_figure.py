@@ -49,7 +49,8 @@ class RunTrace:
     task: list[tuple[int, float, float]] = field(default_factory=list)
     """(sim time of the /clock before it was published, v [m/s], ω [rad/s]) of each /task/cmd_vel (a_RL)."""
     applied: list[tuple[int, float, float]] = field(default_factory=list)
-    """(sim time of the /clock before it was published, v, ω) of each /cmd_vel (a_MPC)."""
+    """(the stamp of the scan it answers, or for a watchdog's the sim time of the /clock before it
+    was published, v, ω) of each /cmd_vel (a_MPC)."""
     cutoff_ns: int | None = None
     """Sim time the run stopped at (None: the latest seen)."""
 

@@ -40,8 +40,9 @@ def _deep(qos: QoSProfile) -> QoSProfile:
 
 
 class PublishTimes:
-    """Sim time of the loop's messages that carry no stamp (/task/cmd_vel and /shield/weights are
-    Twist and Float32MultiArray; /cmd_vel carries its scan's stamp but a watchdog's): the sim time of the newest /clock *published* before
+    """Sim time of the loop's messages that carry no sim-time stamp (/task/cmd_vel and
+    /shield/weights are Twist and Float32MultiArray; a watchdog's /cmd_vel is stamped with the
+    shield's clock, a tick's with the scan it answers): the sim time of the newest /clock *published* before
     each was published, by the DDS source timestamps (one host, one wall clock). The time at which
     the monitor happens to take a message is no good: its executor takes ready subscriptions in its
     own order, not the order they were sent in, so an answer to tick k was often taken after the

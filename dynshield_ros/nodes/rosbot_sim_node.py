@@ -15,9 +15,10 @@ Modes:
   stepping on its own would let a late answer drive the next state. With TwistStamped commands
   (`cmd_vel_stamped:=true`, the shield's `cmd_vel_stamp:=scan`) only a command stamped with the
   latest observation's stamp steps it: a late second answer to a repeated first observation, or a
-  watchdog's stop, is ignored (counted as `stale_cmd`). A plain Twist does not say which
-  observation it answers: then a first tick slower than `lockstep_timeout_s` is answered twice
-  and the second answer steps the simulator.
+  watchdog's stop, is ignored (counted as `stale_cmd`); a tick the loop does not answer then
+  waits until it does. A plain Twist does not say which observation it answers: then a first
+  tick slower than `lockstep_timeout_s` is answered twice and the second answer steps the
+  simulator.
 
 `robot_profile:=true` (realtime only; with the robot's parameters file, config/rosbot_xl.yaml)
 publishes what the ROSbot XL's drivers do instead: odometry on the profile's `topics.odom`, scans
@@ -180,8 +181,10 @@ class RosbotSimNode(parameters.ParameterNode):
                                    "publishing it again (a node may have missed it)", throttle_duration_sec=5.0)
             self._publish(self._first, events=False)  # before any step it is the only observation
         else:
+            stale = f" ({self.counts['stale_cmd']} stamped for another observation ignored so far)" \
+                if self.counts["stale_cmd"] else ""
             self.get_logger().warn(f"waiting {time.monotonic() - self.waiting_since:.1f} s for the command for sim "
-                                   f"time {self.sim_time_ns() * 1e-9:.1f} s", throttle_duration_sec=10.0)
+                                   f"time {self.sim_time_ns() * 1e-9:.1f} s{stale}", throttle_duration_sec=10.0)
 
     # ----- stepping -----------------------------------------------------------------------------
     def _advance(self, cmd: np.ndarray) -> None:

@@ -50,11 +50,13 @@ class ShieldNode(parameters.ParameterNode):
         d = parameters.describe
         p = lambda n, v, text, *r: self._declare(n, v, d(n, text, *r))
         self.stamped = bool(p("cmd_vel_stamped", False, "publish /cmd_vel as TwistStamped"))
-        self.stamp_from = p("cmd_vel_stamp", "now", "stamp of a TwistStamped /cmd_vel: now (the node's clock) or "
-                            "scan (a tick's command carries its scan's stamp, a watchdog command the node's clock; "
-                            "the lockstep simulator steps only on a command stamped with its latest observation)")
+        self.stamp_from = p("cmd_vel_stamp", "now", "with cmd_vel_stamped: the stamp of /cmd_vel, now (the node's "
+                            "clock) or scan (a tick's command carries its scan's stamp, a watchdog command the node's "
+                            "clock; the lockstep simulator steps only on a command stamped with its latest observation)")
         if self.stamp_from not in ("now", "scan"):
             raise ValueError(f"parameter cmd_vel_stamp={self.stamp_from!r}: expected 'now' or 'scan'")
+        if self.stamp_from == "scan" and not self.stamped:
+            self.get_logger().warn("cmd_vel_stamp:=scan without cmd_vel_stamped:=true: a Twist has no stamp")
         self.mount = parameters.declare_lidar_mount(self)
         self.base_frame = p("frames.base", "base_link", "frame of /cmd_vel, /shield/plan and /shield/obstacles")
         self.publish_viz = bool(p("publish_plan", True, "publish /shield/plan and /shield/obstacles"))
