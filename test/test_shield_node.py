@@ -240,22 +240,29 @@ def test_stamped_output_and_invalid_parameters(rig, ros_context):
 
 
 def test_stamped_with_the_scan_a_tick_answers_and_a_watchdog_stop_with_the_clock(rig):
-    r = rig(mode="passthrough", cmd_vel_stamped=True, cmd_vel_stamp="scan", **{"frames.scan": "laser"})
+    # a loaded machine may deliver a scan well after the task command sent with it: pair them anyway
+    r = rig(mode="passthrough", cmd_vel_stamped=True, cmd_vel_stamp="scan", pair_window_s=1.0, **{"frames.scan": "laser"})
+    # what the node publishes, as it publishes it: /cmd_vel keeps only the latest message (depth 1),
+    # so on a loaded machine a watchdog's stop right after a tick's command may replace it unseen
+    sent, publish = [], r.node.pub_cmd.publish
+    r.node.pub_cmd.publish = lambda m: (sent.append(m), publish(m))
     wall = lambda m: convert.stamp_to_ns(m.header.stamp) > 10**18  # noqa: E731 — the node's (wall) clock
     for malformed in (False, False, True, False):  # a malformed scan's tick answers it with a stop
         want = (r.k + 1) * 200_000_000  # the stamp send() gives the next scan
         msg = convert.make_scan_msg(ring_ranges(), convert.ns_to_stamp(want), "laser", CFG)
         if malformed:
             msg.angle_increment = 0.0
-        n = len(r.raw_cmds)
+        n = len(sent)
         r.send(task=(0.3, 0.0), scan_msg=msg)
-        assert r.spin_until(lambda: any(convert.stamp_to_ns(m.header.stamp) == want for m in r.raw_cmds[n:]), 3.0)
-        # a watchdog command may come in between (a loaded machine), never one stamped with another scan
-        assert all(wall(m) or convert.stamp_to_ns(m.header.stamp) == want for m in r.raw_cmds[n:])
-    ticks = [m for m in r.raw_cmds if not wall(m)]
+        assert r.spin_until(lambda: any(convert.stamp_to_ns(m.header.stamp) == want for m in sent[n:]), 5.0), \
+            (malformed, want, [convert.stamp_to_ns(m.header.stamp) for m in sent][:4])
+        # a watchdog command may come in between (the malformed scan), never one stamped with another scan
+        assert all(wall(m) or convert.stamp_to_ns(m.header.stamp) == want for m in sent[n:])
+    ticks = [m for m in sent if not wall(m)]
     assert [m.twist.linear.x > 0 for m in ticks[-2:]] == [False, True]  # the stop, then driving again
-    n = len(r.raw_cmds)
-    assert r.spin_until(lambda: any(wall(m) for m in r.raw_cmds[n:]), 3.0)  # inputs stop: the watchdog stops
+    assert r.spin_until(lambda: r.raw_cmds, 3.0) and isinstance(r.raw_cmds[0], type(sent[0]))  # and it goes out
+    n = len(sent)
+    assert r.spin_until(lambda: any(wall(m) for m in sent[n:]), 3.0)  # inputs stop: the watchdog stops
 
 
 def test_main_help_and_bad_parameter_exit_codes(capsys):
