@@ -108,8 +108,7 @@ def test_lockstep_with_stamped_commands_steps_only_on_the_answer_to_the_latest_o
     assert node.sim_steps == 1 and node.obs_ns == int(0.2e9)  # neither stepped it
     send(int(0.2e9))  # the answer to the latest observation
     assert spin_until(ex, lambda: node.sim_steps == 2, timeout_s=5.0)
-    assert convert.stamp_to_ns(col["scan"].msgs[-1].header.stamp) == int(0.4e9) or \
-        spin_until(ex, lambda: convert.stamp_to_ns(col["scan"].msgs[-1].header.stamp) == int(0.4e9))
+    assert spin_until(ex, lambda: convert.stamp_to_ns(col["scan"].msgs[-1].header.stamp) == int(0.4e9))
 
 
 def test_nan_command_does_not_move_the_robot(sim):

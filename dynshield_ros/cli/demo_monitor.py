@@ -209,19 +209,18 @@ class Monitor(Node):
         values = (m.twist.linear.x, m.twist.angular.z)
         t = convert.stamp_to_ns(m.header.stamp)
         if t <= self.clock_ns + self.dt_ns:
-            self._write("/cmd_vel", m, t)
-            self.trace.applied.append((t, *values))
+            self._record("/cmd_vel", m, self.trace.applied, values, t)
         else:
             self._unstamped("/cmd_vel", m, info, self.trace.applied, values)
 
-    def _unstamped(self, topic: str, m, info, trace: list, values: tuple) -> None:
-        """Record a stampless message, and append (its sim time, *values) to `trace`, once its sim
-        time is known (see PublishTimes)."""
-        def deliver(t_ns: int) -> None:
-            self._write(topic, m, t_ns)
-            trace.append((t_ns, *values))
+    def _record(self, topic: str, m, trace: list, values: tuple, t_ns: int) -> None:
+        """Record a loop message at sim time `t_ns` and append (t_ns, *values) to `trace`."""
+        self._write(topic, m, t_ns)
+        trace.append((t_ns, *values))
 
-        self.publish_times.put(_source_ns(info), deliver)
+    def _unstamped(self, topic: str, m, info, trace: list, values: tuple) -> None:
+        """Record a stampless message once its sim time is known (see PublishTimes)."""
+        self.publish_times.put(_source_ns(info), lambda t_ns: self._record(topic, m, trace, values, t_ns))
 
     def _on_event(self, m: String) -> None:
         ev = convert.parse_event(m)

@@ -148,9 +148,10 @@ class RosbotSimNode(parameters.ParameterNode):
 
     # ----- inputs -------------------------------------------------------------------------------
     def _on_cmd(self, msg) -> None:
-        if self.mode == "lockstep" and self.stamped and convert.stamp_to_ns(msg.header.stamp) != self.obs_ns:
+        stamp_ns = convert.stamp_to_ns(msg.header.stamp) if self.stamped else None
+        if self.mode == "lockstep" and self.stamped and stamp_ns != self.obs_ns:
             self.counts["stale_cmd"] += 1
-            self.get_logger().warn(f"ignored a /cmd_vel stamped {convert.stamp_to_ns(msg.header.stamp) * 1e-9:.3f} s: "
+            self.get_logger().warn(f"ignored a /cmd_vel stamped {stamp_ns * 1e-9:.3f} s: "
                                    f"lockstep steps only on the answer to the latest observation (stamped "
                                    f"{(self.obs_ns or 0) * 1e-9:.3f} s; the shield's cmd_vel_stamp must be scan)",
                                    throttle_duration_sec=5.0)
