@@ -193,8 +193,15 @@ def test_bringup_graph_and_bad_arguments(tmp_path, capsys):
     nodes = bringup.graph(PROFILE, POLICY, sim=False)
     assert list(nodes) == ["task_policy_node", "supervisor_node", "shield_node"]
     assert nodes["task_policy_node"]["policy_path"].endswith("env1/ours/task.pt")
-    (tmp_path / "task.pt").write_bytes(b"")
-    assert list(bringup.graph(PROFILE, str(tmp_path), sim=True)) == ["rosbot_sim_node", "task_policy_node",
+    assert nodes["shield_node"] == {}
+    (tmp_path / "task.pt").write_bytes(b"")  # a folder without a supervisor: the pre-tuned shield
+    nodes = bringup.graph(PROFILE, str(tmp_path), sim=True)
+    assert list(nodes) == ["rosbot_sim_node", "task_policy_node", "shield_node"]
+    assert nodes["shield_node"] == {"mode": "tuned"}
+    # a manifest that lists supervisor.pt makes its absence a damaged folder, which the supervisor
+    # node refuses by name, not a folder that quietly runs another shield
+    (tmp_path / "manifest.json").write_text('{"sha256": {"task.pt": "0", "supervisor.pt": "0"}}')
+    assert list(bringup.graph(PROFILE, str(tmp_path), sim=False)) == ["task_policy_node", "supervisor_node",
                                                                        "shield_node"]
     assert bringup.main(["--profile", str(tmp_path / "none.yaml")]) == 2
     assert "none.yaml does not exist" in capsys.readouterr().err

@@ -4,6 +4,7 @@ import os
 import shutil
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import pytest
@@ -62,31 +63,93 @@ def test_ament_index_and_share_files(workspace):
     assert (workspace / "share" / "dynshield_ros" / "policies").is_dir()
 
 
-def test_launch_file_installed_and_names_installed_executables(workspace):
-    """launch/rosbot_xl.launch.py is in share/dynshield_ros/launch and starts the three control-loop
-    executables with the profile (read from its source: `launch` is not installed here; where it is,
-    its description is built and checked too)."""
-    import ast  # noqa: PLC0415
+def _launch_stubs() -> dict[str, types.ModuleType]:
+    """Stand-ins for `launch` and `launch_ros` (not on PyPI), with the keyword signatures of the
+    Jazzy classes the launch file uses, so that a call the real ones would refuse fails here too."""
 
+    class Entity:
+        def __init__(self, *args, **kwargs):
+            self.args, self.kwargs = args, kwargs
+
+    class LaunchDescription(Entity):
+        def __init__(self, initial_entities=None, *, deprecated_reason=None):
+            super().__init__()
+            self.entities = list(initial_entities or [])
+
+    class DeclareLaunchArgument(Entity):
+        def __init__(self, name, *, default_value=None, description=None, choices=None, **kwargs):
+            super().__init__(name, default_value=default_value)
+            self.name, self.default_value = name, default_value
+
+    class OpaqueFunction(Entity):
+        def __init__(self, *, function, args=None, kwargs=None, **more):
+            super().__init__()
+            self.function = function
+
+    class Shutdown(Entity):
+        def __init__(self, *, reason="reason not given", **kwargs):
+            super().__init__(reason=reason)
+
+    class LaunchConfiguration(Entity):
+        def __init__(self, variable_name, *, default=None):
+            super().__init__()
+            self.name = variable_name
+
+        def perform(self, context) -> str:
+            return context.launch_configurations[self.name]
+
+    class Node(Entity):
+        def __init__(self, *, executable, package=None, name=None, namespace=None, exec_name=None,
+                     parameters=None, remappings=None, ros_arguments=None, arguments=None, **kwargs):
+            super().__init__(**kwargs)
+            self.node_executable, self.parameters = executable, parameters
+
+    mods = {n: types.ModuleType(n) for n in ("launch", "launch.actions", "launch.substitutions",
+                                              "launch_ros", "launch_ros.actions")}
+    mods["launch"].LaunchDescription = LaunchDescription
+    mods["launch.actions"].__dict__.update(DeclareLaunchArgument=DeclareLaunchArgument,
+                                           OpaqueFunction=OpaqueFunction, Shutdown=Shutdown)
+    mods["launch.substitutions"].LaunchConfiguration = LaunchConfiguration
+    mods["launch_ros.actions"].Node = Node
+    return mods
+
+
+def test_launch_file_starts_bringups_graph_with_the_installed_executables(workspace, monkeypatch):
+    """launch/rosbot_xl.launch.py is installed in share/dynshield_ros/launch and starts, with the
+    profile, the nodes of `dynshield bringup`'s graph: with the default policy folder the three
+    control-loop executables, each with its policy file; with a folder without a supervisor
+    (mpc_tuned) no supervisor_node and the shield in tuned mode. `launch` is not installed here:
+    the file runs against stand-ins with the real classes' signatures."""
     path = workspace / "share" / "dynshield_ros" / "launch" / "rosbot_xl.launch.py"
     assert path.is_file()
-    tree = ast.parse(path.read_text())
-    nodes = next(ast.literal_eval(n.value) for n in ast.walk(tree)
-                 if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", "") == "NODES")
-    assert list(nodes) == ["task_policy_node", "supervisor_node", "shield_node"]
-    for exe in nodes:
-        assert (workspace / "lib" / "dynshield_ros" / exe).is_file(), exe
-    assert (workspace / "share" / "dynshield_ros" / "config" / "rosbot_xl.yaml").is_file()
-    if importlib.util.find_spec("launch") is None or importlib.util.find_spec("launch_ros") is None:
-        return
+    for name, mod in _launch_stubs().items():
+        monkeypatch.setitem(sys.modules, name, mod)
+    monkeypatch.setenv("AMENT_PREFIX_PATH", f"{workspace}:{os.environ.get('AMENT_PREFIX_PATH', sys.prefix)}")
     spec = importlib.util.spec_from_file_location("rosbot_xl_launch", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    from launch_ros.actions import Node  # noqa: PLC0415
-
-    os.environ["AMENT_PREFIX_PATH"] = f"{workspace}:{os.environ.get('AMENT_PREFIX_PATH', sys.prefix)}"
     desc = mod.generate_launch_description()
-    assert [a.node_executable for a in desc.entities if isinstance(a, Node)] == list(nodes)
+    args = {a.name: a.default_value for a in desc.entities if hasattr(a, "default_value")}
+    share = workspace / "share" / "dynshield_ros"
+    assert args == {"profile": str(share / "config" / "rosbot_xl.yaml"), "policy": str(share / "policies" / "env1" / "ours")}
+    assert Path(args["profile"]).is_file()
+    loop, = [a for a in desc.entities if hasattr(a, "function")]
+
+    def nodes(policy: str) -> dict:
+        context = types.SimpleNamespace(launch_configurations={**args, "policy": policy})
+        return {n.node_executable: n.parameters for n in loop.function(context)}
+
+    got = nodes(args["policy"])
+    assert list(got) == ["task_policy_node", "supervisor_node", "shield_node"]
+    assert got["task_policy_node"] == [args["profile"], {"policy_path": f"{args['policy']}/task.pt"}]
+    assert got["supervisor_node"] == [args["profile"], {"policy_path": f"{args['policy']}/supervisor.pt"}]
+    assert got["shield_node"] == [args["profile"]]
+    tuned = str(share / "policies" / "env1" / "mpc_tuned")
+    got = nodes(tuned)
+    assert list(got) == ["task_policy_node", "shield_node"]
+    assert got["shield_node"] == [args["profile"], {"mode": "tuned"}]
+    for exe in ("task_policy_node", "supervisor_node", "shield_node"):
+        assert (workspace / "lib" / "dynshield_ros" / exe).is_file(), exe
 
 
 @pytest.mark.parametrize("exe", sorted(EXECUTABLES))

@@ -72,6 +72,20 @@ def test_shipped_policies_match_the_profile():
     assert not any(ok for _, ok, _ in bad) and all("v_max" in text for _, _, text in bad), bad
 
 
+def test_a_policy_folder_without_a_supervisor_is_checked_as_bringup_runs_it(monkeypatch):
+    """mpc_tuned has no supervisor.pt: preflight passes its supervisor check, saying that bringup
+    runs the tuned shield, and checks the tuned shield's solver, whatever the profile's mode."""
+    tuned = os.path.join(os.path.dirname(POLICY), "mpc_tuned")
+    cfg = preflight.profile_config(preflight.load_profile(PROFILE))
+    (_, ok_task, _), (name, ok, text) = preflight.check_policies(tuned, cfg)
+    assert ok_task and ok and name == "policy supervisor" and "mode:=tuned" in text
+    modes = []
+    monkeypatch.setattr(preflight, "check_solver", lambda params, cfg: modes.append(params.get("mode")) or [])
+    assert preflight.main(["--profile", PROFILE, "--policy", tuned, "--no-topics"]) == 0
+    assert preflight.main(["--profile", PROFILE, "--policy", POLICY, "--no-topics"]) == 0
+    assert modes == ["tuned", preflight.load_profile(PROFILE, "shield").get("mode")]
+
+
 def test_preflight_checks_the_node_sections_of_a_profile(tmp_path, capsys):
     bad = tmp_path / "profile.yaml"
     bad.write_text(open(PROFILE, encoding="utf-8").read().replace("weight_smoothing: 0.0", "weight_smoothing: 1.5"))
@@ -224,7 +238,7 @@ def test_preflight_topic_checks_against_live_topics(ros_context, yaw, beam):
     """A 10 Hz lidar mounted backwards (the profile's yaw) or turned left, with an object 0.5 m
     ahead of the robot, odometry and a TwistStamped controller: every check passes, the loop is
     5 Hz and the object is reported ahead; scans stamped long ago fail the scan check, a Twist
-    controller the cmd_vel check."""
+    controller the cmd_vel check, a non-finite twist the odom check."""
     import threading
 
     import numpy as np
@@ -245,11 +259,12 @@ def test_preflight_topic_checks_against_live_topics(ros_context, yaw, beam):
     pub_scan = robot.create_publisher(LaserScan, params["topics.scan"], qos.SENSOR_QOS)
     pub_odom = robot.create_publisher(Odometry, params["topics.odom"], qos.ODOM_QOS)
     t = {"ns": robot.get_clock().now().nanoseconds}  # a driver stamps with the robot's clock
+    vel = np.zeros(2)
 
     def publish():
         stamp = convert.ns_to_stamp(t["ns"])
         pub_scan.publish(convert.make_scan_msg(ranges, stamp, "laser", cfg))
-        pub_odom.publish(convert.make_odom_msg(np.zeros(3), np.zeros(2), stamp))
+        pub_odom.publish(convert.make_odom_msg(np.zeros(3), vel, stamp))
         t["ns"] += 100_000_000
 
     robot.create_timer(0.1, publish)
@@ -279,5 +294,9 @@ def test_preflight_topic_checks_against_live_topics(ros_context, yaw, beam):
         robot.create_subscription(Twist, params["topics.cmd_vel"], lambda m: None, 1)
         results = checks()
         assert not results["cmd_vel"][0] and "geometry_msgs/msg/Twist'" in results["cmd_vel"][1]
+        assert results["odom"][0] and "twist (0.000 m/s, 0.000 rad/s)" in results["odom"][1]
+        vel[1] = math.nan  # a tracker whose twist is not finite: the shield would stop on every tick
+        results = checks()
+        assert not results["odom"][0] and "odometry twist.angular.z=nan: expected finite values" in results["odom"][1]
     finally:
         robot.destroy_node()

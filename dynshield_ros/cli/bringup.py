@@ -4,8 +4,11 @@
     dynshield bringup --sim                      # the same, against rosbot_sim_node in the robot profile
     dynshield bringup --sim --duration 30        # stop after 30 s (a rehearsal)
 
-Starts task_policy_node, supervisor_node (when the policy folder has supervisor.pt) and
-shield_node, each with `--params-file PROFILE` and its policy file, and with --sim also
+Starts task_policy_node, supervisor_node and shield_node, each with `--params-file PROFILE` and
+its policy file. A policy folder without a supervisor (`mpc_tuned`, the `sac*` baselines) starts
+no supervisor_node, and its shield runs `mode:=tuned`, the pre-tuned shield, which needs no
+weights (`mpc_tuned` was trained behind it; the `sac*` policies were trained with no shield, and
+on a robot they get this one). With --sim also
 rosbot_sim_node with the same profile and `robot_profile:=true` (it then publishes what the
 robot's drivers do and takes goals only from /goal_pose). Every line the nodes print is prefixed
 with the node's name. When one node exits, the others are stopped and bringup exits 1 naming it;
@@ -23,6 +26,7 @@ import threading
 import time
 
 from ..core import config as core_config
+from ..core import manifest
 from .graph import node_command, start, stop_processes
 
 POLL_S = 0.1
@@ -35,9 +39,11 @@ def graph(profile: str, policy: str, sim: bool, env: str | None = None, seed: in
         nodes["rosbot_sim_node"] = {"robot_profile": True, "mode": "realtime", "seed": seed,
                                     **({"world.env": env} if env else {})}
     nodes["task_policy_node"] = {"policy_path": os.path.join(policy, "task.pt")}
-    if os.path.exists(os.path.join(policy, "supervisor.pt")):
+    if manifest.supervised(policy):
         nodes["supervisor_node"] = {"policy_path": os.path.join(policy, "supervisor.pt")}
-    nodes["shield_node"] = {}
+        nodes["shield_node"] = {}
+    else:
+        nodes["shield_node"] = {"mode": "tuned"}
     return nodes
 
 

@@ -2,9 +2,10 @@
 
 Checks, before the robot moves, that the profile is valid, the policy files load with a layout
 that matches it, the shield's solvers are the compiled ones (a C compiler is there), and the
-robot's topics are there with the right types and fresh, sane data:
-the lidar scan adapts to the trained geometry, odometry is finite, something subscribes to
-/cmd_vel. Prints one line per check and exits non-zero if any fails. Publishes nothing.
+robot's topics are there with the right types and fresh, sane data: the lidar scan adapts to the
+trained geometry, odometry's pose and twist are finite, something subscribes to /cmd_vel. A policy
+folder without a supervisor is checked as bringup runs it, behind the tuned shield. Prints one
+line per check and exits non-zero if any fails. Publishes nothing.
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import time
 import yaml
 
 from ..core import config as core_config
-from ..core import spaces
+from ..core import manifest, spaces
 from ..core.safety import stamp_age_problem
 from ..core.scan import beam_angles
 from ..core.sync import ScanDecimator, tick_min_interval_ns
@@ -58,6 +59,10 @@ def check_policies(policy_dir: str, cfg: core_config.Config) -> list[tuple[str, 
     out = []
     for agent in ("task", "supervisor"):
         path = os.path.join(policy_dir, f"{agent}.pt")
+        if agent == "supervisor" and not manifest.supervised(policy_dir):
+            out.append(("policy supervisor", True, f"none in {policy_dir}: bringup and the launch file start no "
+                                                   "supervisor_node and run the shield mode:=tuned"))
+            continue
         if not os.path.exists(path):
             out.append((f"policy {agent}", False, f"{path}: missing"))
             continue
@@ -140,11 +145,11 @@ def check_topics(params: dict, cfg: core_config.Config, timeout_s: float,
     else:
         results.append((f"scan {scan_t}", False, f"no LaserScan within {timeout_s:.0f} s"))
     if got["odom"]:
-        try:
-            pose = convert.odom_to_pose(got["odom"][-1][1])
-            results.append((f"odom {odom_t}", True, f"pose {np.round(pose, 3).tolist()}"))
-        except ValueError as exc:
-            results.append((f"odom {odom_t}", False, str(exc)))
+        m = got["odom"][-1][1]
+        problem = convert.odom_problem(m)
+        results.append((f"odom {odom_t}", not problem, problem or (
+            f"pose {np.round(convert.odom_to_pose(m), 3).tolist()}, "
+            f"twist ({m.twist.twist.linear.x:.3f} m/s, {m.twist.twist.angular.z:.3f} rad/s)")))
     else:
         results.append((f"odom {odom_t}", False, f"no Odometry within {timeout_s:.0f} s"))
     subs = node.get_subscriptions_info_by_topic(cmd_t)
@@ -200,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     if cfg is not None:
         policy = args.policy or os.path.join(core_config.share_dir(), "policies", cfg.world.env, "ours")
         results += check_policies(policy, cfg)
-        results += check_solver(params, cfg)
+        results += check_solver(params if manifest.supervised(policy) else {**params, "mode": "tuned"}, cfg)
         if not args.no_topics:
             decimate = bool(load_profile(args.profile, "task_policy").get("tick_at_dt", True))
             results += check_topics(params, cfg, args.timeout, decimate)

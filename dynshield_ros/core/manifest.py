@@ -75,3 +75,16 @@ def verify(path: str) -> bool:
         raise PolicyFileError(f"{path}: damaged: SHA-256 {got[:12]}… differs from the manifest's "
                               f"{str(listed[name])[:12]}… ({os.path.getsize(path)} bytes); refusing to load it")
     return True
+
+
+def supervised(folder: str) -> bool:
+    """Whether a policy folder has a supervisor agent: supervisor.pt is there or its manifest lists
+    it (a listed file that is missing is a damaged folder, which the supervisor's loader refuses).
+    A folder without one (`mpc_tuned`, the `sac*` baselines) runs behind the pre-tuned shield."""
+    if os.path.exists(os.path.join(folder, "supervisor.pt")):
+        return True
+    try:
+        with open(os.path.join(folder, MANIFEST), encoding="utf-8") as f:
+            return "supervisor.pt" in json.load(f)["sha256"]
+    except (OSError, ValueError, KeyError, TypeError):  # no manifest, or one the loaders refuse by name
+        return False

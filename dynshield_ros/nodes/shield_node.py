@@ -130,9 +130,7 @@ class ShieldNode(parameters.ParameterNode):
         self._publish(self.layer.put_scan(time.monotonic(), scan), t0)
 
     def _on_odom(self, msg: Odometry) -> None:
-        p, t = msg.pose.pose, msg.twist.twist
-        vals = (p.position.x, p.position.y, p.orientation.z, p.orientation.w, t.linear.x, t.angular.z)
-        self.layer.put_odom(time.monotonic(), "" if all(map(math.isfinite, vals)) else "non-finite pose or twist")
+        self.layer.put_odom(time.monotonic(), convert.odom_problem(msg))
 
     def _on_task(self, msg) -> None:
         t0 = time.perf_counter()

@@ -120,6 +120,16 @@ def odom_to_pose(msg: Odometry) -> np.ndarray:
     return pose
 
 
+def odom_problem(msg: Odometry) -> str:
+    """'' for an Odometry message the loop can use, else what is wrong with it: the pose (x, y,
+    orientation) and twist (linear.x, angular.z) components that are not finite, with their values."""
+    p, o, t = msg.pose.pose.position, msg.pose.pose.orientation, msg.twist.twist
+    bad = [f"{name}={value}" for name, value in (("x", p.x), ("y", p.y), ("orientation.z", o.z), ("orientation.w", o.w),
+                                                  ("twist.linear.x", t.linear.x), ("twist.angular.z", t.angular.z))
+           if not math.isfinite(value)]
+    return f"odometry {', '.join(bad)}: expected finite values" if bad else ""
+
+
 def make_goal_msg(goal: np.ndarray, stamp: Time, frame_id: str = "odom") -> PoseStamped:
     msg = PoseStamped()
     msg.header.stamp = stamp
