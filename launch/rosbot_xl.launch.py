@@ -22,7 +22,7 @@ def control_loop(context) -> list:
     policy = LaunchConfiguration("policy").perform(context)
     return [Node(package="dynshield_ros", executable=exe, output="screen", emulate_tty=True,
                  parameters=[profile, params] if params else [profile], on_exit=Shutdown(reason=f"{exe} exited"))
-            for exe, params in graph(profile, policy, sim=False).items()]
+            for exe, params in graph(policy, sim=False).items()]
 
 
 def generate_launch_description() -> LaunchDescription:

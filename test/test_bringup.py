@@ -190,19 +190,29 @@ def test_killing_one_node_stops_the_rest_and_names_it():
 
 
 def test_bringup_graph_and_bad_arguments(tmp_path, capsys):
-    nodes = bringup.graph(PROFILE, POLICY, sim=False)
+    nodes = bringup.graph(POLICY, sim=False)
     assert list(nodes) == ["task_policy_node", "supervisor_node", "shield_node"]
     assert nodes["task_policy_node"]["policy_path"].endswith("env1/ours/task.pt")
     assert nodes["shield_node"] == {}
-    (tmp_path / "task.pt").write_bytes(b"")  # a folder without a supervisor: the pre-tuned shield
-    nodes = bringup.graph(PROFILE, str(tmp_path), sim=True)
+    # a folder whose config records a method without a supervisor: the pre-tuned shield
+    (tmp_path / "task.pt").write_bytes(b"")
+    (tmp_path / "config.json").write_text('{"method": "mpc_tuned"}')
+    nodes = bringup.graph(str(tmp_path), sim=True)
     assert list(nodes) == ["rosbot_sim_node", "task_policy_node", "shield_node"]
     assert nodes["shield_node"] == {"mode": "tuned"}
-    # a manifest that lists supervisor.pt makes its absence a damaged folder, which the supervisor
-    # node refuses by name, not a folder that quietly runs another shield
+    # anything else keeps the supervisor, whose node then refuses the missing file by name, rather
+    # than the robot quietly running behind another shield: a manifest that lists supervisor.pt, a
+    # config of a supervised method, an unreadable config, no config
+    with_sup = ["task_policy_node", "supervisor_node", "shield_node"]
     (tmp_path / "manifest.json").write_text('{"sha256": {"task.pt": "0", "supervisor.pt": "0"}}')
-    assert list(bringup.graph(PROFILE, str(tmp_path), sim=False)) == ["task_policy_node", "supervisor_node",
-                                                                       "shield_node"]
+    assert list(bringup.graph(str(tmp_path), sim=False)) == with_sup
+    (tmp_path / "manifest.json").unlink()
+    for config in ('{"method": "ours"}', '{"method": "ours"', None):
+        if config is None:
+            (tmp_path / "config.json").unlink()
+        else:
+            (tmp_path / "config.json").write_text(config)
+        assert list(bringup.graph(str(tmp_path), sim=False)) == with_sup, config
     assert bringup.main(["--profile", str(tmp_path / "none.yaml")]) == 2
     assert "none.yaml does not exist" in capsys.readouterr().err
     assert bringup.main(["--duration", "0"]) == 2

@@ -340,16 +340,21 @@ def test_stale_odom_stops_within_one_control_period(rig):
     assert status.level == diagnostics.ERROR and "odom" in status.message and values["source_odom"] == "odom_stale"
 
 
-def test_non_finite_odometry_stops_the_robot_naming_the_value(rig):
+@pytest.mark.parametrize("field", ["twist.linear.x", "orientation.x"])
+def test_non_finite_odometry_stops_the_robot_naming_the_value(rig, field):
     r = rig(mode="passthrough")
     r.run_healthy(3)
-    r.pub["odom"].publish(convert.make_odom_msg(np.zeros(3), np.array([math.nan, 0.0]), convert.ns_to_stamp(0)))
+    msg = convert.make_odom_msg(np.zeros(3), np.zeros(2), convert.ns_to_stamp(0))
+    part, name = {"twist.linear.x": (msg.twist.twist.linear, "x"), "orientation.x": (msg.pose.pose.orientation, "x")}[field]
+    setattr(part, name, math.nan)
+    r.pub["odom"].publish(msg)
     r.spin(0.1)
     a = r.tick(odom=False)
     assert a is not None and np.all(a == 0)
     status, _ = r.diag_values(odom=False)
-    assert status.level == diagnostics.ERROR and "odometry twist.linear.x=nan: expected finite values" in status.message
-    assert r.tick() is not None and r.tick()[0] > 0  # a finite message again: the loop resumes
+    assert status.level == diagnostics.ERROR and f"odometry {field}=nan: expected finite values" in status.message
+    a = r.tick()  # a finite message again: the loop resumes
+    assert a is not None and a[0] > 0
 
 
 def test_scan_that_stops_arriving_stops_the_robot_then_goes_quiet(rig):

@@ -1,4 +1,4 @@
-"""`dynshield bringup`: the control loop's three nodes on a robot, started and stopped together.
+"""`dynshield bringup`: the control loop's nodes on a robot, started and stopped together.
 
     dynshield bringup --profile config/rosbot_xl.yaml --policy policies/env1/ours
     dynshield bringup --sim                      # the same, against rosbot_sim_node in the robot profile
@@ -32,8 +32,9 @@ from .graph import node_command, start, stop_processes
 POLL_S = 0.1
 
 
-def graph(profile: str, policy: str, sim: bool, env: str | None = None, seed: int = 0) -> dict[str, dict]:
-    """executable -> its -p parameters (after the profile), in start order."""
+def graph(policy: str, sim: bool, env: str | None = None, seed: int = 0) -> dict[str, dict]:
+    """executable -> its -p parameters (after the profile), in start order; see the doc for the
+    policy folder without a supervisor (`manifest.supervised`)."""
     nodes: dict[str, dict] = {}
     if sim:
         nodes["rosbot_sim_node"] = {"robot_profile": True, "mode": "realtime", "seed": seed,
@@ -129,4 +130,4 @@ def main(argv: list[str] | None = None) -> int:
     if args.duration is not None and not args.duration > 0:
         print(f"error: --duration {args.duration}: expected seconds > 0", file=sys.stderr)
         return 2
-    return run(graph(args.profile, args.policy, args.sim, args.env, args.seed), args.profile, args.duration)
+    return run(graph(args.policy, args.sim, args.env, args.seed), args.profile, args.duration)

@@ -17,11 +17,11 @@ import time
 import yaml
 
 from ..core import config as core_config
-from ..core import manifest, spaces
+from ..core import spaces
 from ..core.safety import stamp_age_problem
 from ..core.scan import beam_angles
 from ..core.sync import ScanDecimator, tick_min_interval_ns
-from . import json_line
+from . import bringup, json_line
 
 
 def load_profile(path: str, node_name: str = "") -> dict:
@@ -54,14 +54,17 @@ def profile_config(params: dict) -> core_config.Config:
 
 
 def check_policies(policy_dir: str, cfg: core_config.Config) -> list[tuple[str, bool, str]]:
+    """The policy files bringup's graph would start, loaded against the profile."""
     from ..core.sac import load_policy  # noqa: PLC0415
 
     out = []
+    nodes = bringup.graph(policy_dir, sim=False)
     for agent in ("task", "supervisor"):
         path = os.path.join(policy_dir, f"{agent}.pt")
-        if agent == "supervisor" and not manifest.supervised(policy_dir):
-            out.append(("policy supervisor", True, f"none in {policy_dir}: bringup and the launch file start no "
-                                                   "supervisor_node and run the shield mode:=tuned"))
+        if agent == "supervisor" and "supervisor_node" not in nodes:
+            out.append(("policy supervisor", True, f"none in {policy_dir} (its config.json records a method trained "
+                                                   "without one): bringup and the launch file start no "
+                                                   f"supervisor_node and run the shield mode:={nodes['shield_node']['mode']}"))
             continue
         if not os.path.exists(path):
             out.append((f"policy {agent}", False, f"{path}: missing"))
@@ -205,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     if cfg is not None:
         policy = args.policy or os.path.join(core_config.share_dir(), "policies", cfg.world.env, "ours")
         results += check_policies(policy, cfg)
-        results += check_solver(params if manifest.supervised(policy) else {**params, "mode": "tuned"}, cfg)
+        results += check_solver({**params, **bringup.graph(policy, sim=False)["shield_node"]}, cfg)
         if not args.no_topics:
             decimate = bool(load_profile(args.profile, "task_policy").get("tick_at_dt", True))
             results += check_topics(params, cfg, args.timeout, decimate)

@@ -78,13 +78,23 @@ def verify(path: str) -> bool:
 
 
 def supervised(folder: str) -> bool:
-    """Whether a policy folder has a supervisor agent: supervisor.pt is there or its manifest lists
-    it (a listed file that is missing is a damaged folder, which the supervisor's loader refuses).
-    A folder without one (`mpc_tuned`, the `sac*` baselines) runs behind the pre-tuned shield."""
+    """Whether a policy folder runs with a supervisor agent. False only for a folder that shows it
+    has none: its config.json records a method trained without one (`mpc_tuned`, `sac*`), and
+    there is neither a supervisor.pt nor a manifest entry for one. Anything else counts as
+    supervised (supervisor.pt there or listed; no config, one that cannot be read or that names a
+    method with a supervisor; no folder), so that supervisor_node refuses by name whatever is
+    missing or damaged, rather than the robot quietly running behind another shield."""
+    from .pipeline import METHOD_SPEC  # noqa: PLC0415
+
     if os.path.exists(os.path.join(folder, "supervisor.pt")):
         return True
     try:
-        with open(os.path.join(folder, MANIFEST), encoding="utf-8") as f:
-            return "supervisor.pt" in json.load(f)["sha256"]
-    except (OSError, ValueError, KeyError, TypeError):  # no manifest, or one the loaders refuse by name
-        return False
+        with open(os.path.join(folder, "config.json"), encoding="utf-8") as f:
+            method = json.load(f)["method"]
+        listed: dict = {}
+        if os.path.exists(os.path.join(folder, MANIFEST)):
+            with open(os.path.join(folder, MANIFEST), encoding="utf-8") as f:
+                listed = json.load(f)["sha256"]
+        return "supervisor.pt" in listed or method not in METHOD_SPEC or METHOD_SPEC[method][1]
+    except (OSError, ValueError, KeyError, TypeError):
+        return True

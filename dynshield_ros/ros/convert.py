@@ -111,23 +111,24 @@ def make_odom_msg(pose: np.ndarray, vel: np.ndarray, stamp: Time, odom_frame: st
     return msg
 
 
-def odom_to_pose(msg: Odometry) -> np.ndarray:
-    """(x, y, yaw) from an Odometry message. Raises ValueError if not finite."""
-    p, o = msg.pose.pose.position, msg.pose.pose.orientation
-    pose = np.array([p.x, p.y, quat_to_yaw(o.x, o.y, o.z, o.w)])
-    if not np.all(np.isfinite(pose)):
-        raise ValueError(f"odometry pose {pose.tolist()}: expected finite values")
-    return pose
-
-
-def odom_problem(msg: Odometry) -> str:
-    """'' for an Odometry message the loop can use, else what is wrong with it: the pose (x, y,
-    orientation) and twist (linear.x, angular.z) components that are not finite, with their values."""
+def odom_problem(msg: Odometry, twist: bool = True) -> str:
+    """'' for an Odometry message the loop can use, else what is wrong with it: the components of its
+    pose (x, y, orientation) and, with `twist`, of its twist (linear.x, angular.z) that are not
+    finite, with their values."""
     p, o, t = msg.pose.pose.position, msg.pose.pose.orientation, msg.twist.twist
-    bad = [f"{name}={value}" for name, value in (("x", p.x), ("y", p.y), ("orientation.z", o.z), ("orientation.w", o.w),
-                                                  ("twist.linear.x", t.linear.x), ("twist.angular.z", t.angular.z))
-           if not math.isfinite(value)]
+    values = [("x", p.x), ("y", p.y), ("orientation.x", o.x), ("orientation.y", o.y), ("orientation.z", o.z),
+              ("orientation.w", o.w)] + ([("twist.linear.x", t.linear.x), ("twist.angular.z", t.angular.z)] if twist else [])
+    bad = [f"{name}={value}" for name, value in values if not math.isfinite(value)]
     return f"odometry {', '.join(bad)}: expected finite values" if bad else ""
+
+
+def odom_to_pose(msg: Odometry) -> np.ndarray:
+    """(x, y, yaw) from an Odometry message. Raises ValueError if the pose is not finite."""
+    problem = odom_problem(msg, twist=False)
+    if problem:
+        raise ValueError(problem)
+    p, o = msg.pose.pose.position, msg.pose.pose.orientation
+    return np.array([p.x, p.y, quat_to_yaw(o.x, o.y, o.z, o.w)])
 
 
 def make_goal_msg(goal: np.ndarray, stamp: Time, frame_id: str = "odom") -> PoseStamped:
