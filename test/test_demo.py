@@ -14,6 +14,8 @@ from dynshield_ros.cli.demo_monitor import PublishTimes, stop_point
 from dynshield_ros.core.config import default_config
 from dynshield_ros.ros.recording import read_info, read_messages
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 
 def _env():
     return dict(os.environ, ROS_DOMAIN_ID=str(unique_domain_id()), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
@@ -94,6 +96,27 @@ def test_weight_smoothing_goes_to_the_supervisor_node_only_and_is_range_checked(
     for bad in (["--weight-smoothing", "1.5"], ["--weight-smoothing", "0.5", "--mode", "tuned"]):
         assert demo.main(bad) == 2
         assert "--weight-smoothing" in capsys.readouterr().err
+
+
+def test_the_demo_runs_a_policy_folder_as_bringup_does(tmp_path, capsys):
+    """Without --mode: the dynamic shield and the supervisor for a folder with one, the tuned shield
+    and no supervisor for one without (mpc_tuned); a folder whose config has a supervisor but whose
+    supervisor.pt is missing is refused by name, before anything starts."""
+    from argparse import Namespace  # noqa: PLC0415
+
+    from dynshield_ros.cli import demo  # noqa: PLC0415
+
+    shipped = os.path.join(ROOT, "policies", "env1")
+    for folder, mode, want in (("ours", None, ("dynamic", True)), ("mpc_tuned", None, ("tuned", False)),
+                               ("mpc_tuned", "dynamic", ("dynamic", False)), ("ours", "passthrough", ("passthrough", False))):
+        args = Namespace(policy=os.path.join(shipped, folder), mode=mode)
+        assert demo.resolve_mode(args) == "" and (args.mode, args.supervisor) == want, (folder, mode)
+        assert demo.graph_nodes(args) == ["rosbot_sim_node", "task_policy_node"] + (
+            ["supervisor_node"] if want[1] else []) + ["shield_node"]
+    (tmp_path / "task.pt").write_bytes(b"")
+    (tmp_path / "config.json").write_text('{"method": "ours"}')
+    assert demo.main(["--policy", str(tmp_path)]) == 2
+    assert f"no supervisor.pt in {tmp_path}" in capsys.readouterr().err
 
 
 def test_demo_runs_the_graph_and_writes_outputs(tmp_path):

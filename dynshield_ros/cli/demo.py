@@ -5,7 +5,8 @@ processes (`--in-process`: all in this process on a multi-threaded executor), ru
 or M steps, and prints goals, collisions, their ratio, the shield's solve-time statistics and
 fallbacks. Writes an MCAP recording of the run and a PNG like the paper's real-robot figure: the
 trajectory with obstacles and goals, and the supervisor's obstacle weights and R0 over time.
-Ends cleanly, also on Ctrl-C (children are stopped, outputs still written).
+A policy folder without a supervisor (`mpc_tuned`, `sac*`) runs, unless `--mode` says otherwise,
+behind the tuned shield, with no supervisor_node, as bringup runs it on the robot. Ends cleanly, also on Ctrl-C (children are stopped, outputs still written).
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import subprocess
 import sys
 
 from ..core import config as core_config
-from . import json_line, positive_int
+from . import bringup, json_line, positive_int
 from .demo_figure import counted
 from .graph import node_command, start, stop_processes
 
@@ -47,6 +48,18 @@ WALL_DEADLINES = {
                                                     "weights_timeout_s")},
                     "shield.time_budget_s": 1.0, "pair_window_s": 1.0},  # both at the top of their range
 }
+
+
+def resolve_mode(args) -> str:
+    """Set args.mode (unless given: as bringup runs the policy folder, `dynamic` with a supervisor,
+    `tuned` without one) and args.supervisor; returns what is wrong with the folder, or ''."""
+    nodes = bringup.graph(args.policy, sim=False)
+    args.mode = args.mode or nodes["shield_node"].get("mode", "dynamic")
+    args.supervisor = args.mode == "dynamic" and "supervisor_node" in nodes
+    if args.supervisor and not os.path.exists(os.path.join(args.policy, "supervisor.pt")):
+        return (f"no supervisor.pt in {args.policy}, which has a supervisor by its config.json or manifest.json; "
+                "pass the folder with it, or --mode tuned or passthrough")
+    return ""
 
 
 def node_params(args, name: str) -> dict:
@@ -107,7 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=positive_int, default=1000, help="stop after this many control steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--policy", default=None, help="folder with task.pt/supervisor.pt (default: policies/<env>/ours)")
-    p.add_argument("--mode", default="dynamic", choices=["dynamic", "tuned", "passthrough"], help="shield mode")
+    p.add_argument("--mode", default=None, choices=["dynamic", "tuned", "passthrough"],
+                   help="shield mode (default: as bringup runs the policy folder, dynamic with a supervisor, "
+                        "tuned without one)")
     p.add_argument("--weight-smoothing", type=float, default=0.0, metavar="ALPHA",
                    help="low-pass the supervisor's weights (shield.weight_smoothing, 0 to 0.99; 0: as trained)")
     p.add_argument("--out", default="demo_out", help="folder for demo.mcap, demo.png, summary.json")
@@ -116,9 +131,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--verbose", action="store_true", help="show the nodes' output")
     args = p.parse_args(argv)
     args.policy = args.policy or os.path.join(core_config.share_dir(), "policies", args.env, "ours")
-    args.supervisor = args.mode == "dynamic" and os.path.exists(os.path.join(args.policy, "supervisor.pt"))
     if not os.path.exists(os.path.join(args.policy, "task.pt")):
         print(f"error: no task policy in {args.policy}; train one (dynshield train) or pass --policy", file=sys.stderr)
+        return 2
+    problem = resolve_mode(args)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
         return 2
     try:  # the config's own range check, the one the supervisor node applies
         core_config.from_dict({"shield": {"weight_smoothing": args.weight_smoothing}})
