@@ -200,6 +200,8 @@ def test_bringup_graph_and_bad_arguments(tmp_path, capsys):
     nodes = bringup.graph(str(tmp_path), sim=True)
     assert list(nodes) == ["rosbot_sim_node", "task_policy_node", "shield_node"]
     assert nodes["shield_node"] == {"mode": "tuned"}
+    (tmp_path / "config.json").write_text('{"method": "sac_pid"}')  # trained with no shield at all
+    assert bringup.graph(str(tmp_path), sim=False)["shield_node"] == {"mode": "tuned"}
     # anything else keeps the supervisor, whose node then refuses the missing file by name, rather
     # than the robot quietly running behind another shield: a manifest that lists supervisor.pt, a
     # config of a supervised method, an unreadable config, no config
@@ -207,7 +209,7 @@ def test_bringup_graph_and_bad_arguments(tmp_path, capsys):
     (tmp_path / "manifest.json").write_text('{"sha256": {"task.pt": "0", "supervisor.pt": "0"}}')
     assert list(bringup.graph(str(tmp_path), sim=False)) == with_sup
     (tmp_path / "manifest.json").unlink()
-    for config in ('{"method": "ours"}', '{"method": "ours"', None):
+    for config in ('{"method": "ours"}', '{"method": "ours_v2"}', '{"method": "ours"', None):
         if config is None:
             (tmp_path / "config.json").unlink()
         else:

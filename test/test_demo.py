@@ -116,6 +116,9 @@ def test_the_demo_runs_a_policy_folder_as_bringup_does(tmp_path, capsys):
     (tmp_path / "task.pt").write_bytes(b"")
     (tmp_path / "config.json").write_text('{"method": "ours"}')
     assert demo.main(["--policy", str(tmp_path)]) == 2
+    assert f"no supervisor.pt in {tmp_path}, and its config.json does not record" in capsys.readouterr().err
+    (tmp_path / "config.json").unlink()  # a bare folder: the same, not a dynamic shield without weights
+    assert demo.main(["--policy", str(tmp_path)]) == 2
     assert f"no supervisor.pt in {tmp_path}" in capsys.readouterr().err
 
 

@@ -4,6 +4,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 
 import pytest
 from geometry_msgs.msg import Twist
@@ -72,9 +73,11 @@ def test_killed_trainer_keeps_complete_episodes(tmp_path):
         if os.path.getsize(tmp) < 8:  # killed before the header was out: a clear error, nothing to read
             with pytest.raises(RecordingError, match="not an MCAP file"):
                 list(read_messages(tmp))
-        else:
-            with pytest.warns(Warning):
+        else:  # cut mid-episode: a warning says where; killed after its last byte, before the rename: complete
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
                 list(read_messages(tmp))
+            assert caught or read_info(tmp).complete, tmp
     assert all(os.path.getsize(p) > 0 for p in done)
 
 

@@ -6,7 +6,8 @@ or M steps, and prints goals, collisions, their ratio, the shield's solve-time s
 fallbacks. Writes an MCAP recording of the run and a PNG like the paper's real-robot figure: the
 trajectory with obstacles and goals, and the supervisor's obstacle weights and R0 over time.
 A policy folder without a supervisor (`mpc_tuned`, `sac*`) runs, unless `--mode` says otherwise,
-behind the tuned shield, with no supervisor_node, as bringup runs it on the robot. Ends cleanly, also on Ctrl-C (children are stopped, outputs still written).
+behind the tuned shield, with no supervisor_node, as bringup runs it on the robot. Ends
+cleanly, also on Ctrl-C (children are stopped, outputs still written).
 """
 from __future__ import annotations
 
@@ -57,8 +58,8 @@ def resolve_mode(args) -> str:
     args.mode = args.mode or nodes["shield_node"].get("mode", "dynamic")
     args.supervisor = args.mode == "dynamic" and "supervisor_node" in nodes
     if args.supervisor and not os.path.exists(os.path.join(args.policy, "supervisor.pt")):
-        return (f"no supervisor.pt in {args.policy}, which has a supervisor by its config.json or manifest.json; "
-                "pass the folder with it, or --mode tuned or passthrough")
+        return (f"no supervisor.pt in {args.policy}, and its config.json does not record a method trained without "
+                "one (mpc_tuned, sac*); pass the folder with it, or --mode tuned or passthrough")
     return ""
 
 

@@ -81,9 +81,10 @@ def supervised(folder: str) -> bool:
     """Whether a policy folder runs with a supervisor agent. False only for a folder that shows it
     has none: its config.json records a method trained without one (`mpc_tuned`, `sac*`), and
     there is neither a supervisor.pt nor a manifest entry for one. Anything else counts as
-    supervised (supervisor.pt there or listed; no config, one that cannot be read or that names a
-    method with a supervisor; no folder), so that supervisor_node refuses by name whatever is
-    missing or damaged, rather than the robot quietly running behind another shield."""
+    supervised (supervisor.pt there or listed; no config, one that cannot be read, or one that names
+    a method with a supervisor or an unknown one; a manifest that cannot be read; no folder), so
+    that supervisor_node refuses by name whatever is missing, rather than the robot quietly running
+    behind another shield."""
     from .pipeline import METHOD_SPEC  # noqa: PLC0415
 
     if os.path.exists(os.path.join(folder, "supervisor.pt")):

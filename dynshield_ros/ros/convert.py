@@ -128,7 +128,10 @@ def odom_to_pose(msg: Odometry) -> np.ndarray:
     if problem:
         raise ValueError(problem)
     p, o = msg.pose.pose.position, msg.pose.pose.orientation
-    return np.array([p.x, p.y, quat_to_yaw(o.x, o.y, o.z, o.w)])
+    pose = np.array([p.x, p.y, quat_to_yaw(o.x, o.y, o.z, o.w)])
+    if not np.all(np.isfinite(pose)):  # finite components whose yaw overflows
+        raise ValueError(f"odometry pose {pose.tolist()}: expected finite values")
+    return pose
 
 
 def make_goal_msg(goal: np.ndarray, stamp: Time, frame_id: str = "odom") -> PoseStamped:
