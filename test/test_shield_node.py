@@ -353,7 +353,11 @@ def test_non_finite_odometry_stops_the_robot_naming_the_value(rig, field):
     assert a is not None and np.all(a == 0)
     status, _ = r.diag_values(odom=False)
     assert status.level == diagnostics.ERROR and f"odometry {field}=nan: expected finite values" in status.message
-    a = r.tick()  # a finite message again: the loop resumes
+    # a finite message again: the loop resumes. It goes first, as the bad one did: the executor may take a
+    # tick's scan before its odometry, and that tick would still answer the last (non-finite) pose
+    r.pub["odom"].publish(convert.make_odom_msg(np.zeros(3), np.zeros(2), convert.ns_to_stamp(0)))
+    r.spin(0.1)
+    a = r.tick()
     assert a is not None and a[0] > 0
 
 
