@@ -12,6 +12,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosutil import spin_until
 
+from dynshield_ros.cli.demo import LOCKSTEP_WAIT_S, WALL_DEADLINES
 from dynshield_ros.core.config import default_config
 from dynshield_ros.core.pipeline import control_tick, make_shield, observe
 from dynshield_ros.core.sac import load_policy
@@ -55,13 +56,16 @@ def test_node_graph_matches_in_process_loop(ros_context, tmp_path, mode):
     def mk(cls, **params):
         return cls(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
 
+    # the deadlines and the time budget are the node tests' subject; here, as in the demo, a stall
+    # of a shared machine must not turn a late tick into a fallback (default weights, a watchdog stop)
+    dl = WALL_DEADLINES
+    wait = {"weights_wait_s": LOCKSTEP_WAIT_S} if mode == "dynamic" else {}
     nodes = [mk(RosbotSimNode, mode="lockstep", seed=SEED, goal_every_tick=True,
                 min_scan_subscribers=3 if mode == "dynamic" else 2, lockstep_timeout_s=30.0),
-             mk(TaskPolicyNode, policy_path=f"{folder}/task.pt", goal_per_tick=True),
-             # the time budget is the node tests' subject; here a slow shared machine must not stop the robot
-             mk(shield_node.ShieldNode, mode=mode, **{"shield.time_budget_s": 1.0})]
+             mk(TaskPolicyNode, policy_path=f"{folder}/task.pt", goal_per_tick=True, **dl["task_policy_node"]),
+             mk(shield_node.ShieldNode, mode=mode, **dl["shield_node"], **wait)]
     if mode == "dynamic":
-        nodes.append(mk(SupervisorNode, policy_path=f"{folder}/supervisor.pt"))
+        nodes.append(mk(SupervisorNode, policy_path=f"{folder}/supervisor.pt", **dl["supervisor_node"]))
     probe = Node("probe", context=ros_context)
     got = []
     probe.create_subscription(Twist, "/cmd_vel", lambda m: got.append(convert.twist_to_vel(m)), qos.CMD_QOS)

@@ -168,7 +168,7 @@ def test_supervisor_node_smooths_its_weights_like_the_core_and_a_reset_starts_ov
     pe = graph[1].create_publisher(String, "/episode/events", qos.EVENTS_QOS)
     assert spin_until(ex, lambda: pe.get_subscription_count() > 0)
     pe.publish(convert.event_msg("reset"))
-    spin_until(ex, lambda: False, timeout_s=0.2)
+    assert spin_until(ex, lambda: node.smoother._a is None)
     tick((-0.3, 0.5))
     assert spin_until(ex, lambda: len(out.msgs) == 3)
     np.testing.assert_allclose(out.msgs[2].data, raw, rtol=1e-5)
@@ -217,7 +217,8 @@ def test_goal_in_another_frame_is_bad_input_not_driven_to(graph, policies):
     goal.header.frame_id = "/odom"  # the same frame as odom, with a leading slash
     scan.header.stamp = odom.header.stamp = convert.ns_to_stamp(400_000_000)  # the next tick
     pubs["/goal_pose"].publish(goal)
-    spin_until(ex, lambda: False, timeout_s=0.3)  # the new goal is taken before the tick's scan
+    # the new goal is taken before the tick's scan
+    assert spin_until(ex, lambda: node.sync.slots["goal"].value.header.frame_id == "/odom")
     pubs["/odom"].publish(odom)
     pubs["/scan"].publish(scan)
     assert spin_until(ex, lambda: len(out.msgs) == 1, timeout_s=2.0), (node.stats, node.last_problem)

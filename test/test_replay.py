@@ -101,7 +101,8 @@ def test_ten_seconds_at_rate_two_replay_in_about_five_seconds_in_order(tmp_path,
         time.sleep(0.2)
         stats = player.play()
         deadline = time.monotonic() + 3.0
-        while len(got_cmd) < n and time.monotonic() < deadline:
+        # /cmd_vel is taken first of a batch: wait for the last /clock too
+        while (len(got_cmd) < n or not got_clock or got_clock[-1] != (n - 1) * DT_NS) and time.monotonic() < deadline:
             time.sleep(0.01)
     finally:
         stop.set()
@@ -192,7 +193,7 @@ def test_replay_node_plays_and_shuts_down(tmp_path, ros_context):
             pass
         node.close()
         end = time.monotonic() + 2.0
-        while len(got) < n and time.monotonic() < end:
+        while (len(got) < n or not (diags and diags[-1].message == "done")) and time.monotonic() < end:
             time.sleep(0.01)
         stop.set()
         th.join()

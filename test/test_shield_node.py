@@ -186,7 +186,9 @@ def assert_safe(a):
 
 def test_one_command_per_tick_equal_to_the_core_shield_with_plan_and_markers(rig, reference):
     want = reference([0.45, 0.2], np.array(W, dtype=np.float32))
-    r = rig(mode="dynamic")
+    # the task command stops at the end: a stall on a loaded machine must not let the watchdog's
+    # deceleration (after velocity_timeout_s) into the count before that
+    r = rig(mode="dynamic", velocity_timeout_s=2.0)
     got = r.tick(task=(0.45, 0.2))
     np.testing.assert_allclose(got, want, atol=1e-6)
     r.run_healthy(8)  # 0.4 s+ of healthy loop: one command per tick, none from the watchdog
@@ -347,18 +349,20 @@ def test_non_finite_odometry_stops_the_robot_naming_the_value(rig, field):
     msg = convert.make_odom_msg(np.zeros(3), np.zeros(2), convert.ns_to_stamp(0))
     part, name = {"twist.linear.x": (msg.twist.twist.linear, "x"), "orientation.x": (msg.pose.pose.orientation, "x")}[field]
     setattr(part, name, math.nan)
+    odom = r.node.layer.sources["odom"]
     r.pub["odom"].publish(msg)
-    r.spin(0.1)
+    assert r.spin_until(lambda: odom.problem != "", 2.0)
     a = r.tick(odom=False)
     assert a is not None and np.all(a == 0)
     status, _ = r.diag_values(odom=False)
     assert status.level == diagnostics.ERROR and f"odometry {field}=nan: expected finite values" in status.message
-    # a finite message again: the loop resumes. It goes first, as the bad one did: the executor may take a
-    # tick's scan before its odometry, and that tick would still answer the last (non-finite) pose
+    # a finite message again: the loop resumes. It goes first, as the bad one did (a tick's scan may be
+    # taken before its odometry), and a watchdog stop sent just before it may still be on its way
     r.pub["odom"].publish(convert.make_odom_msg(np.zeros(3), np.zeros(2), convert.ns_to_stamp(0)))
-    r.spin(0.1)
-    a = r.tick()
-    assert a is not None and a[0] > 0
+    assert r.spin_until(lambda: odom.problem == "", 2.0)
+    n = len(r.cmds)
+    r.send()
+    assert r.spin_until(lambda: any(a[0] > 0 for _, a in r.cmds[n:]), 2.0), r.cmds[n:]
 
 
 def test_scan_that_stops_arriving_stops_the_robot_then_goes_quiet(rig):
@@ -384,13 +388,16 @@ def test_no_task_command_publishes_nothing_and_a_dead_task_agent_decelerates(rig
         r.send(task=None)
         r.spin(0.05)
     assert r.cmds == []
+    # the ramp as the node publishes it: the probe's /cmd_vel keeps only the latest message (depth 1)
+    sent, publish = [], r.node.pub_cmd.publish
+    r.node.pub_cmd.publish = lambda m: (sent.append((time.monotonic(), convert.twist_to_vel(m))), publish(m))
     r.run_healthy(3, task=(0.5, 1.0))
     t_last_task = time.monotonic()
     end = t_last_task + 1.6
     while time.monotonic() < end:
         r.send(task=None)
         r.spin(0.05)
-    ramp = [(t, a) for t, a in r.cmds if t > t_last_task]
+    ramp = [(t, a) for t, a in sent if t > t_last_task]
     assert ramp[0][0] - (t_last_task + 0.3) <= PERIOD
     prev = np.array([0.5, 1.0])
     for _, a in ramp:  # monotone toward zero (the watchdog's own period may stretch under load)
