@@ -86,22 +86,36 @@ def policy_label(e: dict) -> str:
 
 
 def keep_replaced_evaluations(results: str, env: str, method: str, policy_dir: str,
-                              generation: int | None = None) -> list[tuple[str, str]]:
+                              generation: int | None = None, tag_generation: bool = False) -> list[tuple[str, str]]:
     """Before policy_dir is replaced: rename every <results>/eval/<env>_<method>_*.json that evaluated the
-    policy now in it (own shield, none, variants) to <env>_<method><k>k_*.json, k its trained_steps / 1000
-    (<k>k_gen<generation>_ with `generation`: the replaced policy's shield generation, where the new one
-    is of another), so that the next evaluations do not overwrite them. Returns the (old, new) paths."""
-    moved = []
+    policy now in it (own shield, none, variants) to <env>_<method><k>k_*.json, k its trained_steps / 1000,
+    so that the next evaluations do not overwrite them. `generation` is the replaced policy's shield
+    generation: the names are <k>k_gen<generation>_ with `tag_generation` (the new policy is of another
+    generation) or where a plain <k>k_ name is taken already (a kept evaluation of an earlier policy of
+    as many steps). A name taken either way raises ValueError naming it, before anything is moved: a
+    kept evaluation is never overwritten. Returns the (old, new) paths."""
     prefix = f"{env}_{method}_"
+    mine = []  # (path, trained steps) of the evaluations of the policy in policy_dir
     for path in sorted(glob(os.path.join(results, "eval", prefix + "*.json"))):
         e = read_evaluation(path)
-        if os.path.normpath(e["policy"]) != os.path.normpath(policy_dir) or not e.get("trained_steps"):
-            continue
-        tag = f"{int(e['trained_steps']) // 1000}k" + (f"_gen{generation}" if generation else "")
-        new = os.path.join(results, "eval", f"{env}_{method}{tag}_" + os.path.basename(path)[len(prefix):])
-        os.replace(path, new)
-        moved.append((path, new))
-    return moved
+        if os.path.normpath(e["policy"]) == os.path.normpath(policy_dir) and e.get("trained_steps"):
+            mine.append((path, int(e["trained_steps"])))
+
+    def moves(gen: int | None) -> list[tuple[str, str]]:
+        tag = f"_gen{gen}" if gen else ""
+        return [(path, os.path.join(results, "eval", f"{env}_{method}{steps // 1000}k{tag}_"
+                                    + os.path.basename(path)[len(prefix):])) for path, steps in mine]
+
+    plan = moves(generation if tag_generation else None)
+    if generation is not None and not tag_generation and any(os.path.exists(new) for _, new in plan):
+        plan = moves(generation)
+    taken = [new for _, new in plan if os.path.exists(new)]
+    if taken:
+        raise ValueError(f"{taken[0]} exists already: the evaluations of {policy_dir} cannot be kept under "
+                         "that name; move it aside first")
+    for old, new in plan:
+        os.replace(old, new)
+    return plan
 
 
 def _spread(have: dict, key: str, a: str, b: str) -> str:

@@ -13,7 +13,8 @@ shield), for ours and mpc_tuned also _noshield.json; --variants (ours) adds _tun
 shield) and _own_<variant>.json: default weights in place of the supervisor, two solver starts,
 smoothed weights (0.5, 0.8), sampled actions and the first action checked against every scan return
 (the robot profile's). Evaluations of a replaced policy (shorter-trained, or of another shield
-generation) are kept as <env>_<method><k>k_*.json (k: its trained steps / 1000; <k>k_gen<g>_ for generation g).
+generation) are kept as <env>_<method><k>k_*.json (k: its trained steps / 1000; <k>k_gen<g>_ for generation g,
+also where an evaluation of an earlier policy of as many steps holds the plain name; one never overwrites another).
 """
 from __future__ import annotations
 
@@ -88,7 +89,11 @@ def ship(run: str, policies: str = "policies", results: str = "results", episode
         log(f"{dst} was trained for {old} steps, {run} for {steps}: {dst} is kept, {run} is not shipped")
         return None
     if old is not None and (old < steps or old_gen != new_gen):
-        for a, b in keep_replaced_evaluations(results, env, method, dst, old_gen if old_gen != new_gen else None):
+        try:
+            kept = keep_replaced_evaluations(results, env, method, dst, old_gen, tag_generation=old_gen != new_gen)
+        except ValueError as exc:
+            raise ShipError(str(exc)) from exc
+        for a, b in kept:
             log(f"kept the replaced policy's evaluation {a} as {b}")
     os.makedirs(dst, exist_ok=True)
     for name in POLICY_FILES:
