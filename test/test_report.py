@@ -123,7 +123,7 @@ def test_a_kept_evaluation_is_never_overwritten_by_a_later_one_of_as_many_steps(
     for name, steps in (("env2_ours_own.json", 100000), ("env2_ours_noshield.json", 100000),
                         ("env2_ours100k_own.json", 100000)):  # the last: kept from an earlier 100k policy
         (ev / name).write_text(json.dumps({"policy": pol if "100k" not in name else "old", "trained_steps": steps}))
-    with pytest.raises(ValueError, match="env2_ours100k_own.json exists already"):  # no generation to tell them by
+    with pytest.raises(FileExistsError, match="env2_ours100k_own.json exists already"):  # no generation to tell them by
         report.keep_replaced_evaluations(str(tmp_path), "env2", "ours", pol)
     assert sorted(os.listdir(ev)) == ["env2_ours100k_own.json", "env2_ours_noshield.json", "env2_ours_own.json"]
     moved = report.keep_replaced_evaluations(str(tmp_path), "env2", "ours", pol, generation=2)
@@ -131,7 +131,7 @@ def test_a_kept_evaluation_is_never_overwritten_by_a_later_one_of_as_many_steps(
     assert report.read_evaluation(str(ev / "env2_ours100k_own.json"))["policy"] == "old"  # untouched
     for name in ("env2_ours_own.json", "env2_ours100k_gen2_own.json"):
         (ev / name).write_text(json.dumps({"policy": pol, "trained_steps": 100000}))
-    with pytest.raises(ValueError, match="env2_ours100k_gen2_own.json exists already"):
+    with pytest.raises(FileExistsError, match="env2_ours100k_gen2_own.json exists already"):
         report.keep_replaced_evaluations(str(tmp_path), "env2", "ours", pol, generation=2, tag_generation=True)
     assert (ev / "env2_ours_own.json").exists()
 

@@ -109,8 +109,7 @@ def test_a_policy_of_another_shield_generation_is_replaced_and_its_evaluations_k
     assert any("kept the replaced policy's evaluation" in n for n in notes)
 
 
-
-def test_ship_refuses_by_name_to_overwrite_a_kept_evaluation(tmp_path, capsys):
+def test_ship_refuses_by_name_to_overwrite_a_kept_evaluation_or_to_read_a_broken_one(tmp_path, capsys):
     from dynshield_ros.cli.report import policy_steps
 
     pol, res = str(tmp_path / "policies"), str(tmp_path / "results")
@@ -119,8 +118,13 @@ def test_ship_refuses_by_name_to_overwrite_a_kept_evaluation(tmp_path, capsys):
         (tmp_path / "results" / "eval" / name).write_text(json.dumps({"policy": "elsewhere", "trained_steps": 2000}))
     before = sorted(os.listdir(os.path.join(res, "eval")))
     capsys.readouterr()  # the first ship's evaluation
-    assert ship.main([_run(tmp_path / "b", 3000, method="sac"), "--policies", pol, "--results", res]) == 2
+    assert ship.main([_run(tmp_path / "b", 3000, method="sac"), "--policies", pol, "--results", res,
+                      "--episodes", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and "env1_sac2k_gen2_own.json exists already" in err[0], err
     assert sorted(os.listdir(os.path.join(res, "eval"))) == before  # nothing moved, nothing shipped
     assert policy_steps(os.path.join(pol, "env1", "sac")) == 2000
+    (tmp_path / "results" / "eval" / "env1_sac_own.json").write_text('{"policy": "elsewh')  # cut short
+    assert ship.main([str(tmp_path / "b"), "--policies", pol, "--results", res, "--episodes", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "env1_sac_own.json: not an evaluation" in err[0], err

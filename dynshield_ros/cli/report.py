@@ -92,12 +92,15 @@ def keep_replaced_evaluations(results: str, env: str, method: str, policy_dir: s
     so that the next evaluations do not overwrite them. `generation` is the replaced policy's shield
     generation: the names are <k>k_gen<generation>_ with `tag_generation` (the new policy is of another
     generation) or where a plain <k>k_ name is taken already (a kept evaluation of an earlier policy of
-    as many steps). A name taken either way raises ValueError naming it, before anything is moved: a
-    kept evaluation is never overwritten. Returns the (old, new) paths."""
+    as many steps). A name taken either way raises FileExistsError naming it, before anything is moved:
+    a kept evaluation is never overwritten. Returns the (old, new) paths."""
     prefix = f"{env}_{method}_"
     mine = []  # (path, trained steps) of the evaluations of the policy in policy_dir
     for path in sorted(glob(os.path.join(results, "eval", prefix + "*.json"))):
-        e = read_evaluation(path)
+        try:
+            e = read_evaluation(path)
+        except (ValueError, KeyError) as exc:  # a malformed or truncated evaluation: name it
+            raise ValueError(f"{path}: not an evaluation ({exc!r})") from exc
         if os.path.normpath(e["policy"]) == os.path.normpath(policy_dir) and e.get("trained_steps"):
             mine.append((path, int(e["trained_steps"])))
 
@@ -111,7 +114,7 @@ def keep_replaced_evaluations(results: str, env: str, method: str, policy_dir: s
         plan = moves(generation)
     taken = [new for _, new in plan if os.path.exists(new)]
     if taken:
-        raise ValueError(f"{taken[0]} exists already: the evaluations of {policy_dir} cannot be kept under "
+        raise FileExistsError(f"{taken[0]} exists already: the evaluations of {policy_dir} cannot be kept under "
                          "that name; move it aside first")
     for old, new in plan:
         os.replace(old, new)

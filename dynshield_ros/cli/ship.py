@@ -91,7 +91,7 @@ def ship(run: str, policies: str = "policies", results: str = "results", episode
     if old is not None and (old < steps or old_gen != new_gen):
         try:
             kept = keep_replaced_evaluations(results, env, method, dst, old_gen, tag_generation=old_gen != new_gen)
-        except ValueError as exc:
+        except (FileExistsError, ValueError) as exc:  # a kept evaluation's name taken; a malformed one
             raise ShipError(str(exc)) from exc
         for a, b in kept:
             log(f"kept the replaced policy's evaluation {a} as {b}")
