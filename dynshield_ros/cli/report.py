@@ -47,9 +47,17 @@ def _percent(share) -> str:
 
 
 def read_evaluation(path: str) -> dict:
-    """An evaluation JSON file as `dynshield evaluate --out FILE` wrote it: its last line."""
+    """An evaluation JSON file as `dynshield evaluate --out FILE` wrote it: its last line. An empty,
+    truncated or malformed file raises ValueError naming it."""
     with open(path, encoding="utf-8") as f:
-        return json.loads(f.read().strip().splitlines()[-1])
+        lines = f.read().strip().splitlines()
+    try:
+        e = json.loads(lines[-1]) if lines else None
+    except ValueError as exc:
+        raise ValueError(f"{path}: not an evaluation ({exc})") from exc
+    if not isinstance(e, dict):
+        raise ValueError(f"{path}: not an evaluation (expected one JSON object on its last line)")
+    return e
 
 
 def policy_steps(policy_dir: str) -> int | None:
@@ -97,10 +105,7 @@ def keep_replaced_evaluations(results: str, env: str, method: str, policy_dir: s
     prefix = f"{env}_{method}_"
     mine = []  # (path, trained steps) of the evaluations of the policy in policy_dir
     for path in sorted(glob(os.path.join(results, "eval", prefix + "*.json"))):
-        try:
-            e = read_evaluation(path)
-        except (ValueError, KeyError) as exc:  # a malformed or truncated evaluation: name it
-            raise ValueError(f"{path}: not an evaluation ({exc!r})") from exc
+        e = read_evaluation(path)  # a malformed one raises ValueError naming it
         if os.path.normpath(e["policy"]) == os.path.normpath(policy_dir) and e.get("trained_steps"):
             mine.append((path, int(e["trained_steps"])))
 
