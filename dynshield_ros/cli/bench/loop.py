@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from .. import json_line
+from . import run_record
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -117,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         rclpy.try_shutdown()
         world.close()
     lat_a = np.array(lat)
-    out = {"bench": "loop", "mode": args.mode, "ticks": len(lat), "lost": lost,
+    out = {"bench": "loop", **run_record(), "mode": args.mode, "ticks": len(lat), "lost": lost,
            "fresh_policies": fresh, "median_ms": round(float(np.median(lat_a)), 3),
            "p99_ms": round(float(np.percentile(lat_a, 99)), 3), "max_ms": round(float(lat_a.max()), 3),
            "node_diagnostics": {name: {k: v for k, v in d.items() if "ms" in k} for name, d in diags.items()}}

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from dynshield_ros.cli import json_line
+from dynshield_ros.cli.bench import run_record
 from dynshield_ros.core.replay import ReplayBuffer
 from dynshield_ros.core.sac import Agent, SACConfig
 
@@ -69,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         runs = [train_seed(*w) for w in work]
     finals = [r["last10_mean_return"] for r in runs]
-    print(json_line({"bench": "pendulum", "env": "Pendulum-v1", "steps": args.steps, "lr": args.lr,
+    print(json_line({"bench": "pendulum", **run_record(), "env": "Pendulum-v1", "steps": args.steps, "lr": args.lr,
                       "random_steps": args.random_steps, "last10_mean_return_per_seed": finals,
                       "mean": round(float(np.mean(finals)), 1), "seconds": round(time.perf_counter() - t0, 1),
                       "runs": runs}))

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import platform
 import time
 
 import numpy as np
@@ -22,6 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dynshield_ros.cli import json_line
+from dynshield_ros.cli.bench import run_record
 from dynshield_ros.core.replay import ReplayBuffer
 from dynshield_ros.core.sac import Agent, SACConfig
 
@@ -244,8 +243,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"ms/step = {r['ratio']}x; CPU time fast {r['fast_cpu_ms']} / plain {r['plain_cpu_ms']} ms/step = "
                   f"{r['cpu_ratio']}x; matmul {r['matmul_gflops_1024']} GFLOP/s", flush=True)
             results.append(r)
-    out = {"bench": "sac", "batch_size": cfg.batch_size, "hidden": list(cfg.hidden), "compile": cfg.compile,
-           "torch": torch.__version__, "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine(),
-           "load_avg_1min": round(os.getloadavg()[0], 2), "results": results}
+    out = {"bench": "sac", **run_record(), "batch_size": cfg.batch_size, "hidden": list(cfg.hidden),
+           "compile": cfg.compile, "results": results}
     print(json_line(out))
     return 0

@@ -18,7 +18,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import sys
 import time
 
@@ -27,6 +26,7 @@ import numpy as np
 from ...core.config import default_config, from_dict
 from ...core.spaces import action_to_velocity, supervisor_action_to_weights
 from .. import json_line, progress_bar
+from . import run_record
 
 
 def _closed_loop_problems(cfg, n: int, seed: int):
@@ -182,8 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     from ...core.shield import DynamicShield, IpoptReference, TunedShield  # noqa: PLC0415
 
     base = default_config()
-    out = {"bench": "shield", "machine": platform.node(), "cpus": os.cpu_count(),
-           "load_avg_1m_start": round(os.getloadavg()[0], 2),
+    out = {"bench": "shield", **run_record(),
            "solver": "multi-start projected Newton + stop/go polish, loop in compiled C",
            "tuned_solver": "multi-start primal log-barrier on the elastic OCP, projected Newton, loop in compiled C; "
                            "'tuned_ipopt' = the IPOPT backend (elastic NLP, 3 starts)",

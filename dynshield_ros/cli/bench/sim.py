@@ -9,6 +9,7 @@ import numpy as np
 from ...core.config import ENVIRONMENTS, default_config
 from ...core.world import World
 from .. import json_line
+from . import run_record
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -16,7 +17,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=5000, help="timed steps per environment")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
-    out: dict = {"bench": "sim", "steps": args.steps}
+    out: dict = {"bench": "sim", **run_record(), "steps": args.steps}
     for env in ENVIRONMENTS:
         world = World(default_config(env))
         world.reset(args.seed)

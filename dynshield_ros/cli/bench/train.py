@@ -15,6 +15,7 @@ from collections import defaultdict
 
 from ...core.pipeline import METHODS
 from .. import json_line, progress_bar
+from . import run_record
 
 
 def _timed(obj, name: str, acc: dict, key: str) -> None:
@@ -76,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    out = {"bench": "train", "env": args.env, "steps": args.steps, "threads": args.threads, "device": device}
+    out = {"bench": "train", **run_record(), "env": args.env, "steps": args.steps, "threads": args.threads, "device": device}
     if device.startswith("cuda"):
         import torch  # noqa: PLC0415
 
