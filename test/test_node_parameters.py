@@ -51,14 +51,30 @@ def test_integers_are_accepted_for_double_parameters(ros_args, tmp_path):
         assert _value(node, "shield.dist_eps_m") == (D, 1.0) and node.cfg.shield.dist_eps_m == 1.0
         assert _value(node, "lidar_yaw_offset_rad") == (D, 0.0)
         assert _value(node, "lidar_offset_xy_m")[0] == DA and node.mount.xy_m == (0.0, 1.0)
-        # set later (ros2 param set), too; the range still holds
-        assert node.set_parameters([Parameter("scan_timeout_s", value=4)])[0].successful
-        assert _value(node, "scan_timeout_s") == (D, 4.0)
-        assert not node.set_parameters([Parameter("scan_timeout_s", value=100)])[0].successful
-        # an integer parameter still takes only integers
-        assert not node.set_parameters([Parameter("shield.horizon", value=10.5)])[0].successful
     finally:
         node.destroy_node()
+    with pytest.raises(ValueError, match="shield.horizon"):  # an integer parameter still takes only integers
+        ShieldNode(context=ros_args("-p", "shield.horizon:=10.5"))
+
+
+def test_no_node_accepts_a_parameter_it_would_ignore(ros_args):
+    """Every node reads its parameters once, at start-up: a later `ros2 param set` of any of them
+    is refused as read-only and the value stays what is in force (before, it was accepted, shown by
+    `ros2 param get` and ignored)."""
+    nodes = [ShieldNode(context=ros_args()), TaskPolicyNode(context=ros_args()), RosbotSimNode(context=ros_args())]
+    try:
+        for node in nodes:
+            names = [n for n in node._parameters if n != "use_sim_time"]  # rclpy's own, which rclpy applies
+            assert len(names) > 5, node.get_name()
+            for name in names:
+                before = node.get_parameter(name).value
+                result = node.set_parameters([Parameter(name, value=before)])[0]
+                assert not result.successful and "read-only" in result.reason, (node.get_name(), name, result)
+                assert node.get_parameter(name).value == before
+    finally:
+        nodes[2].close()
+        for node in nodes:
+            node.destroy_node()
 
 
 def test_integers_for_doubles_in_the_other_nodes_and_ranges_still_hold(ros_args):
@@ -84,6 +100,21 @@ def test_the_lidar_mount_accepts_integers():
     for bad in ({"lidar_yaw_offset_rad": True}, {"lidar_offset_xy_m": [0, 3]}, {"lidar_offset_xy_m": [0]}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             parameters.lidar_mount(bad)
+
+
+@pytest.mark.parametrize("arg, named", [("topics.cmd_vel:=bad topic", "bad topic"),
+                                        ("robot.v_min_mps:=0.2", "robot.v_min_mps=0.2: expected <= 0"),
+                                        ("weights_wait_s:=0.6", "weights_wait_s=0.6: expected below velocity_timeout_s")])
+def test_a_bad_start_up_parameter_is_one_line_and_exit_2(arg, named, capfd, monkeypatch):
+    """Through the main() every node shares: a topic name rclpy refuses (it raised its own exception
+    class, a traceback), bounds that leave no stop, a wait that outlasts the task command's timeout."""
+    from dynshield_ros.ros.run import run_node  # noqa: PLC0415
+
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(unique_domain_id()))
+    capfd.readouterr()
+    assert run_node(ShieldNode, "doc", ["shield_node", "--ros-args", "-p", arg]) == 2
+    err = capfd.readouterr().err
+    assert "Traceback" not in err and named in err and err.startswith("error: "), err
 
 
 def test_a_mistyped_parameter_is_named_with_the_nearest_declared_one(tmp_path, capfd, monkeypatch):

@@ -49,6 +49,7 @@ def step_messages(i: int) -> list[tuple[str, object]]:
     scan = LaserScan()
     scan.header.stamp, scan.header.frame_id = stamp(t), "laser"
     scan.angle_min, scan.angle_increment = -math.pi, 2 * math.pi / 100
+    scan.angle_max = -math.pi + 99 * scan.angle_increment
     scan.range_min, scan.range_max = 0.1, 5.0
     scan.ranges = [1.0 + 0.01 * i + 0.001 * k for k in range(100)]
     odom = Odometry()

@@ -34,6 +34,7 @@ def scan_msg(i: int, n: int = 100) -> LaserScan:
     s = LaserScan()
     s.header.frame_id = "laser"
     s.angle_min, s.angle_increment = -math.pi, 2 * math.pi / n
+    s.angle_max = -math.pi + (n - 1) * s.angle_increment
     s.range_min, s.range_max = 0.1, 5.0
     s.ranges = [4.0] * n
     s.ranges[(i * 7) % n] = 0.6 + 0.01 * i  # one near obstacle that moves around

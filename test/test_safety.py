@@ -3,9 +3,12 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dynshield_ros.core import safety
-from dynshield_ros.core.config import default_config
+from dynshield_ros.core.config import default_config, from_dict
+from dynshield_ros.core.shield.solver import _Bounds
 from dynshield_ros.core.shield import ShieldResult
 
 CFG = default_config("env1")
@@ -75,10 +78,49 @@ def tick(lay, t, a=(0.4, 0.2), w=GOOD_W, stamp_ns=None, odom=True):
 @pytest.mark.parametrize("kw, word", [({"mode": "fast"}, "mode"), ({"weights_fallback": "zero"}, "weights_fallback"),
                                       ({"solver_fallback": "pray"}, "solver_fallback"),
                                       ({"scan_timeout_s": 0.0}, "scan_timeout_s"),
-                                      ({"decel_v_mps2": math.nan}, "decel_v_mps2")])
+                                      ({"decel_v_mps2": math.nan}, "decel_v_mps2"),
+                                      ({"weights_wait_s": 0.5}, "weights_wait_s=0.5: expected below velocity_timeout_s"),
+                                      ({"pair_window_s": 0.6, "velocity_timeout_s": 0.3}, "pair_window_s")])
 def test_invalid_parameters_are_refused_by_name(kw, word):
     with pytest.raises(ValueError, match=word):
         safety.validate_params(safety.SafetyParams(**kw))
+
+
+@settings(max_examples=200, deadline=None)
+@given(v_min=st.floats(-2.0, 2.0), v_max=st.floats(-2.0, 2.0), omega=st.floats(0.01, 5.0))
+def test_every_robot_config_that_validates_stops_at_exactly_zero(v_min, v_max, omega):
+    """The stop of the fault cases and of a refused plan is zero clipped to the velocity bounds: a
+    config whose bounds exclude zero (v_min > 0 would drive on at v_min) is refused by name."""
+    corners = [(0.0, 0.5), (-0.5, 0.0), (0.2, 0.5), (1e-9, 0.5), (-2.0, -1.0), (-0.5, -1e-9), (2.0, 2.0)]
+    for lo, hi in [(v_min, v_max), *corners]:
+        try:
+            cfg = from_dict({"robot": {"v_min_mps": lo, "v_max_mps": hi, "omega_max_radps": omega}}, CFG)
+        except ValueError as exc:
+            assert lo > 0.0 or hi < 0.0 or hi <= lo, exc
+            assert "v_min_mps" in str(exc) or "v_max_mps" in str(exc)
+            continue
+        assert lo <= 0.0 <= hi
+        assert np.array_equal(safety.FallbackPolicy(cfg, safety.SafetyParams()).stop(), [0.0, 0.0])
+        assert np.array_equal(_Bounds(cfg, 10).stop(), [0.0, 0.0])
+
+
+def test_a_positive_v_min_is_refused_by_name():
+    with pytest.raises(ValueError, match=r"robot.v_min_mps=0.2: expected <= 0 \(the shield must be able to stop\)"):
+        from_dict({"robot": {"v_min_mps": 0.2}}, CFG)
+
+
+@pytest.mark.parametrize("r0", [0.0, -1.0, 1e6, CFG.shield.r0_min / 2, CFG.shield.r0_max * 2])
+@pytest.mark.parametrize("index", [0, 1])
+def test_default_weights_r0_out_of_the_supervisor_range_is_refused(r0, index):
+    """The weights fallback's R0 (r_v, r_ω) lies in [r0_min, r0_max] like any supervisor's: R0 = 0
+    would turn the task's stop into a spin, 1e6 would accept a_RL unchanged."""
+    w = list(CFG.shield.default_weights)
+    w[index] = r0
+    with pytest.raises(ValueError, match=r"shield.default_weights=.*r_v and r_ω \(the first two\) expected in"):
+        from_dict({"shield": {"default_weights": w}}, CFG)
+    for corner in (CFG.shield.r0_min, CFG.shield.r0_max):  # the range's ends are usable
+        w[index] = corner
+        assert from_dict({"shield": {"default_weights": w}}, CFG).shield.default_weights[index] == corner
 
 
 # ----------------------------------------------------------------------------- fallback policy pieces
@@ -418,6 +460,37 @@ def test_a_starved_watchdog_does_not_judge_at_once():
     assert lay.watchdog(0.9) is None and lay.counts["watchdog_late"] == 1  # 0.85 s late
     cmd = lay.watchdog(0.95)
     assert cmd is not None and set(cmd.reasons) == {"scan_stale", "odom_stale"}
+
+
+def test_a_watchdog_that_is_always_late_still_judges():
+    """Sustained starvation: every call more than 3 periods after the last. One late call in a row
+    is skipped (queued messages may be unseen), the next judges."""
+    lay = layer()
+    tick(lay, 0.0)
+    cmds = [lay.watchdog(1.0 + k * 3.5 * lay.period_s) for k in range(6)]
+    stops = [c for c in cmds if c is not None]
+    assert stops and all(c.decision == "stop" and np.all(c.action == 0) for c in stops)
+    assert lay.counts["watchdog_late"] == 3
+
+
+@pytest.mark.parametrize("mode", ["dynamic", "tuned", "passthrough"])
+def test_a_tick_never_drives_a_task_command_older_than_velocity_timeout(mode):
+    """The process stalls 1.5 s with a tick pending (dynamic: waiting for its weights): the queued
+    scan and odometry come first, so scan and odometry are fresh, but the task command the tick
+    would pair with them is 1.5 s old. It is not driven: the tick ramps down (task_timeout, WARN)."""
+    lay = layer(mode)
+    cmds = tick(lay, 0.0, w=None) if mode == "dynamic" else []  # the tick waits for its weights
+    assert not cmds
+    if mode != "dynamic":  # the task command comes before the scan it answers, then the stall
+        lay.put_odom(0.0)
+        assert lay.put_task(0.0, np.array([0.4, 0.2])) is None
+    lay.put_odom(1.5)
+    out = [lay.put_scan(1.5, scan(int(1.5e9))), lay.watchdog(1.5), lay.watchdog(1.52)]
+    cmds = [c for c in out if c is not None]
+    assert cmds, "the stale pending tick must answer with a command"
+    for c in cmds:
+        assert "task_timeout" in c.reasons and c.decision in ("decelerate", "stop"), (c.decision, c.reasons)
+        assert np.all(np.abs(c.action) <= np.abs(lay.policy.stop()) + 1e-12)  # last_action was zero: stays zero
 
 
 # ----------------------------------------------------------------------------- episode boundaries, pairing

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dynshield_ros.core.config import default_config
-from dynshield_ros.core.scan import adapt_scan, beam_angles, sector_points
+from dynshield_ros.core.scan import MIN_FIELD_OF_VIEW_RAD, adapt_scan, beam_angles, check_scan_geometry, sector_points
 
 CFG = default_config()
 N, RMAX = CFG.lidar.n_beams, CFG.lidar.range_max_m
@@ -178,3 +178,47 @@ def test_limits_that_would_clear_every_return_are_a_clear_error(range_min, range
     # an obstacle at 0.45 m must never read as free space because of the message's limits
     with pytest.raises(ValueError, match=re.escape(message)):
         adapt_scan([0.45] * 10, -0.1, 0.02, range_min, range_max, CFG)
+
+
+@settings(max_examples=300, deadline=None)
+@given(geometries(), st.integers(-4000, 4000), st.floats(0.0, 10.0))
+def test_a_scan_is_refused_exactly_when_its_ranges_do_not_span_its_own_angles(geom, dropped, angle_max_shift):
+    """For every geometry in range: a message whose range count disagrees with its own angle_min,
+    angle_max and angle_increment by more than 1.5 beams (a driver's scan cut short, or a wrong
+    increment), or that covers less than MIN_FIELD_OF_VIEW_RAD, is a ValueError naming the fields;
+    every other one is accepted."""
+    n, angle_min, inc, _ = geom
+    angle_max = angle_min + (n - 1) * inc + angle_max_shift * inc * (1 if dropped >= 0 else -1)
+    kept = max(n - abs(dropped), 0)
+    mismatch = abs(angle_max - (angle_min + (kept - 1) * inc)) if kept else math.inf
+    narrow = kept * abs(inc) < MIN_FIELD_OF_VIEW_RAD
+    bad = kept < 1 or mismatch > 1.5 * abs(inc) + 1e-6 * max(1.0, abs(angle_max)) or narrow
+    if bad:
+        with pytest.raises(ValueError, match="expected"):
+            check_scan_geometry(kept, angle_min, angle_max, inc)
+    else:
+        check_scan_geometry(kept, angle_min, angle_max, inc)
+    # the corners: full 360° and 180° scans either way round, exact and one beam off, pass; cut short, fail
+    for m, lo, step in ((720, -math.pi, 2 * math.pi / 720), (360, -math.pi / 2, math.pi / 360),
+                        (720, math.pi, -2 * math.pi / 720)):
+        for extra in (-1, 0, 1):
+            check_scan_geometry(m, lo, lo + (m - 1 + extra) * step, step)
+        with pytest.raises(ValueError, match="truncated or inconsistent"):
+            check_scan_geometry(m - 2, lo, lo + (m - 1) * step, step)
+
+
+def test_too_narrow_a_scan_names_its_coverage():
+    with pytest.raises(ValueError, match=r"scan covers 0.0413° \(720 ranges × \|angle_increment\|=1e-06 rad\): "
+                                         r"expected at least 90°"):
+        check_scan_geometry(720, 0.0, 719e-6, 1e-6)
+    with pytest.raises(ValueError, match=r"covers 0°"):  # one range, increment 0
+        check_scan_geometry(1, 0.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize("range_min", [CFG.robot.radius_m, 1.0])
+def test_a_range_min_beyond_the_robot_edge_is_refused(range_min):
+    """Returns nearer than range_min are dropped as invalid (REP 117): at the robot's radius or
+    beyond, a wall touching the robot would read as free space."""
+    with pytest.raises(ValueError, match=re.escape(f"scan range_min={range_min!r}: expected below robot.radius_m")):
+        adapt_scan([0.3] * 100, -math.pi, 2 * math.pi / 100, range_min, 5.0, CFG)
+    adapt_scan([0.3] * 100, -math.pi, 2 * math.pi / 100, CFG.robot.radius_m * 0.99, 5.0, CFG)

@@ -243,7 +243,8 @@ def test_stamped_output_and_invalid_parameters(rig, ros_context):
 
 def test_stamped_with_the_scan_a_tick_answers_and_a_watchdog_stop_with_the_clock(rig):
     # a loaded machine may deliver a scan well after the task command sent with it: pair them anyway
-    r = rig(mode="passthrough", cmd_vel_stamped=True, cmd_vel_stamp="scan", pair_window_s=1.0, **{"frames.scan": "laser"})
+    r = rig(mode="passthrough", cmd_vel_stamped=True, cmd_vel_stamp="scan", pair_window_s=1.0,
+            velocity_timeout_s=2.0, **{"frames.scan": "laser"})
     # what the node publishes, as it publishes it: /cmd_vel keeps only the latest message (depth 1),
     # so on a loaded machine a watchdog's stop right after a tick's command may replace it unseen
     sent, publish = [], r.node.pub_cmd.publish
@@ -286,7 +287,8 @@ def test_nan_and_inf_scans_are_adapted_not_fatal(rig, value):
     assert_safe(a)
 
 
-@pytest.mark.parametrize("kind", ["no_ranges", "zero_increment", "inverted_limits", "other_frame"])
+@pytest.mark.parametrize("kind", ["no_ranges", "zero_increment", "inverted_limits", "other_frame", "truncated",
+                                  "narrow", "range_min_beyond_edge"])
 def test_malformed_scan_stops_with_an_error_naming_the_scan(rig, kind):
     r = rig(mode="passthrough", **{"frames.scan": "laser"})  # the rig's scans are in laser
     r.run_healthy(2, task=(0.4, 0.0))
@@ -297,6 +299,12 @@ def test_malformed_scan_stops_with_an_error_naming_the_scan(rig, kind):
         msg.ranges = []
     elif kind == "zero_increment":
         msg.angle_increment = 0.0
+    elif kind == "truncated":  # a driver's message cut short: the missing directions must not read as free
+        msg.ranges = msg.ranges[:40]
+    elif kind == "narrow":  # every beam crowded into one direction
+        msg.angle_increment, msg.angle_max = 1e-6, msg.angle_min + (len(msg.ranges) - 1) * 1e-6
+    elif kind == "range_min_beyond_edge":  # returns within 1 m dropped as too near
+        msg.range_min = 1.0
     else:  # every return would read as free space
         msg.range_min, msg.range_max = 10.0, 5.0
     t0 = time.monotonic()
@@ -342,20 +350,29 @@ def test_stale_odom_stops_within_one_control_period(rig):
     assert status.level == diagnostics.ERROR and "odom" in status.message and values["source_odom"] == "odom_stale"
 
 
-@pytest.mark.parametrize("field", ["twist.linear.x", "orientation.x"])
+@pytest.mark.parametrize("field", ["twist.linear.x", "orientation.x", "orientation"])
 def test_non_finite_odometry_stops_the_robot_naming_the_value(rig, field):
+    """A non-finite component, or an orientation that is no unit quaternion (all zero, as an unset
+    one: it would read as yaw 0), stops the robot naming the values."""
     r = rig(mode="passthrough")
     r.run_healthy(3)
     msg = convert.make_odom_msg(np.zeros(3), np.zeros(2), convert.ns_to_stamp(0))
-    part, name = {"twist.linear.x": (msg.twist.twist.linear, "x"), "orientation.x": (msg.pose.pose.orientation, "x")}[field]
-    setattr(part, name, math.nan)
+    if field == "orientation":
+        o = msg.pose.pose.orientation
+        o.x = o.y = o.z = o.w = 0.0
+        expected = "odometry orientation (x, y, z, w) = (0.0, 0.0, 0.0, 0.0) has norm 0: expected a unit quaternion"
+    else:
+        part, name = {"twist.linear.x": (msg.twist.twist.linear, "x"),
+                      "orientation.x": (msg.pose.pose.orientation, "x")}[field]
+        setattr(part, name, math.nan)
+        expected = f"odometry {field}=nan: expected finite values"
     odom = r.node.layer.sources["odom"]
     r.pub["odom"].publish(msg)
     assert r.spin_until(lambda: odom.problem != "", 2.0)
     a = r.tick(odom=False)
     assert a is not None and np.all(a == 0)
     status, _ = r.diag_values(odom=False)
-    assert status.level == diagnostics.ERROR and f"odometry {field}=nan: expected finite values" in status.message
+    assert status.level == diagnostics.ERROR and expected in status.message, status.message
     # a finite message again: the loop resumes. It goes first, as the bad one did (a tick's scan may be
     # taken before its odometry), and a watchdog stop sent just before it may still be on its way
     r.pub["odom"].publish(convert.make_odom_msg(np.zeros(3), np.zeros(2), convert.ns_to_stamp(0)))
@@ -538,6 +555,8 @@ def test_fuzzed_messages_never_crash_and_never_give_an_unsafe_command(fuzz_node,
     n0 = len(rec.msgs)
     scan = LaserScan()
     scan.angle_min, scan.angle_increment, scan.range_min, scan.range_max = angle_min, angle_inc, range_min, range_max
+    with np.errstate(all="ignore"):  # consistent where float32 holds it, so the adapter is fuzzed too
+        scan.angle_max = float(np.float32(angle_min + max(len(ranges) - 1, 0) * float(np.float32(angle_inc))))
     scan.ranges = ranges
     odom = Odometry()
     odom.pose.pose.position.x = odom_x

@@ -45,8 +45,9 @@ WALL_DEADLINES = {
     "task_policy_node": {k: LOCKSTEP_WAIT_S for k in ("scan_timeout_s", "odom_timeout_s", "cmd_vel_timeout_s")},
     "supervisor_node": {k: LOCKSTEP_WAIT_S for k in ("scan_timeout_s", "odom_timeout_s", "task_timeout_s",
                                                      "cmd_vel_timeout_s")},
-    "shield_node": {**{k: LOCKSTEP_WAIT_S for k in ("scan_timeout_s", "odom_timeout_s", "velocity_timeout_s",
-                                                    "weights_timeout_s")},
+    "shield_node": {**{k: LOCKSTEP_WAIT_S for k in ("scan_timeout_s", "odom_timeout_s", "weights_timeout_s")},
+                    # a tick waits up to LOCKSTEP_WAIT_S for its weights: its task command may not be older
+                    "velocity_timeout_s": 2 * LOCKSTEP_WAIT_S,
                     "shield.time_budget_s": 1.0, "pair_window_s": 1.0},  # both at the top of their range
 }
 

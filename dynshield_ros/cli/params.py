@@ -139,7 +139,8 @@ def reference(context=None) -> str:
              "built-in defaults overlaid by `config/sim.yaml` and `config/shield.yaml`). Set them with",
              "`--ros-args -p name:=value` or a parameters file (`config/rosbot_xl.yaml` is the real-robot one).",
              "A value outside its range or of another type is refused at start-up, naming the parameter; an",
-             "integer is accepted for a double (`-p scan_timeout_s:=1`).", ""]
+             "integer is accepted for a double (`-p scan_timeout_s:=1`). Every node reads its parameters once, at",
+             "start-up: they are read-only, so a later `ros2 param set` is refused, not accepted and ignored.", ""]
     for exe, (rows, sections) in nodes.items():
         own_rows = [r for r in rows if r[0].split(".")[0] not in sections]
         lines += [f"## {exe}", ""]

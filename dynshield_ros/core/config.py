@@ -200,6 +200,10 @@ def validate(cfg: Config) -> Config:
     checks = [
         (r.radius_m > 0, f"robot.radius_m={r.radius_m}: expected > 0"),
         (r.v_max_mps > r.v_min_mps, f"robot.v_max_mps={r.v_max_mps}: expected > v_min_mps={r.v_min_mps}"),
+        # every stop (fallback, watchdog, refused plan) is zero clipped to [v_min, v_max]: with
+        # v_min > 0 (or v_max < 0) it would drive on at that bound into what made the shield stop
+        (r.v_min_mps <= 0.0, f"robot.v_min_mps={r.v_min_mps}: expected <= 0 (the shield must be able to stop)"),
+        (r.v_max_mps >= 0.0, f"robot.v_max_mps={r.v_max_mps}: expected >= 0 (the shield must be able to stop)"),
         (r.omega_max_radps > 0, f"robot.omega_max_radps={r.omega_max_radps}: expected > 0"),
         (r.dt_s > 0, f"robot.dt_s={r.dt_s}: expected > 0"),
         (l.n_beams >= l.n_sectors >= 1, f"lidar.n_beams={l.n_beams}, n_sectors={l.n_sectors}: expected n_beams >= n_sectors >= 1"),
@@ -236,6 +240,10 @@ def validate(cfg: Config) -> Config:
          or all(s.w_min <= w <= s.w_max for w in s.default_weights[2:]),
          f"shield.default_weights={list(s.default_weights)}: obstacle weights expected in [w_min, w_max] = "
          f"[{s.w_min}, {s.w_max}]"),
+        (len(s.default_weights) != 2 + l.n_sectors
+         or all(s.r0_min <= w <= s.r0_max for w in s.default_weights[:2]),
+         f"shield.default_weights={list(s.default_weights)}: r_v and r_ω (the first two) expected in "
+         f"[r0_min, r0_max] = [{s.r0_min}, {s.r0_max}]"),
         (s.time_budget_s > 0, f"shield.time_budget_s={s.time_budget_s}: expected > 0"),
         (s.n_starts >= 1, f"shield.n_starts={s.n_starts}: expected >= 1"),
         (s.n_polish >= 0, f"shield.n_polish={s.n_polish}: expected >= 0"),

@@ -8,7 +8,8 @@ collision_monitor, in three named pieces that the layer only combines:
   stale or malformed → stop (ERROR), also at a tick whose scan grew stale waiting for the task
   command; a scan stamped before one received in the last `scan_timeout_s` (a second publisher
   on /scan, a replay) is malformed, and so is one stamped more than `scan_stamp_max_age_s` from
-  the node's clock where that is set (a frozen driver that repeats its last scan); /task/cmd_vel older than `velocity_timeout_s` → decelerate to zero within the
+  the node's clock where that is set (a frozen driver that repeats its last scan); /task/cmd_vel older than `velocity_timeout_s` (also the one a tick
+  would pair with its scan) → decelerate to zero within the
   deceleration limits (WARN), like Nav2's velocity_smoother, and WARN on /diagnostics for as long
   as it stays missing.
 - **optimisation** (`GuardedShield`): one shield solve with its failure modes — an exception, a
@@ -134,6 +135,10 @@ def validate_params(p: SafetyParams) -> SafetyParams:
         v = getattr(p, name)
         if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
             raise ValueError(f"parameter {name}={v!r}: expected a number in [{lo}, {hi}]")
+    for name in ("weights_wait_s", "pair_window_s"):  # a tick would wait until its task command is stale
+        if getattr(p, name) >= p.velocity_timeout_s:
+            raise ValueError(f"parameter {name}={getattr(p, name)!r}: expected below velocity_timeout_s="
+                             f"{p.velocity_timeout_s!r} (a tick that waits that long drives a stale task command)")
     return p
 
 
@@ -444,6 +449,7 @@ class SafetyLayer:
         self.stopped_at: float | None = None   # when the ramp reached zero
         self.last_action = self.policy.stop()
         self.last_watchdog: float | None = None
+        self.skipped_late = False  # the last watchdog call came late and judged nothing
         self.weights_wait_since: float | None = None  # scan and task command in, the weights not yet
         self.weights_owed = False  # a tick ran without its weights; no new scan since
         # what the diagnostics report
@@ -540,6 +546,12 @@ class SafetyLayer:
                           scan_stamp_ns=scan.stamp_ns, scan_received=received, detail="; ".join(f[1] for f in faults))
             self._note_fault(now)
             return self._emit(cmd)
+        task = self.sources["task"].fault(now)
+        if task:  # the command waited past velocity_timeout_s (for its weights, or in a starved process)
+            cmd = Command(self.policy.decelerate(self.last_action, self.cfg.robot.dt_s), "decelerate", ["task_timeout"],
+                          WARN, "tick", scan_stamp_ns=scan.stamp_ns, scan_received=received, detail=task[1])
+            self._note_fault(now)
+            return self._emit(cmd)
         reasons: list[str] = []
         a_rl, why = check_task(values["task"], self.cfg)
         excess = task_bound_excess(np.asarray(values["task"], dtype=np.float64).reshape(-1), self.cfg) \
@@ -571,9 +583,11 @@ class SafetyLayer:
         late = self.last_watchdog is not None and now - self.last_watchdog > 3.0 * self.period_s
         dt = self.period_s if self.last_watchdog is None else min(now - self.last_watchdog, 3.0 * self.period_s)
         self.last_watchdog = now
-        if late:  # this process was starved: messages may be queued unseen, judge them next time
-            self.counts["watchdog_late"] += 1
+        if late and not self.skipped_late:  # this process was starved: messages may be queued unseen,
+            self.counts["watchdog_late"] += 1  # judge them next time; a second late call in a row judges
+            self.skipped_late = True
             return None
+        self.skipped_late = False
         sl = self.sync.slots
         if self.mode == "dynamic" and sl["scan"].fresh and sl["task"].fresh and not sl["weights"].fresh \
                 and self.weights_wait_since is not None and now - self.weights_wait_since >= self.p.weights_wait_s:

@@ -10,7 +10,9 @@ or lidar.range_min_m where the message gives none), never a point at the robot's
 range_max_m (the configured lidar range, not the message's). Bins that no raw beam covers (a
 partial field of view) read as no return. Limits that contradict each other (range_max <=
 range_min) or a range_min beyond range_max_m, which would turn every return into free space,
-are a ValueError.
+are a ValueError, and so is a range_min at or beyond robot.radius_m (an obstacle at the robot's
+edge would be dropped as too near). `check_scan_geometry` refuses a message whose ranges do not
+span its own angle_min..angle_max (cut short) or that covers less than MIN_FIELD_OF_VIEW_RAD.
 """
 from __future__ import annotations
 
@@ -19,6 +21,32 @@ import math
 import numpy as np
 
 from .config import Config
+
+
+MIN_FIELD_OF_VIEW_RAD = math.pi / 2
+"""The least a scan may cover (its ranges × |angle_increment|): a front-facing 180° lidar passes,
+a message whose increment crowds every beam into one direction does not."""
+
+
+def check_scan_geometry(n_ranges: int, angle_min: float, angle_max: float, angle_increment: float) -> None:
+    """ValueError naming the fields when a LaserScan's geometry contradicts itself or covers too
+    little. Its ranges must run from angle_min to angle_max in steps of angle_increment, within
+    1.5 steps (drivers differ by one beam in where they end): a message cut short, or one with a
+    wrong increment, would otherwise read as free space wherever its missing beams look."""
+    for name, value in (("angle_min", angle_min), ("angle_max", angle_max), ("angle_increment", angle_increment)):
+        if not math.isfinite(value):
+            raise ValueError(f"scan {name}={value!r}: expected a finite number")
+    if n_ranges < 1:
+        raise ValueError(f"scan has {n_ranges} ranges: expected at least 1")
+    end = angle_min + (n_ranges - 1) * angle_increment
+    if abs(angle_max - end) > 1.5 * abs(angle_increment) + 1e-6 * max(1.0, abs(angle_max)):
+        raise ValueError(f"scan angle_max={angle_max!r}, but its {n_ranges} ranges from angle_min={angle_min!r} "
+                         f"in steps of angle_increment={angle_increment!r} end at {end!r}: expected angle_max = "
+                         "angle_min + (ranges - 1)·angle_increment (a truncated or inconsistent scan)")
+    fov = n_ranges * abs(angle_increment)
+    if fov < MIN_FIELD_OF_VIEW_RAD:
+        raise ValueError(f"scan covers {math.degrees(fov):.3g}° ({n_ranges} ranges × |angle_increment|="
+                         f"{abs(angle_increment)!r} rad): expected at least {math.degrees(MIN_FIELD_OF_VIEW_RAD):.0f}°")
 
 
 def beam_angles(n_beams: int) -> np.ndarray:
@@ -56,6 +84,10 @@ def adapt_scan(ranges, angle_min: float, angle_increment: float, range_min: floa
     if r_lo >= r_max:
         raise ValueError(f"scan range_min={range_min!r}: expected below lidar.range_max_m={r_max} "
                          f"(every return would read as free space)")
+    if r_lo >= cfg.robot.radius_m:
+        raise ValueError(f"scan range_min={range_min!r}: expected below robot.radius_m={cfg.robot.radius_m} "
+                         "(returns nearer than range_min are dropped: an obstacle at the robot's edge would "
+                         "read as free space)")
 
     vals = raw.copy()
     neg_inf = np.isneginf(vals)

@@ -17,7 +17,7 @@ from sensor_msgs.msg import LaserScan
 from std_msgs.msg import String
 
 from ..core.config import Config
-from ..core.scan import adapt_scan, sector_points
+from ..core.scan import adapt_scan, check_scan_geometry, sector_points
 
 
 # ----- time --------------------------------------------------------------------------------------
@@ -60,10 +60,11 @@ class LidarMount:
 
 def scan_msg_to_arrays(msg: LaserScan, cfg: Config, mount: LidarMount = LidarMount()):
     """LaserScan → (scan01 (N,), sector points (M, 2)) in base_link. Raises ValueError for a malformed
-    scan, and with `mount.frame` for a scan stamped in another frame (the mount is that frame's)."""
+    scan (`check_scan_geometry`, `adapt_scan`), and with `mount.frame` for a scan stamped in another frame (the mount is that frame's)."""
     if mount.frame and not same_frame(msg.header.frame_id, mount.frame):
         raise ValueError(f"scan frame_id {msg.header.frame_id!r}: expected {mount.frame!r} (frames.scan, the frame "
                          "lidar_yaw_offset_rad and lidar_offset_xy_m describe)")
+    check_scan_geometry(len(msg.ranges), float(msg.angle_min), float(msg.angle_max), float(msg.angle_increment))
     scan01 = adapt_scan(msg.ranges, float(msg.angle_min), float(msg.angle_increment),
                         float(msg.range_min), float(msg.range_max), cfg, mount.yaw_rad, mount.xy_m)
     return scan01, sector_points(scan01, cfg)
@@ -111,15 +112,25 @@ def make_odom_msg(pose: np.ndarray, vel: np.ndarray, stamp: Time, odom_frame: st
     return msg
 
 
+QUAT_NORM_TOL = 0.01
+"""How far from 1 an odometry orientation's norm may be (float32 round trips stay far inside)."""
+
+
 def odom_problem(msg: Odometry, twist: bool = True) -> str:
     """'' for an Odometry message the loop can use, else what is wrong with it: the components of its
     pose (x, y, orientation) and, with `twist`, of its twist (linear.x, angular.z) that are not
-    finite, with their values."""
+    finite, with their values, or an orientation that is not a unit quaternion."""
     p, o, t = msg.pose.pose.position, msg.pose.pose.orientation, msg.twist.twist
     values = [("x", p.x), ("y", p.y), ("orientation.x", o.x), ("orientation.y", o.y), ("orientation.z", o.z),
               ("orientation.w", o.w)] + ([("twist.linear.x", t.linear.x), ("twist.angular.z", t.angular.z)] if twist else [])
     bad = [f"{name}={value}" for name, value in values if not math.isfinite(value)]
-    return f"odometry {', '.join(bad)}: expected finite values" if bad else ""
+    if bad:
+        return f"odometry {', '.join(bad)}: expected finite values"
+    norm = math.sqrt(o.x * o.x + o.y * o.y + o.z * o.z + o.w * o.w)
+    if abs(norm - 1.0) > QUAT_NORM_TOL:  # an all-zero (unset) orientation would read as yaw 0
+        return (f"odometry orientation (x, y, z, w) = ({o.x}, {o.y}, {o.z}, {o.w}) has norm {norm:.3g}: "
+                f"expected a unit quaternion (within {QUAT_NORM_TOL})")
+    return ""
 
 
 def odom_to_pose(msg: Odometry) -> np.ndarray:

@@ -231,7 +231,9 @@ _RANGES = {
 }
 
 
-def describe(name: str, description: str, lo=None, hi=None, read_only: bool = False) -> ParameterDescriptor:
+def describe(name: str, description: str, lo=None, hi=None, read_only: bool = True) -> ParameterDescriptor:
+    """Read-only by default: every node reads its parameters once, at start-up, so a later `ros2
+    param set` is refused ("read-only") rather than accepted and ignored."""
     d = ParameterDescriptor(name=name, description=description, read_only=read_only)
     if isinstance(lo, float) or isinstance(hi, float):
         d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]

@@ -9,7 +9,7 @@ def run_node(node_factory, doc: str, args: list[str] | None = None, executor=Non
     import sys  # noqa: PLC0415
 
     import rclpy  # noqa: PLC0415
-    from rclpy.exceptions import ParameterException  # noqa: PLC0415
+    from rclpy.exceptions import NameValidationException, ParameterException  # noqa: PLC0415
     from rclpy.executors import ExternalShutdownException  # noqa: PLC0415
 
     from .parameters import shared_parameter_names  # noqa: PLC0415
@@ -28,7 +28,8 @@ def run_node(node_factory, doc: str, args: list[str] | None = None, executor=Non
     node = None
     try:
         node = node_factory()
-    except (ValueError, ParameterException, FileExistsError) as exc:  # a bad parameter or an occupied run folder
+    except (ValueError, ParameterException, NameValidationException, FileExistsError) as exc:
+        # a bad parameter (a topic name rclpy refuses too) or an occupied run folder
         print(f"error: {exc}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
