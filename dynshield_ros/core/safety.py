@@ -8,10 +8,10 @@ collision_monitor, in three named pieces that the layer only combines:
   stale or malformed → stop (ERROR), also at a tick whose scan grew stale waiting for the task
   command; a scan stamped before one received in the last `scan_timeout_s` (a second publisher
   on /scan, a replay) is malformed, and so is one stamped more than `scan_stamp_max_age_s` from
-  the node's clock where that is set (a frozen driver that repeats its last scan); /task/cmd_vel older than `velocity_timeout_s` (also the one a tick
-  would pair with its scan) → decelerate to zero within the
-  deceleration limits (WARN), like Nav2's velocity_smoother, and WARN on /diagnostics for as long
-  as it stays missing.
+  the node's clock where that is set (a frozen driver that repeats its last scan); /task/cmd_vel
+  older than `velocity_timeout_s` (also the one a tick would pair with its scan) → decelerate to
+  zero within the deceleration limits (WARN), like Nav2's velocity_smoother, and WARN on
+  /diagnostics for as long as it stays missing.
 - **optimisation** (`GuardedShield`): one shield solve with its failure modes — an exception, a
   non-finite action, the dynamic shield's own fallback (no start converged), the tuned shield's
   solver failure, or a solve slower than `shield.time_budget_s` — turned into the fallback chain

@@ -60,7 +60,8 @@ class LidarMount:
 
 def scan_msg_to_arrays(msg: LaserScan, cfg: Config, mount: LidarMount = LidarMount()):
     """LaserScan → (scan01 (N,), sector points (M, 2)) in base_link. Raises ValueError for a malformed
-    scan (`check_scan_geometry`, `adapt_scan`), and with `mount.frame` for a scan stamped in another frame (the mount is that frame's)."""
+    scan (`check_scan_geometry`, `adapt_scan`), and with `mount.frame` for a scan stamped in another
+    frame (the mount is that frame's)."""
     if mount.frame and not same_frame(msg.header.frame_id, mount.frame):
         raise ValueError(f"scan frame_id {msg.header.frame_id!r}: expected {mount.frame!r} (frames.scan, the frame "
                          "lidar_yaw_offset_rad and lidar_offset_xy_m describe)")
