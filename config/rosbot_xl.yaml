@@ -66,7 +66,7 @@ task_policy:
 supervisor:
   ros__parameters:
     # low-pass α on the supervisor's weights; 0 as trained. 0.8 cut the left-right turn reversals of
-    # the shipped env1 policy in simulation to about a sixth (docs/results.md), at the cost of a slower reaction to a
+    # the shipped env1 policy in simulation to about a fifth (the 100k one's: a sixth; docs/results.md), at the cost of a slower reaction to a
     # new obstacle; try it with the e-stop at hand.
     shield:
       weight_smoothing: 0.0
