@@ -221,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
             entry["agreement"] = _agreement(dyn, ref, cfg, args.n_agree, args.seed + 1)
         out[f"T{T}"] = entry
         print(f"T={T}: {json.dumps(entry)}", flush=True)
-    out["load_avg_1m_end"] = round(os.getloadavg()[0], 2)
+    out["load_avg_1min_end"] = round(os.getloadavg()[0], 2)
     if args.node_ticks > 0:  # issue 3 item 7: scan callback → /cmd_vel publish inside shield_node
         from ...nodes.shield_node import measure_node_latency  # noqa: PLC0415
 
