@@ -193,10 +193,10 @@ def test_the_profile_drives_the_simulated_robot_in_realtime(ros_context):
     import numpy as np
     from geometry_msgs.msg import TwistStamped
     from nav_msgs.msg import Odometry
-    from rclpy.executors import MultiThreadedExecutor
     from rclpy.node import Node
     from rosutil import Collector, spin_until
 
+    from dynshield_ros.cli.demo_monitor import DrainingExecutor
     from dynshield_ros.nodes.rosbot_sim_node import RosbotSimNode
     from dynshield_ros.ros import qos
 
@@ -216,7 +216,7 @@ def test_the_profile_drives_the_simulated_robot_in_realtime(ros_context):
     probe = Node("probe", context=ros_context)
     cmds = Collector(probe, TwistStamped, params["topics.cmd_vel"], qos.CMD_QOS)
     odoms = Collector(probe, Odometry, params["topics.odom"], qos.ODOM_QOS)
-    ex = MultiThreadedExecutor(num_threads=4, context=ros_context)
+    ex = DrainingExecutor(num_threads=4, context=ros_context)  # rclpy's shutdown does not wait for running callbacks
     for n in nodes + [probe]:
         ex.add_node(n)
     try:
