@@ -85,6 +85,31 @@ def test_claims_say_whether_the_deciding_difference_is_beyond_the_seeds_spread()
     assert got["sac reaches the most goals"] == (False, "beyond the seeds' spread")
 
 
+@pytest.mark.parametrize("text, why", [
+    ("", "Expecting value"),
+    ('{"episodes": 100, "goals_per', "Unterminated string"),
+    ("[1, 2]", "expected one JSON object"),
+    ("goals_per_episode: 7.2\n{\"episodes\": 100}\n", "Expecting value"),  # a table before the object
+])
+def test_an_evaluation_file_is_one_json_object_or_an_error_naming_it(tmp_path, text, why):
+    path = tmp_path / "env1_ours_own.json"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=r"env1_ours_own\.json: not an evaluation") as exc:
+        report.read_evaluation(str(path))
+    assert why in str(exc.value)
+
+
+def test_every_committed_evaluation_is_strict_json():
+    import glob
+    import json
+
+    paths = sorted(glob.glob(os.path.join(ROOT, "results", "eval", "*.json")))
+    assert paths
+    for path in paths:
+        with open(path, encoding="utf-8") as f:
+            assert isinstance(json.load(f), dict), path
+
+
 def test_an_evaluation_of_a_since_replaced_policy_is_marked(tmp_path):
     d = tmp_path / "ours"
     d.mkdir()
@@ -104,7 +129,7 @@ def test_evaluations_of_a_policy_about_to_be_replaced_are_kept_under_its_length(
     for name, policy, steps in (("env2_ours_own.json", pol, 100000), ("env2_ours_noshield.json", pol + "/", 100000),
                                 ("env2_ours_smooth05.json", pol, 100000), ("env2_ours_other.json", "elsewhere", 100000),
                                 ("env2_ours_nosteps.json", pol, None), ("env2_sac_own.json", pol, 100000)):
-        (ev / name).write_text("progress line\n" + json.dumps({"policy": policy, "trained_steps": steps}) + "\n")
+        (ev / name).write_text(json.dumps({"policy": policy, "trained_steps": steps}) + "\n")
     moved = report.keep_replaced_evaluations(str(tmp_path), "env2", "ours", pol)
     assert sorted(os.path.basename(b) for _, b in moved) == [
         "env2_ours100k_noshield.json", "env2_ours100k_own.json", "env2_ours100k_smooth05.json"]

@@ -47,16 +47,15 @@ def _percent(share) -> str:
 
 
 def read_evaluation(path: str) -> dict:
-    """An evaluation JSON file as `dynshield evaluate --out FILE` wrote it: its last line. An empty,
-    truncated or malformed file raises ValueError naming it."""
+    """An evaluation JSON file as `dynshield evaluate --out FILE` writes it: one JSON object. An
+    empty, truncated or malformed file raises ValueError naming it."""
     with open(path, encoding="utf-8") as f:
-        lines = f.read().strip().splitlines()
-    try:
-        e = json.loads(lines[-1]) if lines else None
-    except ValueError as exc:
-        raise ValueError(f"{path}: not an evaluation ({exc})") from exc
+        try:
+            e = json.load(f)
+        except ValueError as exc:
+            raise ValueError(f"{path}: not an evaluation ({exc})") from exc
     if not isinstance(e, dict):
-        raise ValueError(f"{path}: not an evaluation (expected one JSON object on its last line)")
+        raise ValueError(f"{path}: not an evaluation (expected one JSON object)")
     return e
 
 
