@@ -101,13 +101,11 @@ def test_an_evaluation_file_is_one_json_object_or_an_error_naming_it(tmp_path, t
 
 def test_every_committed_evaluation_is_strict_json():
     import glob
-    import json
 
     paths = sorted(glob.glob(os.path.join(ROOT, "results", "eval", "*.json")))
     assert paths
     for path in paths:
-        with open(path, encoding="utf-8") as f:
-            assert isinstance(json.load(f), dict), path
+        report.read_evaluation(path)  # raises ValueError naming a file that is not one JSON object
 
 
 def test_an_evaluation_of_a_since_replaced_policy_is_marked(tmp_path):
