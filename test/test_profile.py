@@ -196,7 +196,7 @@ def test_the_profile_drives_the_simulated_robot_in_realtime(ros_context):
     from rclpy.node import Node
     from rosutil import Collector, spin_until
 
-    from dynshield_ros.cli.demo_monitor import DrainingExecutor
+    from dynshield_ros.ros.run import DrainingExecutor
     from dynshield_ros.nodes.rosbot_sim_node import RosbotSimNode
     from dynshield_ros.ros import qos
 

@@ -4,7 +4,6 @@ import math
 
 import numpy as np
 import pytest
-from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node

@@ -12,11 +12,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
-from rclpy.executors import (
-    ExternalShutdownException,
-    MultiThreadedExecutor,
-    SingleThreadedExecutor,
-)
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile
@@ -27,6 +23,7 @@ from std_msgs.msg import Float32MultiArray, String
 
 from ..ros import convert, qos
 from ..ros.recording import EpisodeRecorder
+from ..ros.run import DrainingExecutor
 from .demo_figure import ENDS, RunTrace, draw, event_ns
 
 GRAPH_SETTLE_S = 1.0
@@ -284,25 +281,6 @@ def _in_process_nodes(node_params: dict[str, dict], context):
     for node in nodes:  # as each node's main() does
         node.warn_undeclared_overrides()
     return nodes
-
-
-class DrainingExecutor(MultiThreadedExecutor):
-    """A MultiThreadedExecutor whose shutdown() first lets the callbacks already handed to its
-    threads finish. rclpy's (Jazzy) marks itself shut down before it checks whether to wait, so it
-    never waits, and destroys its guard condition while a callback still running is about to
-    trigger it: 'The following exception was never retrieved: cannot use Destroyable because
-    destruction was requested'."""
-
-    def shutdown(self, timeout_sec: float | None = None) -> bool:
-        """Wait up to `timeout_sec` (None: 10 s) for the running callbacks, then shut down; True when
-        all had finished."""
-        end = time.monotonic() + (10.0 if timeout_sec is None else timeout_sec)
-        while any(not f.done() for f in self._futures) and time.monotonic() < end:
-            time.sleep(0.005)
-        drained = all(f.done() for f in self._futures)
-        super().shutdown(timeout_sec=0)
-        self._executor.shutdown(wait=drained)  # the thread pool: nothing is left to run
-        return drained
 
 
 class _StopSignals:

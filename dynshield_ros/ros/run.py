@@ -1,5 +1,9 @@
-"""The `main()` every node shares."""
+"""The `main()` every node shares, and the executor whose shutdown waits for running callbacks."""
 from __future__ import annotations
+
+import time
+
+from rclpy.executors import MultiThreadedExecutor
 
 
 def run_node(node_factory, doc: str, args: list[str] | None = None, executor=None) -> int:
@@ -51,3 +55,22 @@ def run_node(node_factory, doc: str, args: list[str] | None = None, executor=Non
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+class DrainingExecutor(MultiThreadedExecutor):
+    """A MultiThreadedExecutor whose shutdown() first lets the callbacks already handed to its
+    threads finish. rclpy's (Jazzy) marks itself shut down before it checks whether to wait, so it
+    never waits, and destroys its guard condition while a callback still running is about to
+    trigger it: 'The following exception was never retrieved: cannot use Destroyable because
+    destruction was requested'."""
+
+    def shutdown(self, timeout_sec: float | None = None) -> bool:
+        """Wait up to `timeout_sec` (None: 10 s) for the running callbacks, then shut down; True when
+        all had finished."""
+        end = time.monotonic() + (10.0 if timeout_sec is None else timeout_sec)
+        while any(not f.done() for f in self._futures) and time.monotonic() < end:
+            time.sleep(0.005)
+        drained = all(f.done() for f in self._futures)
+        super().shutdown(timeout_sec=0)
+        self._executor.shutdown(wait=drained)  # the thread pool: nothing is left to run
+        return drained
