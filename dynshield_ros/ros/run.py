@@ -1,23 +1,20 @@
 """The `main()` every node shares, and the executor whose shutdown waits for running callbacks."""
 from __future__ import annotations
 
+import sys
 import time
 
-from rclpy.executors import MultiThreadedExecutor
+import rclpy
+from rclpy.exceptions import NameValidationException, ParameterException
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+
+from .parameters import shared_parameter_names
 
 
 def run_node(node_factory, doc: str, args: list[str] | None = None, executor=None) -> int:
     """The whole `main()` of a node: --help, init, construct (ValueError → clear error, exit 2),
     warn about each given parameter the node does not declare, spin until Ctrl-C or shutdown,
     clean up."""
-    import sys  # noqa: PLC0415
-
-    import rclpy  # noqa: PLC0415
-    from rclpy.exceptions import NameValidationException, ParameterException  # noqa: PLC0415
-    from rclpy.executors import ExternalShutdownException  # noqa: PLC0415
-
-    from .parameters import shared_parameter_names  # noqa: PLC0415
-
     argv = list(sys.argv if args is None else args)
     if "-h" in argv or "--help" in argv:
         print(doc.strip())
