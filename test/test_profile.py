@@ -196,9 +196,9 @@ def test_the_profile_drives_the_simulated_robot_in_realtime(ros_context):
     from rclpy.node import Node
     from rosutil import Collector, spin_until
 
-    from dynshield_ros.ros.run import DrainingExecutor
     from dynshield_ros.nodes.rosbot_sim_node import RosbotSimNode
     from dynshield_ros.ros import qos
+    from dynshield_ros.ros.run import DrainingExecutor
 
     # the simulated lidar is mounted without a turn and stamps with sim time (from 0), not this clock
     sim_yaw = {"lidar_yaw_offset_rad": 0.0, "scan_stamp_max_age_s": 0.0}
